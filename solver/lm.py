@@ -175,7 +175,9 @@ class _Minimizer:
         a, b = -math.inf, 0.0
         if result.success and result.step.shape == self.x.shape and np.all(
                 np.isfinite(result.step)):
-            jd = lin.jacobian.matvec(result.step)
+            jd = result.jacobian_step
+            if jd is None:
+                jd = lin.jacobian.matvec(result.step)
             a, b = -_dot(jd, lin.residual), _dot(jd, jd)
         self.totals["linear"] += time.perf_counter() - t
         return result, a, b

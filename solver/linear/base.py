@@ -23,6 +23,9 @@ class StepResult:
     iterations: int = 1
     success: bool = True
     message: str = ""
+    # J @ step when the solver computed it anyway (the mixed-precision check does): the
+    # LM driver then skips its own product for the model decrease.
+    jacobian_step: np.ndarray | None = None
 
 
 class StepSolver(Protocol):

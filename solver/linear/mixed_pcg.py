@@ -32,10 +32,14 @@ def single_precision_copy(jacobian: BAJacobian) -> BAJacobian:
                       jacobian.grouping)
 
 
-def normal_equations_defect(jacobian: BAJacobian, rhs: np.ndarray, d2: np.ndarray,
-                            step: np.ndarray) -> np.ndarray:
-    """rhs - (J^T J + D^2) step, in the Jacobian's precision (float64 here)."""
-    return rhs - jacobian.rmatvec(jacobian.matvec(step)) - d2 * step
+def normal_equations_defect(jacobian: BAJacobian, residual: np.ndarray, d2: np.ndarray,
+                            step: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(-J^T r - (J^T J + D^2) step, J step), in the Jacobian's precision (float64 here).
+
+    Written -J^T (r + J step) - D^2 step: one product with J and one with J^T.
+    """
+    jd = jacobian.matvec(step)
+    return -jacobian.rmatvec(residual + jd) - d2 * step, jd
 
 
 class MixedImplicitSchurPCGSolver(ImplicitSchurPCGSolver):
@@ -65,12 +69,12 @@ class MixedImplicitSchurPCGSolver(ImplicitSchurPCGSolver):
             return StepResult(zero, iterations=iterations, success=False, message=message)
         b_norm = self.rhs_norm = float(np.linalg.norm(step.rhs.astype(np.float64)))
         d = step.back_substitute(camera_step).astype(np.float64)
-        rhs = -jacobian.rmatvec(np.asarray(residual, np.float64))
+        r64 = np.asarray(residual, np.float64)
         d2 = np.square(np.asarray(diagonal, np.float64))
         refinements = 0
         t2 = time.perf_counter()
         while True:
-            defect = normal_equations_defect(jacobian, rhs, d2, d)
+            defect, jd = normal_equations_defect(jacobian, r64, d2, d)
             defect_norm = float(np.linalg.norm(defect))
             self.relative_residual = defect_norm / b_norm if b_norm > 0 else 0.0
             if defect_norm <= eta * b_norm or refinements == self.max_refinements:
@@ -87,7 +91,7 @@ class MixedImplicitSchurPCGSolver(ImplicitSchurPCGSolver):
                         "refine": time.perf_counter() - t2, "refinements": refinements}
         state = "converged" if defect_norm <= eta * b_norm else (
             f"stopped after {refinements} refinements")
-        return StepResult(d, iterations=iterations, message=(
+        return StepResult(d, iterations=iterations, jacobian_step=jd, message=(
             f"{state}: float64 relative residual {self.relative_residual:.3g} "
             f"({refinements} float32 corrections)"))
 

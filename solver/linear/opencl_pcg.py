@@ -21,7 +21,7 @@ from ..backends.opencl_schur import DeviceSchurStep, DeviceSchurStructure
 from ..jacobian import CAMERA_SIZE, BAJacobian
 from ..options import SolverOptions
 from .base import StepResult
-from .mixed_pcg import single_precision_copy
+from .mixed_pcg import normal_equations_defect, single_precision_copy
 
 
 class OpenCLSchurPCGSolver:
@@ -157,12 +157,12 @@ class MixedPrecisionPCGSolver(OpenCLSchurPCGSolver):
             return StepResult(zero, iterations=iterations, success=False, message=message)
         b_norm = self.rhs_norm
         d = step.back_substitute("x").astype(np.float64)
-        rhs = -jacobian.rmatvec(np.asarray(residual, np.float64))
+        r64 = np.asarray(residual, np.float64)
         d2 = np.square(np.asarray(diagonal, np.float64))
         refinements = 0
         t2 = time.perf_counter()
         while True:
-            defect = rhs - jacobian.rmatvec(jacobian.matvec(d)) - d2 * d
+            defect, jd = normal_equations_defect(jacobian, r64, d2, d)
             defect_norm = float(np.linalg.norm(defect))
             self.relative_residual = defect_norm / b_norm if b_norm > 0 else 0.0
             if defect_norm <= eta * b_norm or refinements == self.max_refinements:
@@ -181,6 +181,6 @@ class MixedPrecisionPCGSolver(OpenCLSchurPCGSolver):
             return StepResult(zero, iterations=iterations, success=False, message=message)
         state = "converged" if defect_norm <= eta * b_norm else (
             f"stopped after {refinements} refinements")
-        return StepResult(d, iterations=iterations, message=(
+        return StepResult(d, iterations=iterations, jacobian_step=jd, message=(
             f"{state}: float64 relative residual {self.relative_residual:.3g} "
             f"({refinements} float32 corrections)"))
