@@ -132,14 +132,21 @@ def devices_summary(workers: list[dict[str, Any]]) -> dict[str, Any]:
             "opencl": opencl}
 
 
+def device_queue(queue: Queue) -> Queue:
+    """The device queue that goes with the CPU queue `queue`."""
+    return Queue(device_queue_name(queue.name), connection=queue.connection)
+
+
 def fail_stranded_jobs(store: JobStore, queue: Queue, settings: Settings) -> list[str]:
     """Fail queued device jobs that no live worker can run any more; returns their ids.
 
     Runs in the watchdog: a job accepted while an OpenCL worker was live must not wait
-    forever after that worker (the last one with its device) is gone.
+    forever after that worker (the last one with its device) is gone. A device job whose
+    run died with a worker before it was claimed is back in the device queue by then
+    (`watchdog.requeue_dequeued_jobs` runs first), so it is seen here too.
     """
-    device_queue = Queue(device_queue_name(queue.name), connection=queue.connection)
-    rq_ids = device_queue.get_job_ids()
+    waiting = device_queue(queue)
+    rq_ids = waiting.get_job_ids()
     if not rq_ids:
         return []
     workers = live_workers(store.redis, store.keys)
@@ -155,7 +162,7 @@ def fail_stranded_jobs(store: JobStore, queue: Queue, settings: Settings) -> lis
         error = unavailable_message(spec, workers) + "; the job cannot run"
         if store.finish(job_id, "failed", error=error, ttl_s=settings.result_ttl_s,
                         only_from=frozenset({"queued"})):
-            device_queue.remove(rq_id)
+            waiting.remove(rq_id)
             failed.append(job_id)
             log.warning("job %s failed: %s", job_id, error)
     return failed

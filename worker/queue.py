@@ -1,14 +1,27 @@
-"""The RQ side: the queue of one deployment and how a job id is put on it.
+"""The RQ side: the queue of one deployment, how a job id is put on it, and what RQ keeps
+of a run a worker took off it.
 
 Each run of a job is its own RQ job (`{job_id}-{attempt}`), so a re-run after a lost
 worker never collides with the dead run's RQ bookkeeping. The RQ job carries only our id.
+A run that a worker took but never claimed keeps its id when it is put back: its dead RQ
+bookkeeping is deleted in the same transaction (`forget_run`).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from contextlib import suppress
+from dataclasses import dataclass
+from datetime import datetime
+
 from redis import Redis
 from redis.asyncio import Redis as AsyncRedis
-from rq import Queue
+from redis.client import Pipeline
+from rq import Queue, SimpleWorker
+from rq.exceptions import InvalidJobOperation, NoSuchJobError
+from rq.executions import Execution
+from rq.job import Job
+from rq.utils import as_text, now, utcparse
 
 from .devices import job_queue
 from .settings import Settings
@@ -22,6 +35,11 @@ def rq_queue(connection: Redis, settings: Settings) -> Queue:
     return Queue(settings.queue, connection=connection)
 
 
+def job_of_run(rq_id: str) -> str:
+    """Our job id of an RQ run id."""
+    return rq_id.rsplit("-", 1)[0]
+
+
 def enqueue(queue: Queue, store: JobStore, job_id: str, settings: Settings) -> str:
     """Put one run of `job_id` on the queue (its device queue for a device job); returns
     the RQ job id."""
@@ -30,10 +48,17 @@ def enqueue(queue: Queue, store: JobStore, job_id: str, settings: Settings) -> s
     attempt = (record["attempts"] if record else 0) + 1
     rq_id = f"{job_id}-{attempt}"
     store.update(job_id, rq_id=rq_id)
+    push_run(queue, job_id, rq_id, settings)
+    return rq_id
+
+
+def push_run(queue: Queue, job_id: str, rq_id: str, settings: Settings, *,
+             pipeline: Pipeline | None = None, at_front: bool = False) -> None:
+    """Create the RQ run `rq_id` of `job_id` on `queue` (in `pipeline` when given)."""
     queue.enqueue(JOB_FUNCTION, job_id, job_id=rq_id,
                   job_timeout=int(settings.job_timeout_s) + HARD_TIMEOUT_GRACE_S,
-                  result_ttl=0, failure_ttl=settings.result_ttl_s)
-    return rq_id
+                  result_ttl=0, failure_ttl=settings.result_ttl_s,
+                  pipeline=pipeline, at_front=at_front)
 
 
 def waiting_run(record: dict) -> str | None:
@@ -60,3 +85,102 @@ def remove_queued(queue: Queue, record: dict) -> None:
     """Take a cancelled job's pending run off the queue."""
     if record.get("rq_id"):
         job_queue(queue, record).remove(record["rq_id"])
+
+
+# -- runs taken off a queue ------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class DequeuedRun:
+    """An RQ run a worker took off `queue` and RQ has not finished.
+
+    RQ 3.0 keeps such a run as executions in the queue's StartedJobRegistry (one per
+    start, each naming its worker), and, for a worker listening on one queue, in the
+    queue's intermediate list from the moment it pops the run (BLMOVE) until it has
+    started it. `executions` is empty for a run that is only in the intermediate list.
+    """
+
+    queue: Queue
+    rq_id: str
+    executions: tuple[Execution, ...]
+
+    @property
+    def job_id(self) -> str:
+        return job_of_run(self.rq_id)
+
+
+def dequeued_runs(queues: Sequence[Queue]) -> list[DequeuedRun]:
+    """Every run taken off `queues` and not finished, read in one round trip. A handful:
+    a live worker holds at most one, and RQ drops a run from both places when it ends."""
+    connection = queues[0].connection
+    with connection.pipeline(transaction=False) as pipe:
+        for queue in queues:
+            pipe.zrange(queue.started_job_registry.key, 0, -1)
+            pipe.lrange(queue.intermediate_queue_key, 0, -1)
+        replies = pipe.execute()
+    runs = []
+    for i, queue in enumerate(queues):
+        started, moved = replies[2 * i], replies[2 * i + 1]
+        executions: dict[str, list[Execution]] = {}
+        for entry in started:
+            execution = Execution.from_composite_key(as_text(entry), connection)
+            executions.setdefault(execution.job_id, []).append(execution)
+        for rq_id in moved:
+            executions.setdefault(as_text(rq_id), [])
+        runs += [DequeuedRun(queue, rq_id, tuple(found)) for rq_id, found in executions.items()]
+    return runs
+
+
+def execution_holder(execution: Execution) -> str | None:
+    """The name of the RQ worker that holds `execution`: the worker that started it, while
+    that worker's RQ registration is alive and older than the execution (a worker started
+    again under the same name, after Redis came back or a restart, does not hold its
+    predecessor's runs). None when no registered worker holds it."""
+    try:
+        execution.refresh()
+    except ValueError:  # the execution's hash expired
+        return None
+    if not execution.worker_name:
+        return None
+    key = SimpleWorker.redis_worker_namespace_prefix + execution.worker_name
+    birth, death = execution.connection.hmget(key, "birth", "death")
+    if birth is None or death is not None or utcparse(as_text(birth)) > execution.created_at:
+        return None
+    return execution.worker_name
+
+
+def intermediate_age_s(run: DequeuedRun) -> float:
+    """Seconds since `run` was first seen in its queue's intermediate list (0 the first
+    time), by RQ's own first-seen mark."""
+    intermediate = run.queue.intermediate_queue
+    if intermediate.set_first_seen(run.rq_id):
+        return 0.0
+    first: datetime | None = intermediate.get_first_seen(run.rq_id)
+    return 0.0 if first is None else (now() - first).total_seconds()
+
+
+def still_dequeued(run: DequeuedRun) -> bool:
+    """Whether `run` is still where `dequeued_runs` found it and not back in its queue."""
+    queue = run.queue
+    with queue.connection.pipeline(transaction=False) as pipe:
+        pipe.lpos(queue.key, run.rq_id)
+        for execution in run.executions:
+            pipe.zscore(queue.started_job_registry.key, execution.composite_key)
+        if not run.executions:
+            pipe.lpos(queue.intermediate_queue_key, run.rq_id)
+        waiting, *found = pipe.execute()
+    return waiting is None and all(place is not None for place in found)
+
+
+def forget_run(run: DequeuedRun, pipeline: Pipeline) -> None:
+    """Delete, in `pipeline`, what RQ keeps of a dead run (its job hash, executions,
+    registry and intermediate-list entries, first-seen mark), so a fresh run can take its
+    id without the old one's bookkeeping (RQ would later fail it as abandoned)."""
+    queue = run.queue
+    with suppress(NoSuchJobError, InvalidJobOperation, ValueError):
+        Job.fetch(run.rq_id, connection=queue.connection).delete(pipeline=pipeline)
+    for execution in run.executions:
+        pipeline.delete(execution.key)
+        queue.started_job_registry.remove_execution(execution, pipeline=pipeline)
+    pipeline.delete(Job.key_for(run.rq_id))
+    pipeline.lrem(queue.intermediate_queue_key, 0, run.rq_id)
+    pipeline.delete(queue.intermediate_queue.get_first_seen_key(run.rq_id))
