@@ -1,15 +1,21 @@
 #!/usr/bin/env bash
-# OpenCL benchmark on a GPU machine: one short call, at most ~5 minutes, one table at the end.
+# GPU part of the device x precision benchmark (bench/device_bench.py, issue 4): one short
+# call, at most ~5 minutes, one table per problem printed at the end.
 #
 #   bash bench/gpu.sh            # from the repository root or anywhere
 #
 # Needs a Python with the project's dependencies and pyopencl (`pip install -e '.[opencl]'`;
 # .venv/bin/python is used when present, else $PYTHON or python3). Builds nothing. When the
 # NVIDIA driver ships libnvidia-opencl but no ICD file, one is written to a temporary
-# directory and OCL_ICD_VENDORS points there. Environment knobs: FAISCEAU_BENCH_DEVICE (an
-# OpenCL spec; default the first GPU), FAISCEAU_BENCH_PROBLEMS (default "ladybug trafalgar
-# synthetic synthetic-big"), FAISCEAU_BENCH_BUDGET_S (default 270, shared by the problems),
-# OUT (where opencl_gpu.jsonl is written; default a temporary directory).
+# directory and OCL_ICD_VENDORS points there. Per problem: the GPU rows (pcg x the four
+# precisions), C* from a longer float64 pcg run on the GPU, a Ceres row when pycolmap is
+# importable, and numpy rows only on the FAISCEAU_BENCH_CPU_PROBLEMS. Environment knobs:
+# FAISCEAU_BENCH_DEVICE (an OpenCL spec; default the first GPU), FAISCEAU_BENCH_PROBLEMS
+# (device_bench tokens, default "1000x200000 200x40000 ladybug trafalgar": the target problem
+# first, so a spent budget skips the small ones), FAISCEAU_BENCH_CPU_PROBLEMS (default
+# "ladybug trafalgar"), FAISCEAU_BENCH_MAX_ITERATIONS (default 50), FAISCEAU_BENCH_BUDGET_S
+# (default 270, shared by the problems; cases not started in time are listed as skipped),
+# OUT (where device_gpu.jsonl and the logs are written; default a temporary directory).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-}
@@ -41,17 +47,25 @@ if [ -z "$DEVICE" ]; then
 fi
 OUT=${OUT:-$(mktemp -d)}
 mkdir -p "$OUT"
-ROWS="$OUT/opencl_gpu.jsonl"
+ROWS="$OUT/device_gpu.jsonl"
 : > "$ROWS"
 BUDGET=${FAISCEAU_BENCH_BUDGET_S:-270}
+CPU_PROBLEMS=" ${FAISCEAU_BENCH_CPU_PROBLEMS:-ladybug trafalgar} "
 START=$SECONDS
-for problem in ${FAISCEAU_BENCH_PROBLEMS:-ladybug trafalgar synthetic synthetic-big}; do
+warm=""
+for problem in ${FAISCEAU_BENCH_PROBLEMS:-1000x200000 200x40000 ladybug trafalgar}; do
   left=$((BUDGET - (SECONDS - START)))
   if [ "$left" -lt 20 ]; then echo "gpu.sh: time budget spent, skipping $problem" >&2; continue; fi
-  lm=5; [ "$problem" = synthetic-big ] && lm=3
-  timeout "$left" "$PY" -m bench.opencl_bench --device "$DEVICE" --problems "$problem" \
-    --lm "$lm" --repeat 3 --append "$ROWS" > "$OUT/$problem.log" 2>&1 \
+  if [[ $problem =~ ^[0-9]+x[0-9]+$ ]]; then which=(--problems --synthetic "$problem")
+  else which=(--problems "$problem" --synthetic); fi
+  cpu=(--no-cpu); [[ $CPU_PROBLEMS == *" $problem "* ]] && cpu=()
+  # --budget-s stops starting cases in time; timeout (whole process group) is the backstop.
+  timeout --kill-after=10 "$((left + 30))" "$PY" -m bench.device_bench "${which[@]}" \
+    --device "$DEVICE" --reference-device "$DEVICE" "${cpu[@]}" $warm \
+    --max-iterations "${FAISCEAU_BENCH_MAX_ITERATIONS:-50}" --time-limit 60 \
+    --reference-time-limit 90 --budget-s "$left" --append "$ROWS" > "$OUT/$problem.log" 2>&1 \
     || echo "gpu.sh: $problem stopped early (exit $?; see $OUT/$problem.log)" >&2
+  warm=--no-warm-up
 done
 echo "device $DEVICE; rows in $ROWS; $((SECONDS - START)) s"
-"$PY" -m bench.opencl_bench --print "$ROWS"
+"$PY" -m bench.device_bench --print "$ROWS"
