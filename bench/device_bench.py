@@ -33,9 +33,7 @@ import importlib.util
 import json
 import re
 import shlex
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -60,70 +58,15 @@ def problem_spec(token: str) -> str:
     return NAMED.get(token, token)
 
 
-def device_info(device: str) -> dict[str, str]:
-    """Name and kind of a device option value; creates (and caches) its OpenCL context."""
-    if device == "cpu":
-        return {"device_name": "numpy", "device_type": "cpu"}
-    from solver.backends import opencl
-
-    context = opencl.get_context(device)
-    return {"device_name": context.name, "device_type": opencl.device_type(context.device)}
-
-
-def child(case: dict[str, Any]) -> dict[str, Any]:
-    """Run one case in this process: load the problem, solve, record trace and memory."""
-    from bench import run_one
-    from bench.bal_arrays import bal_cost, from_problem
-    from solver import SolverOptions, solve
-
-    importlib.import_module("solver.bundle")
-    info = device_info(case["device"])
-    baseline = run_one.current_rss_mb()
-    problem = problems.load_spec(case["spec"])
-    options = SolverOptions(linear_solver=case["solver"], precision=case["precision"],
-                            device=case["device"], max_iterations=case["max_iterations"],
-                            max_wall_time_s=case["time_limit_s"])
-    trace: list[list[float]] = []
-    summary = solve(problem, options, callback=lambda r: trace.append([r.cost, r.wall_time_s]))
-    solution = from_problem(SimpleNamespace(
-        cameras=summary.cameras, points=summary.points, camera_index=problem.camera_index,
-        point_index=problem.point_index, observations=problem.observations))
-    return {**case, **info, "linear_solver_used": summary.linear_solver,
-            "status": summary.status, "iterations": summary.iterations,
-            "final_cost": bal_cost(solution), "wall_time_s": summary.wall_time_s,
-            "stages": {"preprocessing": summary.preprocessing_time_s,
-                       "residual": summary.residual_time_s,
-                       "jacobian": summary.jacobian_time_s,
-                       "linear": summary.linear_solver_time_s},
-            "phases": [f"{p['precision']}:{p['iterations']}" for p in summary.phases or ()],
-            "sizes": [problem.num_cameras, problem.num_points, problem.num_observations],
-            "trace": trace, "baseline_rss_mb": baseline, "peak_rss_mb": run_one.peak_rss_mb()}
-
-
 def run_case(case: dict[str, Any]) -> dict[str, Any]:
-    """One case in a fresh `python -m bench.device_bench --child` process (Ceres: run_one)."""
+    """One case in a fresh `python -m bench.run_one` process (`compare.run_child`)."""
+    ns = SimpleNamespace(max_iterations=case["max_iterations"],
+                         time_limit=case["time_limit_s"], threads=case.get("threads", 2))
     if case["solver"] == CERES:
-        ns = SimpleNamespace(max_iterations=case["max_iterations"],
-                             time_limit=case["time_limit_s"], threads=case["threads"])
-        record = compare.run_child("ceres", case["spec"], False, ns)
-        return {**record, **case, "device_type": "cpu"}
-    timeout = 2 * case["time_limit_s"] + 120
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "row.json"
-        cmd = [sys.executable, "-m", "bench.device_bench", "--child", json.dumps(case),
-               "--out", str(out)]
-        start = time.perf_counter()
-        try:
-            proc = subprocess.run(cmd, cwd=compare.ROOT, capture_output=True, text=True,
-                                  timeout=timeout)
-        except subprocess.TimeoutExpired:
-            return {**case, "error": f"killed after {timeout:.0f} s"}
-        if proc.returncode != 0 or not out.exists():
-            tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
-            return {**case, "error": f"exit {proc.returncode}: {tail[0][:160]}"}
-        row = json.loads(out.read_text())
-        row["process_wall_s"] = time.perf_counter() - start
-        return row
+        return {**compare.run_child("ceres", case["spec"], False, ns), **case,
+                "device_type": "cpu"}
+    solver = f"faisceau:{case['solver']}:{case['precision']}:{case['device']}"
+    return {**compare.run_child(solver, case["spec"], False, ns), **case}
 
 
 def plan(spec: str, args: argparse.Namespace) -> list[dict[str, Any]]:
@@ -379,8 +322,6 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--print", dest="print_file", type=Path,
                         help="only render the rows of this JSON-lines file")
     parser.add_argument("--write", type=Path, help="replace the device block of this file")
-    parser.add_argument("--child", help=argparse.SUPPRESS)
-    parser.add_argument("--out", type=Path, help=argparse.SUPPRESS)
     return parser.parse_args(argv)
 
 
@@ -430,9 +371,6 @@ def run_all(args: argparse.Namespace, command: str) -> list[dict[str, Any]]:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     args = parse_args(argv)
-    if args.child:
-        args.out.write_text(json.dumps(child(json.loads(args.child))))
-        return 0
     command = "python -m bench.device_bench " + shlex.join(argv)
     rows = read_rows(args.print_file) if args.print_file else run_all(args, command)
     print(render(rows))

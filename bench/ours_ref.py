@@ -10,12 +10,23 @@ from typing import Any
 from bench.bal_arrays import bal_cost, from_problem
 
 
+def device_info(device: str) -> dict[str, str]:
+    """Name and kind of a `device` option value; creates (and caches) its OpenCL context,
+    so a timed solve does not pay for it (as pycolmap's import is not timed for Ceres)."""
+    if device == "cpu":
+        return {"device_name": "numpy", "device_type": "cpu"}
+    from solver.backends import opencl
+
+    context = opencl.get_context(device)
+    return {"device_name": context.name, "device_type": opencl.device_type(context.device)}
+
+
 def run(problem: object, linear_solver: str, precision: str, max_iterations: int = 100,
-        time_limit_s: float = 1e9) -> dict[str, Any]:
+        time_limit_s: float = 1e9, device: str = "cpu") -> dict[str, Any]:
     """Solve `problem` (a `solver.BALProblem`); returns a JSON-ready record with a trace."""
     from solver import SolverOptions, solve
 
-    options = SolverOptions(linear_solver=linear_solver, precision=precision,
+    options = SolverOptions(linear_solver=linear_solver, precision=precision, device=device,
                             max_iterations=max_iterations, max_wall_time_s=time_limit_s)
     trace: list[list[float]] = []
 
@@ -25,6 +36,7 @@ def run(problem: object, linear_solver: str, precision: str, max_iterations: int
     summary = solve(problem, options, callback=callback)
     record: dict[str, Any] = {
         "solver": f"faisceau_{linear_solver}_{precision}",
+        "linear_solver_used": summary.linear_solver,
         "status": summary.status,
         "message": summary.message,
         "initial_cost": summary.initial_cost,
@@ -39,6 +51,7 @@ def run(problem: object, linear_solver: str, precision: str, max_iterations: int
             "jacobian": summary.jacobian_time_s,
             "linear": summary.linear_solver_time_s,
         },
+        "phases": [f"{p['precision']}:{p['iterations']}" for p in summary.phases or ()],
         "trace": trace,
     }
     if summary.cameras is not None and summary.points is not None:

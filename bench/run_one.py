@@ -3,7 +3,8 @@
 
 `python -m bench.run_one SOLVER SPEC --out FILE [--front-only] [--max-iterations N]
 [--time-limit S] [--threads T]`, SOLVER one of `ceres`, `scipy`,
-`faisceau:LINEAR_SOLVER:PRECISION`.
+`faisceau:LINEAR_SOLVER:PRECISION[:DEVICE]` (DEVICE a `device` option value, e.g.
+`opencl:0:0`; default cpu).
 """
 
 from __future__ import annotations
@@ -34,21 +35,25 @@ def run(solver: str, spec: str, front_only: bool, max_iterations: int, time_limi
     """Load the problem (not timed as solving), run the solver, add memory and load time."""
     from bench import problems
 
+    info: dict[str, str] = {}
     if solver == "ceres":  # heavy imports before the baseline RSS is taken
         importlib.import_module("pycolmap")
     elif solver.startswith("faisceau:"):
+        from bench import ours_ref
+
         importlib.import_module("solver.bundle")
+        _, linear_solver, precision, *device = solver.split(":", 3)
+        device = device[0] if device else "cpu"
+        info = ours_ref.device_info(device)
     baseline = current_rss_mb()
     start = time.perf_counter()
     if solver.startswith("faisceau:"):
-        from bench import ours_ref
-
-        _, linear_solver, precision = solver.split(":")
         problem = (problems.to_solver_problem(problems.load_arrays(spec, True))
                    if front_only else problems.load_spec(spec))
         load_time = time.perf_counter() - start
         sizes = [len(problem.cameras), len(problem.points), len(problem.observations)]
-        record = ours_ref.run(problem, linear_solver, precision, max_iterations, time_limit_s)
+        record = ours_ref.run(problem, linear_solver, precision, max_iterations, time_limit_s,
+                              device)
     else:
         bal = problems.load_arrays(spec, front_only)
         load_time = time.perf_counter() - start
@@ -63,7 +68,7 @@ def run(solver: str, spec: str, front_only: bool, max_iterations: int, time_limi
             record = scipy_ref.run(bal, time_limit_s)
         else:
             raise SystemExit(f"unknown solver {solver!r}")
-    record.update(sizes=sizes, load_time_s=load_time, baseline_rss_mb=baseline,
+    record.update(info, sizes=sizes, load_time_s=load_time, baseline_rss_mb=baseline,
                   peak_rss_mb=peak_rss_mb())
     return record
 
