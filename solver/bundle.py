@@ -19,6 +19,15 @@ IterationCallback = Callable[[IterationReport], bool | None]
 SnapshotCallback = Callable[[int, np.ndarray, np.ndarray], None]
 
 
+def make_evaluator(problem: BALProblem, options: SolverOptions) -> BundleAdjustmentEvaluator:
+    """The evaluator for `options.device`: numpy on the CPU, the camera kernels (Jacobian
+    kept on the device) on OpenCL."""
+    if options.device == "cpu":
+        return BundleAdjustmentEvaluator(problem, options)
+    from .backends.opencl_evaluator import OpenCLEvaluator
+    return OpenCLEvaluator(problem, options)
+
+
 class _SnapshotEvaluator:
     """Passes through to the evaluator, remembering the last linearization point.
 
@@ -109,7 +118,7 @@ class _PhasedRun:
             options = options.model_copy(update={
                 "max_iterations": self.options.max_iterations - offset,
                 "initial_trust_region_radius": self.radius})
-        evaluator = BundleAdjustmentEvaluator(self.problem, options)
+        evaluator = make_evaluator(self.problem, options)
         tracked = _SnapshotEvaluator(evaluator)
         step_solver = make_phase_step_solver(phase, evaluator)
         x0 = evaluator.x0() if self.x is None else self.x.astype(evaluator.dtype)

@@ -1,5 +1,6 @@
 """The OpenCL BAL camera kernels against the numpy model (`solver.camera`) and the
-gradient against `BAJacobian.rmatvec`, on random problems and on Ladybug and Trafalgar.
+gradient of the blocks they leave on the device (`DeviceJacobian.rmatvec`) against
+`BAJacobian.rmatvec`, on random problems and on Ladybug and Trafalgar.
 
 float32 runs are compared with the numpy model evaluated in float64 on the same float32
 inputs: the rounding of the inputs themselves moves the Jacobian by about 2e-5 on Ladybug,
@@ -123,13 +124,13 @@ def test_gradient_matches_rmatvec(name, dtype, tol):
     p = random_problem(3) if name == "random" else problem("ladybug")
     dc = device_camera(p, dtype)
     r, jc, jp = dc.residuals_and_jacobian(p.cameras.astype(dtype), p.points.astype(dtype))
-    gc, gp = dc.gradient(r, jc, jp)
+    g = dc.jacobian.rmatvec(r.ravel())
     jac = BAJacobian(jc.astype(np.float64), jp.astype(np.float64), p.camera_index,
                      p.point_index, p.num_cameras, p.num_points)
     want = jac.rmatvec(r.astype(np.float64).ravel())
-    assert gc.shape == (p.num_cameras, 9) and gp.shape == (p.num_points, 3)
-    assert rel(gc, want[:9 * p.num_cameras].reshape(-1, 9)) < tol
-    assert rel(gp, want[9 * p.num_cameras:].reshape(-1, 3)) < tol
+    assert g.shape == (9 * p.num_cameras + 3 * p.num_points,) and g.dtype == np.dtype(dtype)
+    assert rel(g[:9 * p.num_cameras], want[:9 * p.num_cameras]) < tol
+    assert rel(g[9 * p.num_cameras:], want[9 * p.num_cameras:]) < tol
 
 
 def test_gradient_of_an_unobserved_point_and_camera_is_zero():
@@ -142,9 +143,12 @@ def test_gradient_of_an_unobserved_point_and_camera_is_zero():
                       dtype, num_cameras=p.num_cameras + 1, num_points=p.num_points + 1)
     cams = np.vstack([p.cameras, p.cameras[:1]]).astype(dtype)
     pts = np.vstack([p.points, p.points[:1]]).astype(dtype)
-    gc, gp = dc.gradient(*dc.residuals_and_jacobian(cams, pts))
+    r, _, _ = dc.residuals_and_jacobian(cams, pts)
+    g = dc.jacobian.rmatvec(r.ravel())
+    gc, gp = g[:9 * len(cams)].reshape(-1, 9), g[9 * len(cams):].reshape(-1, 3)
     assert np.all(gc[-1] == 0) and np.all(gp[-1] == 0)
     assert np.linalg.norm(gc[:-1]) > 0
+    assert np.all(dc.jacobian.column_norms_sq()[[9 * len(cams) - 1, -1]] == 0)
 
 
 def test_wrong_sizes_and_indices_are_rejected():

@@ -2,7 +2,9 @@
 
 `DeviceSchurStructure` uploads the index structure once per solve (the orderings of
 observations by point and by camera) and allocates every buffer once: later steps only
-upload the Jacobian blocks, residuals and damping. `DeviceSchurStep` mirrors
+upload the residuals and damping, and the Jacobian blocks when they are on the host (a
+`BAJacobian`); a `DeviceJacobian` of the same context and type is read in place, its
+buffers passed to the kernels. `DeviceSchurStep` mirrors
 `solver.linear.schur.SchurStep` (point elimination, Zt, U + D^2, Schur-Jacobi blocks,
 reduced right-hand side, S x, back-substitution) with all arrays kept on the device;
 the `*_host` methods copy results back for tests and diagnostics only.
@@ -14,15 +16,12 @@ import numpy as np
 
 from ..errors import SolverError
 from ..jacobian import CAMERA_SIZE, POINT_SIZE, BAJacobian
+from .device_jacobian import DeviceJacobian, round_up
 from .opencl import DeviceContext, _cl
 from .schur_kernels import SCHUR_PCG_SOURCE
 
 LOCAL_SIZE = 64
 REDUCTION_GROUPS = 64
-
-
-def _round_up(n: int, m: int) -> int:
-    return max(m, -(-n // m) * m)
 
 
 def _csr_order(index: np.ndarray, n: int, secondary: np.ndarray | None = None
@@ -81,7 +80,7 @@ class DeviceSchurStructure:
         }
         item = self.dtype.itemsize
         nc, npt = CAMERA_SIZE * self.num_cameras, POINT_SIZE * self.num_points
-        sizes = {"jc": nobs * 18, "jp": nobs * 6, "r": nobs * 2, "dc2": nc, "dp2": npt,
+        sizes = {"r": nobs * 2, "dc2": nc, "dp2": npt,
                  "linv": 9 * self.num_points, "sgp": npt, "zt": nobs * 27,
                  "u": 81 * self.num_cameras, "s": 81 * self.num_cameras,
                  "m": 81 * self.num_cameras, "b": nc, "w": npt, "dp": npt,
@@ -97,6 +96,24 @@ class DeviceSchurStructure:
         self.group = min(LOCAL_SIZE, self.reduction_size)
         self.group_scratch = cl.LocalMemory(self.group * CAMERA_SIZE * item)
         self.scalars = np.zeros(4, dtype=self.dtype)
+        # Steps whose Jacobian blocks were uploaded from the host (a diagnostic).
+        self.block_uploads = 0
+
+    def blocks(self, jacobian: BAJacobian | DeviceJacobian) -> tuple[object, object]:
+        """The (jc, jp) device buffers of `jacobian`: its own when it is a DeviceJacobian of
+        this context and type, else the blocks uploaded into this structure's buffers."""
+        if (isinstance(jacobian, DeviceJacobian) and jacobian.ctx is self.ctx
+                and jacobian.dtype == self.dtype):
+            return jacobian.jc, jacobian.jp
+        cl, item, nobs = _cl(), self.dtype.itemsize, self.num_observations
+        for name, width in (("jc", 18), ("jp", 6)):
+            if name not in self.buffers:   # allocated only for host Jacobians
+                self.buffers[name] = cl.Buffer(self.ctx.context, cl.mem_flags.READ_WRITE,
+                                               max(1, nobs * width) * item)
+        self.write("jc", jacobian.camera_blocks)
+        self.write("jp", jacobian.point_blocks)
+        self.block_uploads += 1
+        return self.buffers["jc"], self.buffers["jp"]
 
     # -- launching ------------------------------------------------------------------------
 
@@ -104,7 +121,7 @@ class DeviceSchurStructure:
         """Launch kernel `name` over n work items (rounded up to whole work-groups)."""
         if n == 0:
             return
-        self.kernels[name](self.queue, (_round_up(n, self.local),), (self.local,), np.int32(n),
+        self.kernels[name](self.queue, (round_up(n, self.local),), (self.local,), np.int32(n),
                            *args)
 
     def run_per_camera(self, name: str, *args: object) -> None:
@@ -166,32 +183,30 @@ class DeviceSchurStructure:
 class DeviceSchurStep:
     """One LM step's elimination on the device: upload, eliminate, build the system."""
 
-    def __init__(self, structure: DeviceSchurStructure, jacobian: BAJacobian,
+    def __init__(self, structure: DeviceSchurStructure, jacobian: BAJacobian | DeviceJacobian,
                  residual: np.ndarray, diagonal: np.ndarray) -> None:
         self.st = st = structure
-        if jacobian.camera_blocks.shape[0] != st.num_observations:
+        if jacobian.shape[0] != 2 * st.num_observations:
             raise SolverError("Jacobian does not match the device structure")
         nc = CAMERA_SIZE * st.num_cameras
         d2 = np.square(np.asarray(diagonal, dtype=np.float64))
-        st.write("jc", jacobian.camera_blocks)
-        st.write("jp", jacobian.point_blocks)
+        jc, jp = st.blocks(jacobian)
         st.write("r", residual)
         st.write("dc2", d2[:nc])
         st.write("dp2", d2[nc:])
         b, ix = st.buffers, st.index
         st.reset_bad()
-        st.run("eliminate_points", st.num_points, ix["point_ptr"], ix["point_obs"], b["jp"],
+        st.run("eliminate_points", st.num_points, ix["point_ptr"], ix["point_obs"], jp,
                b["r"], b["dp2"], b["linv"], b["sgp"], st.bad)
         self.num_bad_points = st.read_bad()
         self.points_ok = self.num_bad_points == 0
         if not self.points_ok:
             return
-        st.run("form_zt", st.num_observations, ix["obs_point"], b["jc"], b["jp"], b["linv"],
-               b["zt"])
+        st.run("form_zt", st.num_observations, ix["obs_point"], jc, jp, b["linv"], b["zt"])
         st.run_per_camera("camera_system", ix["camera_run_ptr"], ix["run_ptr"],
-                          ix["camera_obs"], b["jc"], b["zt"], b["dc2"], b["u"], b["s"])
+                          ix["camera_obs"], jc, b["zt"], b["dc2"], b["u"], b["s"])
         st.run_per_camera("reduced_rhs", ix["camera_ptr"], ix["camera_obs"], ix["obs_point"],
-                          b["jc"], b["r"], b["zt"], b["sgp"], b["b"])
+                          jc, b["r"], b["zt"], b["sgp"], b["b"])
 
     def set_gradient(self, gradient: np.ndarray) -> None:
         """Make the system's right-hand side -gradient instead of -J^T r (the matrix is

@@ -1,12 +1,13 @@
 """`pcg` on an OpenCL device: the implicit-Schur PCG of `pcg.py`, every vector on the device.
 
-Per LM step the Jacobian blocks, residuals and damping are uploaded once; the point
-elimination, Zt, U + D^2, the Schur-Jacobi preconditioner and the reduced right-hand side
-are built by kernels (`solver.backends.opencl_schur`); each CG iteration is the S product,
-the preconditioner, the vector updates and dot products on the device, with only three
-scalars read back. Same stopping rule as the numpy pcg: |S x - b| <= eta |b| after at
-least min_linear_iterations, or max_linear_iterations. The arithmetic type is the
-Jacobian's (float64 needs cl_khr_fp64).
+Per LM step the residuals and damping are uploaded once, and the Jacobian blocks only
+when they are on the host (a `BAJacobian`; the OpenCL evaluator's `DeviceJacobian` is
+read in place); the point elimination, Zt, U + D^2, the Schur-Jacobi preconditioner and
+the reduced right-hand side are built by kernels (`solver.backends.opencl_schur`); each
+CG iteration is the S product, the preconditioner, the vector updates and dot products on
+the device, with only three scalars read back. Same stopping rule as the numpy pcg:
+|S x - b| <= eta |b| after at least min_linear_iterations, or max_linear_iterations. The
+arithmetic type is the Jacobian's (float64 needs cl_khr_fp64).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import time
 
 import numpy as np
 
+from ..backends.device_jacobian import DeviceJacobian
 from ..backends.opencl import get_context
 from ..backends.opencl_schur import DeviceSchurStep, DeviceSchurStructure
 from ..jacobian import CAMERA_SIZE, BAJacobian
@@ -53,8 +55,8 @@ class OpenCLSchurPCGSolver:
             self._structures[dtype] = DeviceSchurStructure(self.context, *self._args, dtype)
         return self._structures[dtype]
 
-    def solve(self, jacobian: BAJacobian, residual: np.ndarray, diagonal: np.ndarray,
-              eta: float | None = None) -> StepResult:
+    def solve(self, jacobian: BAJacobian | DeviceJacobian, residual: np.ndarray,
+              diagonal: np.ndarray, eta: float | None = None) -> StepResult:
         """Solve (J^T J + diag(diagonal)^2) d = -J^T residual to relative residual eta."""
         eta = self.options.eta if eta is None else eta
         t0 = time.perf_counter()
@@ -73,8 +75,9 @@ class OpenCLSchurPCGSolver:
                         "back_substitute": time.perf_counter() - t2}
         return StepResult(full, iterations=iterations, message=message)
 
-    def _prepare(self, jacobian: BAJacobian, residual: np.ndarray, diagonal: np.ndarray,
-                 zero: np.ndarray, note: str = "") -> DeviceSchurStep | StepResult:
+    def _prepare(self, jacobian: BAJacobian | DeviceJacobian, residual: np.ndarray,
+                 diagonal: np.ndarray, zero: np.ndarray, note: str = ""
+                 ) -> DeviceSchurStep | StepResult:
         """The step's device system with its preconditioner, or the failed result."""
         step = DeviceSchurStep(self.structure(jacobian.dtype), jacobian, residual, diagonal)
         if not step.points_ok:
@@ -126,8 +129,10 @@ class OpenCLSchurPCGSolver:
 class MixedPrecisionPCGSolver(OpenCLSchurPCGSolver):
     """float32 Schur/PCG on the device for a float64 Jacobian, refined in float64.
 
-    The Jacobian, Schur products and CG run in float32; the step is then checked on the
-    host in float64 against the full normal equations, (J^T J + D^2) d = -J^T r, and
+    The Jacobian, Schur products and CG run in float32 (a `DeviceJacobian` is converted
+    by a kernel, a host `BAJacobian` copied on the host); the step is then checked in
+    float64 against the full normal equations, (J^T J + D^2) d = -J^T r (by the
+    Jacobian's own products: kernels for a DeviceJacobian), and
     corrected by float32 solves of the same system with the float64 residual as
     right-hand side (iterative refinement) until |residual| <= eta |b|: with exact point
     back-substitution that residual is the reduced one, b - S d_c, so this is the float64
@@ -141,14 +146,15 @@ class MixedPrecisionPCGSolver(OpenCLSchurPCGSolver):
     def device_dtype(self) -> np.dtype:
         return np.dtype(np.float32)
 
-    def solve(self, jacobian: BAJacobian, residual: np.ndarray, diagonal: np.ndarray,
-              eta: float | None = None) -> StepResult:
+    def solve(self, jacobian: BAJacobian | DeviceJacobian, residual: np.ndarray,
+              diagonal: np.ndarray, eta: float | None = None) -> StepResult:
         """Solve (J^T J + diag(diagonal)^2) d = -J^T residual (float64 in and out)."""
         eta = self.options.eta if eta is None else eta
         t0 = time.perf_counter()
         zero = np.zeros(jacobian.shape[1], np.float64)
-        step = self._prepare(single_precision_copy(jacobian), residual, diagonal, zero,
-                             " (float32)")
+        single = (jacobian.single_precision() if isinstance(jacobian, DeviceJacobian)
+                  else single_precision_copy(jacobian))
+        step = self._prepare(single, residual, diagonal, zero, " (float32)")
         if isinstance(step, StepResult):
             return step
         t1 = time.perf_counter()

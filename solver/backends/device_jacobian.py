@@ -1,0 +1,370 @@
+"""The bundle-adjustment Jacobian kept on an OpenCL device: `DeviceJacobian`.
+
+The camera kernels (`camera_kernels.DeviceCamera`) write the 2 x 9 / 2 x 3 blocks into
+device buffers in the `BAJacobian` layout (row-major nobs x 2 x 9, nobs x 2 x 3); here
+they stay. The LM driver's products (J x, J^T r), the column norms, the Jacobi column
+scaling, the robust-loss correction and the float32 copy of mixed precision are kernels
+on those buffers, so only vectors cross to the host; the Schur/PCG step
+(`opencl_schur.DeviceSchurStep`) reads the buffers directly. Sums over a camera's or a
+point's observations are segmented reductions over orderings computed once on the host
+(`ObservationLayout`): no float atomics, results independent of scheduling.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from ..jacobian import CAMERA_SIZE, POINT_SIZE, BAJacobian, ObservationGrouping
+from .opencl import DeviceContext, _cl
+
+LOCAL_SIZE = 64
+
+JACOBIAN_SOURCE = r"""
+/* Per observation: y_k = Jc_k x_c(k) + Jp_k x_p(k); x holds the points from offset on. */
+__kernel void jacobian_matvec(
+    const int num_obs, __global const int *obs_camera, __global const int *obs_point,
+    __global const real *jc, __global const real *jp, __global const real *x,
+    const int offset, __global real *y)
+{
+    int k = get_global_id(0);
+    if (k >= num_obs) return;
+    __global const real *xc = x + 9 * (long)obs_camera[k];
+    __global const real *xp = x + offset + 3 * (long)obs_point[k];
+    for (int i = 0; i < 2; ++i) {
+        __global const real *a = jc + 18 * (long)k + 9 * i;
+        __global const real *b = jp + 6 * (long)k + 3 * i;
+        real acc = 0;
+        for (int j = 0; j < 9; ++j) acc += a[j] * xc[j];
+        for (int j = 0; j < 3; ++j) acc += b[j] * xp[j];
+        y[2 * (long)k + i] = acc;
+    }
+}
+
+/* Column j of observation k's 2 x w block a: a_j . r_k, or |a_j|^2 when r is null. */
+static real column_term(__global const real *a, __global const real *r, long k, int j,
+                        int w)
+{
+    if (r) return a[j] * r[2 * k] + a[w + j] * r[2 * k + 1];
+    return a[j] * a[j] + a[w + j] * a[w + j];
+}
+
+/* One work-group per camera: out_c = sum Jc_k^T r_k (or the column norms squared) over
+   its observations, tree-reduced in local memory. */
+__kernel void camera_reduce(
+    __global const int *camera_ptr, __global const int *camera_obs,
+    __global const real *jc, __global const real *r, __global real *out,
+    __local real *scratch)
+{
+    int c = get_group_id(0), lid = get_local_id(0), size = get_local_size(0);
+    real s[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
+    for (int t = camera_ptr[c] + lid; t < camera_ptr[c + 1]; t += size) {
+        long k = camera_obs[t];
+        for (int j = 0; j < 9; ++j) s[j] += column_term(jc + 18 * k, r, k, j, 9);
+    }
+    for (int j = 0; j < 9; ++j) scratch[9 * lid + j] = s[j];
+    barrier(CLK_LOCAL_MEM_FENCE);
+    for (int step = size / 2; step > 0; step /= 2) {
+        if (lid < step)
+            for (int j = 0; j < 9; ++j) scratch[9 * lid + j] += scratch[9 * (lid + step) + j];
+        barrier(CLK_LOCAL_MEM_FENCE);
+    }
+    if (lid < 9) out[9 * (long)c + lid] = scratch[lid];
+}
+
+/* One work-item per point: out_p = sum Jp_k^T r_k (or the column norms squared), written
+   from offset on. */
+__kernel void point_reduce(
+    const int num_points, __global const int *point_ptr, __global const int *point_obs,
+    __global const real *jp, __global const real *r, const int offset, __global real *out)
+{
+    int p = get_global_id(0);
+    if (p >= num_points) return;
+    real s[3] = {0, 0, 0};
+    for (int t = point_ptr[p]; t < point_ptr[p + 1]; ++t) {
+        long k = point_obs[t];
+        for (int j = 0; j < 3; ++j) s[j] += column_term(jp + 6 * k, r, k, j, 3);
+    }
+    for (int j = 0; j < 3; ++j) out[offset + 3 * (long)p + j] = s[j];
+}
+
+/* Per observation: J_k <- J_k diag(s) (Jacobi scaling; s holds the points from offset). */
+__kernel void scale_blocks(
+    const int num_obs, __global const int *obs_camera, __global const int *obs_point,
+    __global const real *s, const int offset, __global real *jc, __global real *jp)
+{
+    int k = get_global_id(0);
+    if (k >= num_obs) return;
+    __global const real *sc = s + 9 * (long)obs_camera[k];
+    __global const real *sp = s + offset + 3 * (long)obs_point[k];
+    for (int i = 0; i < 2; ++i) {
+        for (int j = 0; j < 9; ++j) jc[18 * (long)k + 9 * i + j] *= sc[j];
+        for (int j = 0; j < 3; ++j) jp[6 * (long)k + 3 * i + j] *= sp[j];
+    }
+}
+
+/* Ceres' Corrector on observation k's 2 x w block a:
+   a <- factor (a - alpha_sq r r^T a), with the uncorrected residual r. */
+static void correct_block(__global real *a, const real r0, const real r1,
+                          const real factor, const real alpha_sq, const int w)
+{
+    for (int j = 0; j < w; ++j) {
+        real a0 = a[j], a1 = a[w + j];
+        if (alpha_sq != 0) {
+            real rta = r0 * a0 + r1 * a1;
+            a0 -= alpha_sq * r0 * rta;
+            a1 -= alpha_sq * r1 * rta;
+        }
+        a[j] = a0 * factor;
+        a[w + j] = a1 * factor;
+    }
+}
+
+/* Per observation: the robust-loss correction of its blocks (alpha_sq may be null). */
+__kernel void correct_blocks(
+    const int num_obs, __global const real *r, __global const real *factor,
+    __global const real *alpha_sq, __global real *jc, __global real *jp)
+{
+    int k = get_global_id(0);
+    if (k >= num_obs) return;
+    real r0 = r[2 * (long)k], r1 = r[2 * (long)k + 1];
+    real f = factor[k], a = alpha_sq ? alpha_sq[k] : 0;
+    correct_block(jc + 18 * (long)k, r0, r1, f, a, 9);
+    correct_block(jp + 6 * (long)k, r0, r1, f, a, 3);
+}
+
+/* dst = (float) src, elementwise (the float32 copy of mixed precision). */
+__kernel void to_single(const int n, __global const real *src, __global float *dst)
+{
+    int i = get_global_id(0);
+    if (i < n) dst[i] = (float)src[i];
+}
+"""
+
+
+def round_up(n: int, m: int) -> int:
+    """n rounded up to a whole number (at least one) of work-groups of m items."""
+    return max(m, -(-n // m) * m)
+
+
+def _csr_order(index: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(indptr, observation ids grouped by index[k], in observation order within a group)."""
+    order = np.argsort(index, kind="stable").astype(np.int32)
+    indptr = np.zeros(n + 1, dtype=np.int32)
+    np.cumsum(np.bincount(index, minlength=n), out=indptr[1:])
+    return indptr, order
+
+
+class ObservationLayout:
+    """One problem's observation indices on a device, uploaded once and shared by every
+    DeviceJacobian (any dtype) and the camera kernels of that problem."""
+
+    def __init__(self, ctx: DeviceContext, camera_index: np.ndarray, point_index: np.ndarray,
+                 num_cameras: int | None = None, num_points: int | None = None) -> None:
+        self.ctx, self.queue = ctx, ctx.queue
+        camera_index = np.asarray(camera_index, dtype=np.int64)
+        point_index = np.asarray(point_index, dtype=np.int64)
+        self.num_observations = nobs = len(camera_index)
+        self.num_cameras = int(camera_index.max() + 1 if num_cameras is None and nobs
+                               else num_cameras or 0)
+        self.num_points = int(point_index.max() + 1 if num_points is None and nobs
+                              else num_points or 0)
+        for name, index, n in (("camera", camera_index, self.num_cameras),
+                               ("point", point_index, self.num_points)):
+            if nobs and (index.min() < 0 or index.max() >= n):
+                raise IndexError(f"{name} index out of range [0, {n})")
+        self.camera_index, self.point_index = camera_index, point_index
+        camera_ptr, camera_obs = _csr_order(camera_index, self.num_cameras)
+        point_ptr, point_obs = _csr_order(point_index, self.num_points)
+        self.index = {
+            "obs_camera": self.upload(camera_index.astype(np.int32)),
+            "obs_point": self.upload(point_index.astype(np.int32)),
+            "camera_ptr": self.upload(camera_ptr), "camera_obs": self.upload(camera_obs),
+            "point_ptr": self.upload(point_ptr), "point_obs": self.upload(point_obs),
+        }
+        self.num_camera_params = CAMERA_SIZE * self.num_cameras
+        self.num_parameters = self.num_camera_params + POINT_SIZE * self.num_points
+        self._grouping: ObservationGrouping | None = None
+
+    def upload(self, array: np.ndarray) -> Any:
+        """A read-only device copy of `array` (one element when it is empty)."""
+        cl = _cl()
+        host = np.ascontiguousarray(array)
+        return cl.Buffer(self.ctx.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
+                         hostbuf=host if host.size else np.zeros(1, host.dtype))
+
+    def allocate(self, size: int, dtype: np.dtype) -> Any:
+        """A read-write device buffer of `size` values of `dtype` (at least one)."""
+        cl = _cl()
+        return cl.Buffer(self.ctx.context, cl.mem_flags.READ_WRITE,
+                         max(1, size) * np.dtype(dtype).itemsize)
+
+    def write(self, buffer: Any, array: np.ndarray, dtype: np.dtype, size: int,
+              name: str) -> None:
+        """Upload `array` (checked to hold `size` values) into `buffer` as `dtype`."""
+        host = np.ascontiguousarray(array, dtype=dtype).ravel()
+        if host.size != size:
+            raise ValueError(f"{name} has {host.size} values, expected {size}")
+        if size:
+            _cl().enqueue_copy(self.queue, buffer, host)
+
+    def read(self, buffer: Any, shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
+        """Download `buffer` into a new host array (blocking)."""
+        out = np.empty(shape, dtype=dtype)
+        if out.size:
+            _cl().enqueue_copy(self.queue, out, buffer)
+        return out
+
+    @property
+    def grouping(self) -> ObservationGrouping:
+        """The host `ObservationGrouping`, built on first use (host consumers only)."""
+        if self._grouping is None:
+            self._grouping = ObservationGrouping(self.camera_index, self.point_index,
+                                                 self.num_cameras, self.num_points)
+        return self._grouping
+
+
+class DeviceJacobian:
+    """A BA Jacobian whose blocks live in device buffers; the `Jacobian` protocol by kernels.
+
+    `matvec`/`rmatvec` take and return host vectors; `camera_blocks`/`point_blocks` are
+    downloaded on each access (for host consumers: no solve path reads them).
+    """
+
+    def __init__(self, layout: ObservationLayout, dtype: np.dtype) -> None:
+        cl = _cl()
+        self.layout, self.ctx, self.queue = layout, layout.ctx, layout.queue
+        self.dtype = np.dtype(dtype)
+        self.camera_index, self.point_index = layout.camera_index, layout.point_index
+        self.num_cameras, self.num_points = layout.num_cameras, layout.num_points
+        self.num_camera_params = layout.num_camera_params
+        nobs = layout.num_observations
+        self.shape = (2 * nobs, layout.num_parameters)
+        program = self.ctx.program(JACOBIAN_SOURCE, self.dtype)
+        # Own kernel objects: their arguments are per instance, so Jacobians never share them.
+        self.kernels = {name: cl.Kernel(program, name) for name in (
+            "jacobian_matvec", "camera_reduce", "point_reduce", "scale_blocks",
+            "correct_blocks", "to_single")}
+        self.jc = layout.allocate(18 * nobs, self.dtype)
+        self.jp = layout.allocate(6 * nobs, self.dtype)
+        self.rows = layout.allocate(2 * nobs, self.dtype)
+        self.columns = layout.allocate(self.shape[1], self.dtype)
+        limit = min(self.ctx.device.max_work_group_size, self.kernels["camera_reduce"]
+                    .get_work_group_info(cl.kernel_work_group_info.WORK_GROUP_SIZE,
+                                         self.ctx.device))
+        self.local = min(LOCAL_SIZE, limit)
+        self.group = 1 << (self.local.bit_length() - 1)
+        self._single: DeviceJacobian | None = None
+        self._coefficients: tuple[Any, Any] | None = None
+
+    # -- transfers --------------------------------------------------------------------------
+
+    def _write(self, buffer: Any, array: np.ndarray, size: int, name: str) -> None:
+        self.layout.write(buffer, array, self.dtype, size, name)
+
+    def _read(self, buffer: Any, shape: tuple[int, ...]) -> np.ndarray:
+        return self.layout.read(buffer, shape, self.dtype)
+
+    def _per_observation(self, name: str, *args: object) -> None:
+        n = self.layout.num_observations
+        if n:
+            self.kernels[name](self.queue, (round_up(n, self.local),), (self.local,),
+                               np.int32(n), *args)
+
+    @property
+    def grouping(self) -> ObservationGrouping:
+        return self.layout.grouping
+
+    @property
+    def camera_blocks(self) -> np.ndarray:
+        """d r_k / d camera (nobs x 2 x 9), downloaded: writes do not reach the device."""
+        return self._read(self.jc, (self.layout.num_observations, 2, CAMERA_SIZE))
+
+    @property
+    def point_blocks(self) -> np.ndarray:
+        """d r_k / d point (nobs x 2 x 3), downloaded: writes do not reach the device."""
+        return self._read(self.jp, (self.layout.num_observations, 2, POINT_SIZE))
+
+    def to_host(self) -> BAJacobian:
+        """A host BAJacobian with copies of the blocks."""
+        return BAJacobian(self.camera_blocks, self.point_blocks, self.camera_index,
+                          self.point_index, self.num_cameras, self.num_points, self.grouping)
+
+    def write_blocks(self, camera_blocks: np.ndarray, point_blocks: np.ndarray) -> None:
+        """Upload host blocks (tests; the camera kernels write them in a solve)."""
+        n = self.layout.num_observations
+        self._write(self.jc, camera_blocks, 18 * n, "camera_blocks")
+        self._write(self.jp, point_blocks, 6 * n, "point_blocks")
+
+    # -- the Jacobian protocol --------------------------------------------------------------
+
+    def matvec(self, x: np.ndarray) -> np.ndarray:
+        """J @ x."""
+        self._write(self.columns, x, self.shape[1], "x")
+        ix = self.layout.index
+        self._per_observation("jacobian_matvec", ix["obs_camera"], ix["obs_point"], self.jc,
+                              self.jp, self.columns, np.int32(self.num_camera_params),
+                              self.rows)
+        return self._read(self.rows, (self.shape[0],))
+
+    def _reduce(self, r: Any) -> np.ndarray:
+        """J^T r (r a device buffer) or, with r None, diag(J^T J), as a host vector."""
+        ix, cl = self.layout.index, _cl()
+        if self.num_cameras:
+            scratch = cl.LocalMemory(self.group * CAMERA_SIZE * self.dtype.itemsize)
+            self.kernels["camera_reduce"](
+                self.queue, (self.num_cameras * self.group,), (self.group,), ix["camera_ptr"],
+                ix["camera_obs"], self.jc, r, self.columns, scratch)
+        if self.num_points:
+            self.kernels["point_reduce"](
+                self.queue, (round_up(self.num_points, self.local),), (self.local,),
+                np.int32(self.num_points), ix["point_ptr"], ix["point_obs"], self.jp, r,
+                np.int32(self.num_camera_params), self.columns)
+        return self._read(self.columns, (self.shape[1],))
+
+    def rmatvec(self, r: np.ndarray) -> np.ndarray:
+        """J.T @ r."""
+        self._write(self.rows, r, self.shape[0], "r")
+        return self._reduce(self.rows)
+
+    def column_norms_sq(self) -> np.ndarray:
+        """diag(J.T @ J)."""
+        return self._reduce(None)
+
+    def scale_columns(self, s: np.ndarray) -> None:
+        """J <- J @ diag(s), in place on the device."""
+        self._write(self.columns, s, self.shape[1], "s")
+        ix = self.layout.index
+        self._per_observation("scale_blocks", ix["obs_camera"], ix["obs_point"], self.columns,
+                              np.int32(self.num_camera_params), self.jc, self.jp)
+
+    # -- evaluator and mixed-precision support ----------------------------------------------
+
+    def correct(self, residual: Any, factor: np.ndarray, alpha_sq: np.ndarray | None) -> None:
+        """Ceres' Corrector on the blocks: J_k <- factor_k (J_k - alpha_sq_k r_k r_k^T J_k),
+        with `residual` the device buffer of the uncorrected residual (`solver.loss.correct`
+        is the host version)."""
+        n = self.layout.num_observations
+        if self._coefficients is None:
+            self._coefficients = (self.layout.allocate(n, self.dtype),
+                                  self.layout.allocate(n, self.dtype))
+        factor_buffer, alpha_buffer = self._coefficients
+        self._write(factor_buffer, factor, n, "factor")
+        if alpha_sq is not None:
+            self._write(alpha_buffer, alpha_sq, n, "alpha_sq")
+        self._per_observation("correct_blocks", residual, factor_buffer,
+                              None if alpha_sq is None else alpha_buffer, self.jc, self.jp)
+
+    def single_precision(self) -> DeviceJacobian:
+        """A float32 copy of the blocks made on the device (one companion, reused)."""
+        if self.dtype == np.float32:
+            return self
+        if self._single is None:
+            self._single = DeviceJacobian(self.layout, np.dtype(np.float32))
+        for src, dst, size in ((self.jc, self._single.jc, 18), (self.jp, self._single.jp, 6)):
+            n = size * self.layout.num_observations
+            if n:
+                self.kernels["to_single"](self.queue, (round_up(n, self.local),),
+                                          (self.local,), np.int32(n), src, dst)
+        return self._single
