@@ -26,7 +26,7 @@ import numpy as np
 from bench import problems
 from bench.device_bench import problem_spec, read_rows
 from solver import SolverOptions
-from solver.evaluator import BundleAdjustmentEvaluator
+from solver.bundle import make_evaluator
 from solver.precision import make_phase_step_solver, phases
 
 PRECISIONS = ("float64", "float32", "mixed")
@@ -35,7 +35,7 @@ PRECISIONS = ("float64", "float32", "mixed")
 def step_times(problem, options: SolverOptions, repeat: int) -> dict[str, float]:
     """Warm-up and median time of one step solve at the initial linearization."""
     phase = phases(options)[0]
-    evaluator = BundleAdjustmentEvaluator(problem, phase.options)
+    evaluator = make_evaluator(problem, phase.options)
     t = time.perf_counter()
     solver = make_phase_step_solver(phase, evaluator)
     setup = time.perf_counter() - t
