@@ -9,6 +9,7 @@ observation-major (u0, v0, u1, v1, ...).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -67,28 +68,57 @@ class MatrixJacobian:
         return self.matrix.toarray() if sp.issparse(self.matrix) else self.matrix
 
 
-class ObservationGrouping:
-    """Sparse 0/1 matrices summing per-observation rows into cameras and points.
+# Observations per pass of BAJacobian's products and reductions: their per-observation
+# temporaries (chunk x 9) stay in cache and are reused across calls. Whole-Jacobian ones
+# (72 MB in float64 for 10^6 observations) are mapped afresh and page-fault on every call:
+# on the 2-core VM that made one J^T r of 10^6 observations take ~270 ms instead of ~60 ms.
+CHUNK = 1 << 14
 
-    Built once per problem: a CSR product is about twice as fast as `np.bincount` for the
-    reductions every LM iteration does (gradient, column norms).
-    """
+
+class _ChunkSum:
+    """Sums the per-observation rows of one chunk into their groups (cameras or points)."""
+
+    def __init__(self, index: np.ndarray) -> None:
+        groups, local = np.unique(index, return_inverse=True)
+        contiguous = len(groups) > 0 and groups[-1] - groups[0] + 1 == len(groups)
+        # A slice where the chunk's groups are a range (points of point-major data).
+        self.groups = slice(int(groups[0]), int(groups[-1]) + 1) if contiguous else groups
+        order = np.argsort(local, kind="stable").astype(np.int32)
+        indptr = np.zeros(len(groups) + 1, dtype=np.int32)
+        np.cumsum(np.bincount(local, minlength=len(groups)), out=indptr[1:])
+        self._pattern = (order, indptr, (len(groups), len(index)))
+        self._by_dtype: dict[np.dtype, sp.csr_matrix] = {}
+
+    def add(self, out: np.ndarray, rows: np.ndarray) -> None:
+        """out[group] += the sum of the chunk's rows of that group."""
+        dtype = rows.dtype
+        if dtype not in self._by_dtype:
+            order, indptr, shape = self._pattern
+            self._by_dtype[dtype] = sp.csr_matrix((np.ones(len(order), dtype), order, indptr),
+                                                  shape=shape)
+        out[self.groups] += self._by_dtype[dtype] @ rows
+
+
+class ObservationGrouping:
+    """The observations cut into chunks, with what sums each chunk's rows by camera and by
+    point, and reusable chunk-sized buffers. Built once per problem (the group counts are
+    implied by the indices: each chunk sums into the groups it sees)."""
 
     def __init__(self, camera_index: np.ndarray, point_index: np.ndarray,
-                 num_cameras: int, num_points: int) -> None:
+                 num_cameras: int, num_points: int, chunk: int = CHUNK) -> None:
         nobs = len(camera_index)
-        ones = np.ones(nobs)
-        cols = np.arange(nobs)
-        self.camera_sum = sp.csr_matrix((ones, (camera_index, cols)), shape=(num_cameras, nobs))
-        self.point_sum = sp.csr_matrix((ones, (point_index, cols)), shape=(num_points, nobs))
-        self._by_dtype: dict[np.dtype, tuple[sp.csr_matrix, sp.csr_matrix]] = {}
+        self.bounds = [(s, min(s + chunk, nobs)) for s in range(0, nobs, chunk)]
+        self.chunk = min(chunk, nobs)
+        self.camera_sums = [_ChunkSum(camera_index[s:e]) for s, e in self.bounds]
+        self.point_sums = [_ChunkSum(point_index[s:e]) for s, e in self.bounds]
+        self._buffers: dict[tuple[str, int, np.dtype], np.ndarray] = {}
 
-    def matrices(self, dtype: np.dtype) -> tuple[sp.csr_matrix, sp.csr_matrix]:
-        """(camera_sum, point_sum) in `dtype`, so float32 reductions stay float32."""
-        dtype = np.dtype(dtype)
-        if dtype not in self._by_dtype:
-            self._by_dtype[dtype] = (self.camera_sum.astype(dtype), self.point_sum.astype(dtype))
-        return self._by_dtype[dtype]
+    def buffer(self, name: str, width: int, dtype: np.dtype) -> np.ndarray:
+        """A reused chunk x width array (contents valid until the next call naming it)."""
+        key = (name, width, np.dtype(dtype))
+        if key not in self._buffers:
+            self._buffers[key] = np.empty((self.chunk, width), dtype)
+        return self._buffers[key]
 
 
 class BAJacobian:
@@ -126,37 +156,69 @@ class BAJacobian:
         return x[:c].reshape(-1, CAMERA_SIZE), x[c:].reshape(-1, POINT_SIZE)
 
     def matvec(self, x: np.ndarray) -> np.ndarray:
-        xc, xp = self.split(x)
-        out = np.einsum("kij,kj->ki", self.camera_blocks, xc[self.camera_index])
-        out += np.einsum("kij,kj->ki", self.point_blocks, xp[self.point_index])
+        out = np.empty((len(self.camera_index), 2), np.result_type(self.dtype, x.dtype))
+        for s, e in self.grouping.bounds:
+            self._chunk_matvec(x, s, e, out[s:e])
         return out.ravel()
 
-    def camera_rmatvec(self, r: np.ndarray) -> np.ndarray:
-        """(J_c.T @ r) as an n x 9 array."""
-        return self.grouping.matrices(self.dtype)[0] @ _transpose_times(self.camera_blocks, r)
+    def _chunk_matvec(self, x: np.ndarray, s: int, e: int, out: np.ndarray) -> np.ndarray:
+        """Rows [s, e) of J x, as (e - s) x 2, written into `out`."""
+        xc, xp = self.split(x)
+        g, n = self.grouping, e - s
+        # mode="wrap": with out= and the default mode numpy buffers the gather.
+        c = np.take(xc, self.camera_index[s:e], axis=0, mode="wrap",
+                    out=g.buffer("x", CAMERA_SIZE, x.dtype)[:n])
+        np.einsum("kij,kj->ki", self.camera_blocks[s:e], c, out=out)
+        p = np.take(xp, self.point_index[s:e], axis=0, mode="wrap",
+                    out=g.buffer("x", POINT_SIZE, x.dtype)[:n])
+        out += np.einsum("kij,kj->ki", self.point_blocks[s:e], p,
+                         out=g.buffer("jx", 2, out.dtype)[:n])
+        return out
 
-    def point_rmatvec(self, r: np.ndarray) -> np.ndarray:
-        """(J_p.T @ r) as an m x 3 array."""
-        return self.grouping.matrices(self.dtype)[1] @ _transpose_times(self.point_blocks, r)
+    def _sums(self, terms: Callable[[int, int, np.ndarray, np.ndarray],
+                                    tuple[np.ndarray, np.ndarray]],
+              dtype: np.dtype) -> np.ndarray:
+        """A parameter vector: per camera and per point, the sum over its observations of a
+        per-observation term. terms(s, e, out_c, out_p) gives the terms of observations
+        [s, e) of the camera and of the point blocks (chunk x 9, chunk x 3, written into
+        the buffers it is handed)."""
+        out = np.zeros(self.shape[1], dtype)
+        out_c, out_p = self.split(out)
+        g = self.grouping
+        rows_c = g.buffer("sum", CAMERA_SIZE, dtype)
+        rows_p = g.buffer("sum", POINT_SIZE, dtype)
+        for (s, e), cameras, points in zip(g.bounds, g.camera_sums, g.point_sums, strict=True):
+            term_c, term_p = terms(s, e, rows_c[:e - s], rows_p[:e - s])
+            cameras.add(out_c, term_c)
+            points.add(out_p, term_p)
+        return out
+
+    def _transposed(self, s: int, e: int, r: np.ndarray, out_c: np.ndarray,
+                    out_p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per observation k in [s, e): (Jc_k^T r_k, Jp_k^T r_k), r the chunk's 2-vectors."""
+        return (np.einsum("kij,ki->kj", self.camera_blocks[s:e], r, out=out_c),
+                np.einsum("kij,ki->kj", self.point_blocks[s:e], r, out=out_p))
 
     def rmatvec(self, r: np.ndarray) -> np.ndarray:
-        return np.concatenate([self.camera_rmatvec(r).ravel(), self.point_rmatvec(r).ravel()])
+        r2 = r.reshape(-1, 2)
+        return self._sums(lambda s, e, oc, op: self._transposed(s, e, r2[s:e], oc, op),
+                          np.result_type(self.dtype, r.dtype))
 
     def column_norms_sq(self) -> np.ndarray:
-        camera_sum, point_sum = self.grouping.matrices(self.dtype)
         cb, pb = self.camera_blocks, self.point_blocks
-        c = np.square(cb[:, 0, :])
-        c += np.square(cb[:, 1, :])
-        p = np.square(pb[:, 0, :])
-        p += np.square(pb[:, 1, :])
-        return np.concatenate([(camera_sum @ c).ravel(), (point_sum @ p).ravel()])
+        return self._sums(lambda s, e, oc, op: (
+            np.einsum("kij,kij->kj", cb[s:e], cb[s:e], out=oc),
+            np.einsum("kij,kij->kj", pb[s:e], pb[s:e], out=op)), self.dtype)
 
     def scale_columns(self, s: np.ndarray) -> None:
         sc, spt = self.split(s.astype(self.dtype, copy=False))
-        gathered = sc.take(self.camera_index, axis=0, mode="clip")
-        np.multiply(self.camera_blocks, gathered[:, None, :], out=self.camera_blocks)
-        gathered = spt.take(self.point_index, axis=0, mode="clip")
-        np.multiply(self.point_blocks, gathered[:, None, :], out=self.point_blocks)
+        g = self.grouping
+        for blocks, scale, index in ((self.camera_blocks, sc, self.camera_index),
+                                     (self.point_blocks, spt, self.point_index)):
+            rows = g.buffer("x", scale.shape[1], self.dtype)
+            for a, b in g.bounds:
+                gathered = np.take(scale, index[a:b], axis=0, out=rows[:b - a], mode="wrap")
+                blocks[a:b] *= gathered[:, None, :]
 
     def to_sparse(self) -> sp.csr_matrix:
         """The assembled sparse matrix (for tests and general solvers)."""
@@ -176,10 +238,3 @@ class BAJacobian:
         v = np.concatenate([self.camera_blocks.ravel(), self.point_blocks.ravel()])
         return sp.csr_matrix((v, (r, c)), shape=self.shape)
 
-
-def _transpose_times(blocks: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """Per observation k: blocks[k].T @ r_k (blocks: nobs x 2 x w)."""
-    r2 = r.reshape(-1, 2)
-    out = blocks[:, 0, :] * r2[:, 0:1]
-    out += blocks[:, 1, :] * r2[:, 1:2]
-    return out

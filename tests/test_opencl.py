@@ -164,26 +164,40 @@ def ladybug():
     return {dtype: ladybug_linearization(dtype) for dtype in ("float64", "float32")}
 
 
-def device_and_numpy_steps(jacobian, residual, diagonal):
+def device_and_numpy_steps(jacobian, residual, diagonal, ctx=None):
     from solver.backends.opencl import get_context
     from solver.backends.opencl_schur import DeviceSchurStep, DeviceSchurStructure
     args = (jacobian.camera_index, jacobian.point_index, jacobian.num_cameras,
             jacobian.num_points)
-    structure = DeviceSchurStructure(get_context("opencl"), *args, jacobian.dtype)
+    structure = DeviceSchurStructure(ctx or get_context("opencl"), *args, jacobian.dtype)
     device = DeviceSchurStep(structure, jacobian, residual, diagonal)
     host_structure = SchurStructure(*args, pairs=False)
     return device, SchurStep(host_structure, jacobian, residual, diagonal), host_structure
 
 
-def compare_kernels(jacobian, residual, diagonal, tolerance, reference_dtype=None):
-    """Every device stage against numpy; the numpy side in reference_dtype if given."""
+# Two float32 Ladybug stages the numpy path computes in float32 arithmetic, so the kernels
+# cannot agree with it to 1e-5 (they meet 1e-5 against the float64 reference):
+# - the CG product S x = U x - Zc (Zp x), float32 on both sides by design (what CG streams):
+#   |U||x| + |Zc||Zp||x| is 34 |S x|, so each evaluation is 3e-6 .. 7e-6 from the exact
+#   product of the same rounded inputs, and two differ by up to 1.2e-5 (the kernels and
+#   scipy's BSR loops; 7e-6 with numpy's camera-major sums);
+# - the preconditioner: numpy sums U and S_cc = U - sum Zt^T Zt in float32 (`camera_hessian`,
+#   `schur_blocks`), U 2.6e-7 off, and cond(S_cc) of 1e7 .. 2e8 makes that 3.2e-5 in S_cc^-1
+#   (the kernels sum in double: 2.5e-6; numpy summing in float64 would agree to 3.8e-6).
+FLOAT32_BOUNDS = {"schur_product": 2e-5, "preconditioner": 5e-5}
+
+
+def compare_kernels(jacobian, residual, diagonal, tolerance, reference_dtype=None,
+                    bounds=None, ctx=None):
+    """Every device stage against numpy; the numpy side in reference_dtype if given;
+    `bounds` overrides the tolerance of named stages; `ctx` is the device context."""
     if reference_dtype is not None:
         ref = BAJacobian(jacobian.camera_blocks.astype(reference_dtype),
                          jacobian.point_blocks.astype(reference_dtype),
                          jacobian.camera_index, jacobian.point_index,
                          jacobian.num_cameras, jacobian.num_points)
         host_args = (ref, residual.astype(reference_dtype), diagonal.astype(reference_dtype))
-    device, _, structure = device_and_numpy_steps(jacobian, residual, diagonal)
+    device, _, structure = device_and_numpy_steps(jacobian, residual, diagonal, ctx)
     host = SchurStep(structure, *host_args) if reference_dtype else SchurStep(
         structure, jacobian, residual, diagonal)
     assert device.points_ok and host.points_ok
@@ -207,8 +221,10 @@ def compare_kernels(jacobian, residual, diagonal, tolerance, reference_dtype=Non
     device.st.write("x", x)
     errors["back_substitution"] = rel(device.back_substitute("x"),
                                       host.back_substitute(x.astype(host.dtype)))
-    bad = {name: err for name, err in errors.items() if not err <= tolerance}
-    assert not bad, f"device kernels differ from numpy beyond {tolerance:g}: {bad}"
+    bounds = {name: tolerance for name in errors} | (bounds or {})
+    bad = {name: f"{err:.2g} > {bounds[name]:g}" for name, err in errors.items()
+           if not err <= bounds[name]}
+    assert not bad, f"device kernels differ from numpy: {bad}"
 
 
 @needs_opencl
@@ -218,28 +234,45 @@ def test_kernels_match_numpy_on_random_data(dtype, tolerance):
 
 
 @needs_opencl
+def test_float32_kernels_without_fp64_accumulate_in_float():
+    """A device without cl_khr_fp64 (the flag cleared on this one) builds the float32
+    kernels with acc_real = float, no fp64 pragma, and they still match numpy."""
+    from solver.backends.opencl import DeviceContext, get_context, program_preamble
+    ctx = get_context("opencl")
+    no_fp64 = DeviceContext(ctx.device, ctx.context, ctx.queue, fp64=False)
+    assert program_preamble(np.float32, False) == "typedef float real;\ntypedef float acc_real;\n"
+    assert "typedef double acc_real;" in program_preamble(np.float32, True)
+    compare_kernels(*random_linearization("float32"), 1e-5, ctx=no_fp64)
+
+
+@needs_opencl
 @pytest.mark.skipif(not FP64, reason="no OpenCL device with cl_khr_fp64")
 def test_kernels_match_numpy_on_ladybug_float64(ladybug):
     compare_kernels(*ladybug["float64"], 1e-12)
 
 
 @needs_opencl
+def test_kernels_match_numpy_on_ladybug_float32(ladybug):
+    """Real data in float32: both paths compute V_p, L_p^-1 and the reduced right-hand side
+    in double and round what CG streams, so they agree to 1e-5 (but for FLOAT32_BOUNDS)."""
+    compare_kernels(*ladybug["float32"], 1e-5, bounds=FLOAT32_BOUNDS)
+
+
+@needs_opencl
 def test_kernels_match_float64_reference_on_ladybug_float32(ladybug):
-    """float32 kernels against a float64 evaluation of the same float32 inputs: U and Zt
-    to 1e-5; the point inverses, and what depends on them, lose cond(V_p) digits in any
-    float32 code and the reduced right-hand side -g_c + W V^-1 g_p cancels, so those get
-    looser bounds."""
+    """float32 kernels against a float64 evaluation of the same float32 inputs, to 1e-5:
+    cond(V_p) (up to 3e4 here) and the cancelling -g_c + W V^-1 g_p cost nothing in double.
+    The quantities only rounded to float32 (L_p^-1, U, b) are within 1e-6."""
     jacobian, residual, diagonal = ladybug["float32"]
-    compare_kernels(jacobian, residual, diagonal, 1e-3, reference_dtype=np.float64)
+    compare_kernels(jacobian, residual, diagonal, 1e-5, reference_dtype=np.float64)
     device, _, structure = device_and_numpy_steps(jacobian, residual, diagonal)
     ref = SchurStep(structure, BAJacobian(
         jacobian.camera_blocks.astype(np.float64), jacobian.point_blocks.astype(np.float64),
         jacobian.camera_index, jacobian.point_index, jacobian.num_cameras,
         jacobian.num_points), residual.astype(np.float64), diagonal.astype(np.float64))
-    assert rel(device.camera_hessian_host(), ref.camera_hessian()) <= 1e-5
-    assert rel(device.zt_host()[structure.point_order if structure.point_order is not None
-                                else slice(None)], ref.zt) <= 1e-5
-    assert rel(device.rhs_host(), ref.rhs) <= 1e-4
+    assert rel(device.point_inverse_host(), ref.point_inverse) <= 1e-6
+    assert rel(device.camera_hessian_host(), ref.camera_hessian()) <= 1e-6
+    assert rel(device.rhs_host(), ref.rhs) <= 1e-6
 
 
 @needs_opencl

@@ -14,7 +14,7 @@ from pydantic import ValidationError
 
 from solver import SolverError, SolverOptions, read_bal, solve
 from solver.evaluator import BundleAdjustmentEvaluator
-from solver.linear.mixed_pcg import MixedImplicitSchurPCGSolver
+from solver.linear.mixed_pcg import MixedImplicitSchurPCGSolver, single_precision_copy
 from solver.linear.schur import SchurStep, SchurStructure
 from solver.precision import EPS32, EPS_FACTOR, float32_tolerances, phases, working_dtype
 
@@ -202,3 +202,25 @@ def test_float32_cg_alone_misses_a_tight_forcing_tolerance(name):
     defect = float64_defect(jacobian, residual, diagonal, result.step)
     assert np.linalg.norm(defect) > 1e-7 * np.linalg.norm(rhs)
     assert result.message.startswith("stopped after 0 refinements")
+
+
+def test_single_precision_copy_reuses_the_previous_copy():
+    """Each mixed step writes the float32 blocks into the previous step's arrays."""
+    evaluator, jacobian, residual, diagonal, _ = linearization("trafalgar")
+    first = single_precision_copy(jacobian)
+    camera_blocks = first.camera_blocks
+    jacobian.scale_columns(np.full(jacobian.shape[1], 2.0))
+    again = single_precision_copy(jacobian, first)
+    assert again is first and again.camera_blocks is camera_blocks
+    assert np.array_equal(again.camera_blocks, jacobian.camera_blocks.astype(np.float32))
+    assert np.array_equal(again.point_blocks, jacobian.point_blocks.astype(np.float32))
+    other = linearization("trafalgar")[1]  # another evaluator: not the same observations
+    assert single_precision_copy(other, first) is not first
+    # A solver's consecutive steps share one copy.
+    solver = MixedImplicitSchurPCGSolver(evaluator.camera_index, evaluator.point_index,
+                                         evaluator.num_cameras, evaluator.num_points,
+                                         SolverOptions(linear_solver="pcg"))
+    solver.solve(jacobian, residual, diagonal, 0.1)
+    copy = solver._single
+    assert solver.solve(jacobian, residual, diagonal, 0.1).success
+    assert solver._single is copy

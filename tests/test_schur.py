@@ -13,7 +13,7 @@ import scipy.sparse.linalg as sla
 from solver.jacobian import BAJacobian
 from solver.linear.cholmod import CholmodSchurSolver
 from solver.linear.pcg import ImplicitSchurPCGSolver
-from solver.linear.schur import SchurStructure, batched_cholesky_inverse
+from solver.linear.schur import SchurStep, SchurStructure, batched_cholesky_inverse
 from solver.options import SolverOptions
 
 DATA = Path(__file__).parent / "data"
@@ -212,6 +212,43 @@ def test_batched_cholesky_inverse_matches_numpy() -> None:
     assert list(np.flatnonzero(~batched_cholesky_inverse(v)[1])) == [4]
 
 
+def test_batched_cholesky_inverse_of_float32_blocks_is_float64_accurate() -> None:
+    """cond(V) 1e6: float32 arithmetic would be ~0.1 off; the float64 result is not."""
+    rng = np.random.default_rng(10)
+    q = np.linalg.qr(rng.standard_normal((40, 3, 3)))[0]
+    v = ((q * np.array([1.0, 1e-3, 1e-6])) @ q.transpose(0, 2, 1)).astype(np.float32)
+    linv, ok = batched_cholesky_inverse(v)
+    assert ok.all() and linv.dtype == np.float64
+    exact = np.linalg.inv(v.astype(np.float64))
+    assert relative_error(linv.transpose(0, 2, 1) @ linv, exact) < 1e-8
+
+
+def cast(jac: BAJacobian, dtype: type) -> BAJacobian:
+    return BAJacobian(jac.camera_blocks.astype(dtype), jac.point_blocks.astype(dtype),
+                      jac.camera_index, jac.point_index, jac.num_cameras, jac.num_points)
+
+
+def test_float32_step_is_the_rounded_float64_elimination(ladybug) -> None:
+    """On Ladybug in float32, L_p^-1, L_p^-1 g_p and b = -g_c + W V^-1 g_p are the float64
+    elimination of the same float32 inputs, rounded: within 1e-7, where float32 arithmetic
+    is 1.1e-4 off for L_p^-1 (cond(V_p)) and 9e-6 for b (it cancels). Zt, formed in
+    float32 from the rounded L_p^-1, within 1e-6 (float32 arithmetic throughout: 8e-6)."""
+    jac, residual, diagonal, _ = ladybug
+    jac32, r32, d32 = cast(jac, np.float32), residual.astype(np.float32), diagonal.astype(
+        np.float32)
+    structure = SchurStructure(jac.camera_index, jac.point_index, jac.num_cameras,
+                               jac.num_points, pairs=False)
+    single = SchurStep(structure, jac32, r32, d32)
+    double = SchurStep(structure, cast(jac32, np.float64), r32.astype(np.float64),
+                       d32.astype(np.float64))
+    assert single.points_ok
+    for name in ("point_inverse", "scaled_gp", "rhs", "zt"):
+        value, ref = getattr(single, name), getattr(double, name)
+        assert value.dtype == np.float32, name
+        assert relative_error(value.astype(np.float64), ref) < (
+            1e-6 if name == "zt" else 1e-7), name
+
+
 def test_structure_pattern_counts() -> None:
     """Two cameras sharing one point: blocks (0,0), (1,1), (1,0); pairs 3; 1 pair only
     on the diagonal-only structure per observation."""
@@ -283,3 +320,83 @@ def test_chunking_does_not_change_the_step(problem, monkeypatch) -> None:
     step = schur.SchurStep(small, jac, residual, diagonal)
     assert np.allclose(step.schur_blocks(), blocks, rtol=1e-12, atol=1e-12)
     assert np.allclose(step.rhs, rhs, rtol=1e-12, atol=1e-12)
+
+
+def duplicated_jacobian(dtype: type = np.float64) -> BAJacobian:
+    """A random Jacobian where five observations are repeated (a camera sees a point twice)."""
+    jac = random_jacobian(6, 40, seed=3)
+    ci = np.concatenate([jac.camera_index, jac.camera_index[:5]])
+    pi = np.concatenate([jac.point_index, jac.point_index[:5]])
+    rng = np.random.default_rng(4)
+    return BAJacobian(rng.standard_normal((len(ci), 2, 9)).astype(dtype),
+                      rng.standard_normal((len(ci), 2, 3)).astype(dtype), ci, pi, 6, 40)
+
+
+@pytest.mark.parametrize("layout", ["CameraMajorZ", "BlockSparseZ"])
+@pytest.mark.parametrize("duplicates", [False, True])
+def test_implicit_schur_products_match_the_dense_reduced_system(layout, duplicates,
+                                                                monkeypatch) -> None:
+    """S x, Zc y and the diagonal blocks of S from either product layout against S formed
+    densely from the full matrix, with and without a camera seeing a point twice."""
+    from solver.linear import schur
+
+    monkeypatch.setattr(schur, "CAMERA_MAJOR_MIN_OBSERVATIONS",
+                        0 if layout == "CameraMajorZ" else 10**9)
+    jac = duplicated_jacobian() if duplicates else random_jacobian(7, 200, seed=11)
+    residual, diagonal = damping(jac)
+    dense, _ = reduced_system(jac, diagonal, residual)
+    structure = schur.SchurStructure(jac.camera_index, jac.point_index, jac.num_cameras,
+                                     jac.num_points, pairs=False)
+    step = schur.SchurStep(structure, jac, residual, diagonal)
+    operator = step.reduced_operator(step.camera_hessian())
+    assert type(operator.z).__name__ == layout
+    x = np.random.default_rng(2).standard_normal(dense.shape[0])
+    assert relative_error(operator.matvec(x), dense @ x) < 1e-12
+    blocks = operator.diagonal_blocks().reshape(-1, 9, 9)
+    for c, block in enumerate(blocks):
+        assert np.allclose(block, dense[9 * c:9 * c + 9, 9 * c:9 * c + 9], rtol=1e-12,
+                           atol=1e-12)
+    # Zc y = sum over observations of Zt_k^T y[point k]: the transpose of Zp.
+    y = np.random.default_rng(3).standard_normal(3 * jac.num_points)
+    zp = step.zp.toarray()
+    assert relative_error(operator.camera_sums(y), zp.T @ y) < 1e-12
+    assert relative_error(operator.point_sums(x), zp @ x) < 1e-12
+
+
+def test_pcg_steps_agree_across_product_layouts(ladybug, monkeypatch) -> None:
+    """The same pcg step (to rounding) from the camera-major and the BSR products."""
+    from solver.linear import schur
+
+    jac, residual, diagonal, ref = ladybug
+    steps = {}
+    for layout, threshold in (("camera-major", 0), ("bsr", 10**9)):
+        monkeypatch.setattr(schur, "CAMERA_MAJOR_MIN_OBSERVATIONS", threshold)
+        result = make(ImplicitSchurPCGSolver, jac).solve(jac, residual, diagonal, 1e-10)
+        assert result.success, result.message
+        steps[layout] = result.step
+    assert relative_error(steps["camera-major"], steps["bsr"]) < 1e-8
+    assert relative_error(steps["camera-major"], ref) < 1e-6
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_chunked_jacobian_products_match_the_assembled_matrix(dtype) -> None:
+    """BAJacobian's chunked J x, J^T r, column norms and column scaling against its sparse
+    matrix, with chunks smaller than the problem and unsorted observations."""
+    from solver.jacobian import ObservationGrouping
+
+    base = random_jacobian(7, 300, seed=6, dtype=dtype)
+    grouping = ObservationGrouping(base.camera_index, base.point_index, 7, 300, chunk=37)
+    assert len(grouping.bounds) > 10
+    jac = BAJacobian(base.camera_blocks.copy(), base.point_blocks.copy(), base.camera_index,
+                     base.point_index, 7, 300, grouping)
+    a = jac.to_sparse().toarray().astype(np.float64)
+    rng = np.random.default_rng(7)
+    x, r = rng.standard_normal(a.shape[1]), rng.standard_normal(a.shape[0])
+    tol = 1e-13 if dtype == np.float64 else 1e-5
+    assert jac.matvec(x.astype(dtype)).dtype == dtype
+    assert relative_error(jac.matvec(x.astype(dtype)), a @ x) < tol
+    assert relative_error(jac.rmatvec(r.astype(dtype)), a.T @ r) < tol
+    assert relative_error(jac.column_norms_sq(), (a * a).sum(axis=0)) < tol
+    s = rng.uniform(0.5, 2.0, a.shape[1])
+    jac.scale_columns(s)
+    assert relative_error(jac.to_sparse().toarray(), a * s.astype(dtype)) < tol

@@ -113,6 +113,16 @@ def select_device(spec: str) -> Any:
     raise SolverError(f"no OpenCL device matches {spec!r}; available: {available}")
 
 
+def program_preamble(dtype: np.dtype, fp64: bool) -> str:
+    """The typedefs prepended to every kernel source: `real`, the type of the buffers, and
+    `acc_real`, the type per-step accumulations and small factorizations compute in
+    (double wherever the device has it, so a float32 step loses no cond(V_p) digits there)."""
+    real = "double" if np.dtype(dtype) == np.float64 else "float"
+    acc = "double" if fp64 else real
+    pragma = "#pragma OPENCL EXTENSION cl_khr_fp64 : enable\n" if fp64 else ""
+    return f"{pragma}typedef {real} real;\ntypedef {acc} acc_real;\n"
+
+
 @dataclass
 class DeviceContext:
     """One device's context and in-order queue, and the programs built on it."""
@@ -136,9 +146,7 @@ class DeviceContext:
         key = (source, dtype.name)
         with _LOCK:
             if key not in self.programs:
-                header = ("#pragma OPENCL EXTENSION cl_khr_fp64 : enable\n"
-                          "typedef double real;\n" if dtype == np.float64
-                          else "typedef float real;\n")
+                header = program_preamble(dtype, self.fp64)
                 cl = _cl()
                 try:
                     self.programs[key] = cl.Program(self.context, header + source).build()

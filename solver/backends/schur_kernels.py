@@ -1,6 +1,15 @@
 """OpenCL C source of the implicit-Schur PCG step, written once for any `real` type.
 
-The host prepends `typedef float real;` or `typedef double real;`. Layout (row-major):
+The host prepends `typedef float real;` or `typedef double real;`, and `acc_real`: double
+when the device has cl_khr_fp64, else `real`. Buffers hold `real`. As mixed-precision
+solvers do, the kernels that run once a step compute in `acc_real` and round only what they
+store: V_p and its Cholesky inverse L_p^-1 (cond(V_p) reaches ~3e4 on Ladybug), the 9x9
+inverses of S_cc, back-substitution, and the sums over a camera's observations of U, S_cc
+and the reduced right-hand side (S_cc and -g_c + W V^-1 g_p cancel), whose per-observation
+terms are formed in `real`. On Ladybug in float32, all-float code is 1e-4 .. 1e-3 off;
+this is within 1e-5 of a float64 evaluation of the same inputs at every stage
+(tests/test_opencl.py). The CG iterations' kernels (products, updates, dots) compute in
+`real`. Layout (row-major):
 jc = nobs x 2 x 9, jp = nobs x 2 x 3, r = nobs x 2 in observation order; linv = points x 3 x 3
 (L_p^-1 with V_p + D_p^2 = L_p L_p^T), zt = nobs x 3 x 9 (Zt_k = L_p^-1 Jp_k^T Jc_k);
 u and m = cameras x 9 x 9. Sums over a point's or a camera's observations are segmented
@@ -21,12 +30,14 @@ __kernel void eliminate_points(
 {
     int p = get_global_id(0);
     if (p >= num_points) return;
-    real v[6] = {0, 0, 0, 0, 0, 0};   /* v00 v10 v11 v20 v21 v22 */
-    real g[3] = {0, 0, 0};
+    acc_real v[6] = {0, 0, 0, 0, 0, 0};   /* v00 v10 v11 v20 v21 v22 */
+    acc_real g[3] = {0, 0, 0};
     for (int t = point_ptr[p]; t < point_ptr[p + 1]; ++t) {
         long k = point_obs[t];
-        __global const real *a = jp + 6 * k;
-        real r0 = r[2 * k], r1 = r[2 * k + 1];
+        __global const real *jk = jp + 6 * k;
+        acc_real a[6];
+        for (int i = 0; i < 6; ++i) a[i] = jk[i];
+        acc_real r0 = r[2 * k], r1 = r[2 * k + 1];
         v[0] += a[0] * a[0] + a[3] * a[3];
         v[1] += a[1] * a[0] + a[4] * a[3];
         v[2] += a[1] * a[1] + a[4] * a[4];
@@ -40,15 +51,15 @@ __kernel void eliminate_points(
     v[0] += dp2[3 * p];
     v[2] += dp2[3 * p + 1];
     v[5] += dp2[3 * p + 2];
-    real l00 = sqrt(v[0]);
-    real l10 = v[1] / l00, l20 = v[3] / l00;
-    real l11 = sqrt(v[2] - l10 * l10);
-    real l21 = (v[4] - l20 * l10) / l11;
-    real l22 = sqrt(v[5] - l20 * l20 - l21 * l21);
-    real i00 = 1 / l00, i11 = 1 / l11, i22 = 1 / l22;
-    real i10 = -l10 * i00 * i11;
-    real i21 = -l21 * i11 * i22;
-    real i20 = -(l20 * i00 + l21 * i10) * i22;
+    acc_real l00 = sqrt(v[0]);
+    acc_real l10 = v[1] / l00, l20 = v[3] / l00;
+    acc_real l11 = sqrt(v[2] - l10 * l10);
+    acc_real l21 = (v[4] - l20 * l10) / l11;
+    acc_real l22 = sqrt(v[5] - l20 * l20 - l21 * l21);
+    acc_real i00 = 1 / l00, i11 = 1 / l11, i22 = 1 / l22;
+    acc_real i10 = -l10 * i00 * i11;
+    acc_real i21 = -l21 * i11 * i22;
+    acc_real i20 = -(l20 * i00 + l21 * i10) * i22;
     __global real *o = linv + 9 * (long)p;
     o[0] = i00; o[1] = 0;   o[2] = 0;
     o[3] = i10; o[4] = i11; o[5] = 0;
@@ -57,8 +68,8 @@ __kernel void eliminate_points(
     s[0] = i00 * g[0];
     s[1] = i10 * g[0] + i11 * g[1];
     s[2] = i20 * g[0] + i21 * g[1] + i22 * g[2];
-    if (!(v[0] > 0) || !isfinite(i00) || !isfinite(i11) || !isfinite(i22)
-        || !isfinite(i10) || !isfinite(i21) || !isfinite(i20))
+    if (!(v[0] > 0) || !isfinite((real)i00) || !isfinite((real)i11) || !isfinite((real)i22)
+        || !isfinite((real)i10) || !isfinite((real)i21) || !isfinite((real)i20))
         atomic_inc(bad);
 }
 
@@ -99,18 +110,40 @@ void group_sum(__local real *scratch, const real *v, const int width)
     }
 }
 
+/* Work-group sums of each item's acc_real v[0..width), which every item gets back in v,
+   through the host's scratch of 9 reals per item: ACC_WIDTH values a pass, as an acc_real
+   may be twice a real. Called by every item of the group (barriers). */
+#define ACC_WIDTH ((int)(CS * sizeof(real) / sizeof(acc_real)))
+void group_sum_acc(__local real *scratch, acc_real *v, const int width)
+{
+    __local acc_real *sa = (__local acc_real *)scratch;
+    int lid = get_local_id(0), size = get_local_size(0);
+    for (int i0 = 0; i0 < width; i0 += ACC_WIDTH) {
+        int n = min(ACC_WIDTH, width - i0);
+        barrier(CLK_LOCAL_MEM_FENCE);
+        for (int i = 0; i < n; ++i) sa[n * lid + i] = v[i0 + i];
+        barrier(CLK_LOCAL_MEM_FENCE);
+        for (int step = size / 2; step > 0; step /= 2) {
+            if (lid < step)
+                for (int i = 0; i < n; ++i) sa[n * lid + i] += sa[n * (lid + step) + i];
+            barrier(CLK_LOCAL_MEM_FENCE);
+        }
+        for (int i = 0; i < n; ++i) v[i0 + i] = sa[i];
+    }
+}
+
 /* One work-group per camera c: U + D_c^2 and the Schur diagonal block
    S_cc = U + D_c^2 - sum over points p of (sum_k Zt_k)^T (sum_k Zt_k), k over the
    observations of c and p (a run: one observation, or several when a camera sees a
    point twice). Items share out the camera's runs; the 45 + 45 lower-triangle sums are
-   reduced nine at a time. */
+   accumulated and reduced in acc_real (S cancels U against the point terms). */
 __kernel void camera_system(
     __global const int *camera_run_ptr, __global const int *run_ptr,
     __global const int *camera_obs, __global const real *jc, __global const real *zt,
     __global const real *dc2, __global real *u, __global real *s, __local real *scratch)
 {
     int c = get_group_id(0), lid = get_local_id(0), size = get_local_size(0);
-    real acc[90];
+    acc_real acc[90];
     for (int e = 0; e < 90; ++e) acc[e] = 0;
     for (int q = camera_run_ptr[c] + lid; q < camera_run_ptr[c + 1]; q += size) {
         real zs[27];
@@ -131,31 +164,23 @@ __kernel void camera_system(
                 acc[e] += zs[i] * zs[j] + zs[CS + i] * zs[CS + j]
                         + zs[2 * CS + i] * zs[2 * CS + j];
     }
-    for (int chunk = 0; chunk < 5; ++chunk) {       /* entries 9*chunk .. of U and of W */
-        real v[9];
-        for (int e = 0; e < 9; ++e) v[e] = acc[9 * chunk + e];
-        real wv[9];
-        for (int e = 0; e < 9; ++e) wv[e] = acc[45 + 9 * chunk + e];
-        group_sum(scratch, v, 9);
-        real ue = 0;
-        if (lid < 9) ue = scratch[lid];
-        group_sum(scratch, wv, 9);
-        if (lid < 9) {
-            int e = 9 * chunk + lid, i = 0;
-            while ((i + 1) * (i + 2) / 2 <= e) ++i;
-            int j = e - i * (i + 1) / 2;
-            if (i == j) ue += dc2[CS * c + i];
-            __global real *uc = u + 81 * (long)c;
-            __global real *sc = s + 81 * (long)c;
-            uc[CS * i + j] = ue;
-            uc[CS * j + i] = ue;
-            sc[CS * i + j] = ue - scratch[lid];
-            sc[CS * j + i] = ue - scratch[lid];
-        }
+    group_sum_acc(scratch, acc, 90);
+    for (int e = lid; e < 45; e += size) {
+        int i = 0;
+        while ((i + 1) * (i + 2) / 2 <= e) ++i;
+        int j = e - i * (i + 1) / 2;
+        acc_real ue = acc[e] + ((i == j) ? dc2[CS * c + i] : 0);
+        __global real *uc = u + 81 * (long)c;
+        __global real *sc = s + 81 * (long)c;
+        uc[CS * i + j] = ue;
+        uc[CS * j + i] = ue;
+        sc[CS * i + j] = ue - acc[45 + e];
+        sc[CS * j + i] = ue - acc[45 + e];
     }
 }
 
-/* One work-group per camera: b_c = sum_k Zt_k^T L_p^-1 g_p - Jc_k^T r_k. */
+/* One work-group per camera: b_c = sum_k Zt_k^T L_p^-1 g_p - Jc_k^T r_k, the terms in real,
+   their sum (which cancels) in acc_real. */
 __kernel void reduced_rhs(
     __global const int *camera_ptr, __global const int *camera_obs,
     __global const int *obs_point, __global const real *jc, __global const real *r,
@@ -163,7 +188,7 @@ __kernel void reduced_rhs(
     __local real *scratch)
 {
     int c = get_group_id(0), lid = get_local_id(0), size = get_local_size(0);
-    real acc[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
+    acc_real acc[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
     for (int t = camera_ptr[c] + lid; t < camera_ptr[c + 1]; t += size) {
         long k = camera_obs[t];
         __global const real *z = zt + 27 * k;
@@ -174,8 +199,8 @@ __kernel void reduced_rhs(
             acc[i] += z[i] * g[0] + z[CS + i] * g[1] + z[2 * CS + i] * g[2]
                     - (a[i] * r0 + a[CS + i] * r1);
     }
-    group_sum(scratch, acc, CS);
-    if (lid < CS) b[CS * (long)c + lid] = scratch[lid];
+    group_sum_acc(scratch, acc, CS);
+    if (lid < CS) b[CS * (long)c + lid] = acc[lid];
 }
 
 /* Per point: L_p^-1 g_p for a gradient given in g (corrections in mixed precision). */
@@ -188,9 +213,10 @@ __kernel void scale_point_gradient(
     __global const real *l = linv + 9 * (long)p;
     __global const real *g = gp + 3 * (long)p;
     __global real *s = sgp + 3 * (long)p;
-    s[0] = l[0] * g[0];
-    s[1] = l[3] * g[0] + l[4] * g[1];
-    s[2] = l[6] * g[0] + l[7] * g[1] + l[8] * g[2];
+    acc_real g0 = g[0], g1 = g[1], g2 = g[2];
+    s[0] = l[0] * g0;
+    s[1] = l[3] * g0 + l[4] * g1;
+    s[2] = l[6] * g0 + l[7] * g1 + l[8] * g2;
 }
 
 /* One work-group per camera: b_c = sum_k Zt_k^T L_p^-1 g_p - g_c for a given gradient. */
@@ -200,7 +226,7 @@ __kernel void reduced_rhs_gradient(
     __global const real *gc, __global real *b, __local real *scratch)
 {
     int c = get_group_id(0), lid = get_local_id(0), size = get_local_size(0);
-    real acc[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
+    acc_real acc[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
     for (int t = camera_ptr[c] + lid; t < camera_ptr[c + 1]; t += size) {
         long k = camera_obs[t];
         __global const real *z = zt + 27 * k;
@@ -208,34 +234,35 @@ __kernel void reduced_rhs_gradient(
         for (int i = 0; i < CS; ++i)
             acc[i] += z[i] * g[0] + z[CS + i] * g[1] + z[2 * CS + i] * g[2];
     }
-    group_sum(scratch, acc, CS);
-    if (lid < CS) b[CS * (long)c + lid] = scratch[lid] - gc[CS * (long)c + lid];
+    group_sum_acc(scratch, acc, CS);
+    if (lid < CS) b[CS * (long)c + lid] = acc[lid] - gc[CS * (long)c + lid];
 }
 
-/* Per camera: M = S_cc^-1 by Cholesky (L^-T L^-1); counts blocks that are not SPD. */
+/* Per camera: M = S_cc^-1 by Cholesky (L^-T L^-1) in acc_real (cond(S_cc) digits);
+   counts blocks that are not SPD. */
 __kernel void invert_blocks(
     const int num_cameras, __global const real *s, __global real *m, __global int *bad)
 {
     int c = get_global_id(0);
     if (c >= num_cameras) return;
     __global const real *a = s + 81 * (long)c;
-    real l[81], li[81];
+    acc_real l[81], li[81];
     int ok = 1;
     for (int j = 0; j < CS; ++j) {
-        real d = a[CS * j + j];
+        acc_real d = a[CS * j + j];
         for (int q = 0; q < j; ++q) d -= l[CS * j + q] * l[CS * j + q];
         if (!(d > 0)) { ok = 0; d = 1; }
-        real ljj = sqrt(d);
+        acc_real ljj = sqrt(d);
         l[CS * j + j] = ljj;
         for (int i = j + 1; i < CS; ++i) {
-            real x = a[CS * i + j];
+            acc_real x = a[CS * i + j];
             for (int q = 0; q < j; ++q) x -= l[CS * i + q] * l[CS * j + q];
             l[CS * i + j] = x / ljj;
         }
     }
     for (int j = 0; j < CS; ++j) {          /* columns of L^-1 by forward substitution */
         for (int i = 0; i < CS; ++i) {
-            real x = (i == j) ? 1 : 0;
+            acc_real x = (i == j) ? 1 : 0;
             for (int q = j; q < i; ++q) x -= l[CS * i + q] * li[CS * q + j];
             li[CS * i + j] = (i < j) ? 0 : x / l[CS * i + i];
         }
@@ -243,10 +270,10 @@ __kernel void invert_blocks(
     __global real *o = m + 81 * (long)c;
     for (int i = 0; i < CS; ++i)
         for (int j = 0; j < CS; ++j) {
-            real x = 0;
+            acc_real x = 0;
             for (int q = (i > j ? i : j); q < CS; ++q) x += li[CS * q + i] * li[CS * q + j];
             o[CS * i + j] = x;
-            if (!isfinite(x)) ok = 0;
+            if (!isfinite((real)x)) ok = 0;
         }
     if (!ok) atomic_inc(bad);
 }
@@ -324,9 +351,9 @@ __kernel void back_substitute(
     int p = get_global_id(0);
     if (p >= num_points) return;
     __global const real *l = linv + 9 * (long)p;
-    real y0 = w[3 * (long)p] + sgp[3 * (long)p];
-    real y1 = w[3 * (long)p + 1] + sgp[3 * (long)p + 1];
-    real y2 = w[3 * (long)p + 2] + sgp[3 * (long)p + 2];
+    acc_real y0 = (acc_real)w[3 * (long)p] + sgp[3 * (long)p];
+    acc_real y1 = (acc_real)w[3 * (long)p + 1] + sgp[3 * (long)p + 1];
+    acc_real y2 = (acc_real)w[3 * (long)p + 2] + sgp[3 * (long)p + 2];
     dp[3 * (long)p] = -(l[0] * y0 + l[3] * y1 + l[6] * y2);
     dp[3 * (long)p + 1] = -(l[4] * y1 + l[7] * y2);
     dp[3 * (long)p + 2] = -(l[8] * y2);

@@ -90,6 +90,7 @@ class CholmodSchurSolver:
             return StepResult(np.zeros(jacobian.shape[1], jacobian.dtype), success=False,
                               message=f"{step.num_bad_points} point blocks of J^T J + D^2 "
                               "are not positive definite")
+        t_eliminated = time.perf_counter()
         blocks = step.schur_blocks()
         if blocks.dtype == np.float64:
             np.take(blocks.ravel(), self._gather, out=self.matrix.data, mode="wrap")
@@ -114,6 +115,7 @@ class CholmodSchurSolver:
                               message="CHOLMOD solve gave a non-finite step")
         full = step.back_substitute(camera_step.astype(step.dtype))
         t4 = time.perf_counter()
-        self.timings = {"build_s": t1 - t0, "factorize": t2 - t1, "solve": t3 - t2,
+        self.timings = {"build_s": t1 - t0, "eliminate": t_eliminated - t0,
+                        "assemble": t1 - t_eliminated, "factorize": t2 - t1, "solve": t3 - t2,
                         "back_substitute": t4 - t3}
         return StepResult(full, iterations=1)

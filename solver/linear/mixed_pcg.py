@@ -24,12 +24,21 @@ from .pcg import ImplicitSchurPCGSolver
 from .schur import CAMERA_SIZE, POINT_SIZE, ImplicitSchurOperator, SchurStep
 
 
-def single_precision_copy(jacobian: BAJacobian) -> BAJacobian:
-    """The same Jacobian with float32 copies of its blocks (structure shared)."""
-    return BAJacobian(jacobian.camera_blocks.astype(np.float32),
-                      jacobian.point_blocks.astype(np.float32), jacobian.camera_index,
-                      jacobian.point_index, jacobian.num_cameras, jacobian.num_points,
-                      jacobian.grouping)
+def single_precision_copy(jacobian: BAJacobian, into: BAJacobian | None = None) -> BAJacobian:
+    """The same Jacobian with float32 copies of its blocks (structure shared).
+
+    With `into` (an earlier copy of a Jacobian of the same problem) the blocks are written
+    into its arrays, and it is returned: no fresh 100 MB allocation (and page faults) per
+    step on a 10^6-observation problem.
+    """
+    if into is None or into.grouping is not jacobian.grouping:
+        return BAJacobian(jacobian.camera_blocks.astype(np.float32),
+                          jacobian.point_blocks.astype(np.float32), jacobian.camera_index,
+                          jacobian.point_index, jacobian.num_cameras, jacobian.num_points,
+                          jacobian.grouping)
+    np.copyto(into.camera_blocks, jacobian.camera_blocks)
+    np.copyto(into.point_blocks, jacobian.point_blocks)
+    return into
 
 
 def normal_equations_defect(jacobian: BAJacobian, residual: np.ndarray, d2: np.ndarray,
@@ -51,6 +60,7 @@ class MixedImplicitSchurPCGSolver(ImplicitSchurPCGSolver):
                  num_points: int, options: SolverOptions) -> None:
         super().__init__(camera_index, point_index, num_cameras, num_points, options)
         self.rhs_norm = float("nan")
+        self._single: BAJacobian | None = None
 
     def solve(self, jacobian: BAJacobian, residual: np.ndarray, diagonal: np.ndarray,
               eta: float | None = None) -> StepResult:
@@ -58,8 +68,8 @@ class MixedImplicitSchurPCGSolver(ImplicitSchurPCGSolver):
         eta = self.options.eta if eta is None else eta
         t0 = time.perf_counter()
         zero = np.zeros(jacobian.shape[1], np.float64)
-        prepared = self._prepare(single_precision_copy(jacobian), residual, diagonal, zero,
-                                 " (float32)")
+        self._single = single_precision_copy(jacobian, self._single)
+        prepared = self._prepare(self._single, residual, diagonal, zero, " (float32)")
         if isinstance(prepared, StepResult):
             return prepared
         step, preconditioner, operator = prepared
@@ -105,5 +115,5 @@ def _set_gradient(step: SchurStep, operator: ImplicitSchurOperator,
     g_p = gradient[nc:].reshape(-1, POINT_SIZE)
     scaled = np.einsum("kij,kj->ki", step.point_inverse, g_p)
     step.scaled_gp = scaled
-    return operator.by_camera @ scaled.ravel() - gradient[:nc]
+    return operator.camera_sums(scaled.ravel()) - gradient[:nc]
 

@@ -17,6 +17,7 @@ import numpy as np
 from ..jacobian import BAJacobian
 from ..options import SolverOptions
 from .base import StepResult
+from .blas import single_threaded_blas
 from .schur import CAMERA_SIZE, ImplicitSchurOperator, SchurStep, SchurStructure
 
 
@@ -87,16 +88,26 @@ class ImplicitSchurPCGSolver:
         if not step.points_ok:
             return StepResult(zero, success=False, message=f"{step.num_bad_points} point "
                               f"blocks of J^T J + D^2 are not positive definite{note}")
-        hessian = step.camera_hessian()
-        preconditioner = block_jacobi_inverse(step.schur_blocks(hessian))
+        with single_threaded_blas():  # per-camera BLAS calls (see `_cg`)
+            operator = step.reduced_operator(step.camera_hessian())
+            preconditioner = block_jacobi_inverse(operator.diagonal_blocks())
         if preconditioner is None:
             return StepResult(zero, success=False, message="Schur-Jacobi preconditioner: a "
                               f"diagonal block of S is not positive definite{note}")
-        return step, preconditioner, step.reduced_operator(hessian)
+        return step, preconditioner, operator
 
     def _cg(self, operator: ImplicitSchurOperator, b: np.ndarray, preconditioner: np.ndarray,
             eta: float) -> tuple[np.ndarray | None, int, str]:
-        """(camera step or None on failure, iterations, message) of PCG on S x = b."""
+        """(camera step or None on failure, iterations, message) of PCG on S x = b.
+
+        With one BLAS thread: the operator's per-camera gemv calls are too small to gain
+        from a second one, which on a busy 2-core machine only spins.
+        """
+        with single_threaded_blas():
+            return self._cg_loop(operator, b, preconditioner, eta)
+
+    def _cg_loop(self, operator: ImplicitSchurOperator, b: np.ndarray,
+                 preconditioner: np.ndarray, eta: float) -> tuple[np.ndarray | None, int, str]:
         x = np.zeros_like(b)
         b_norm = _norm(b)
         self.relative_residual = 0.0

@@ -235,22 +235,36 @@ class SchurStructure:
 
     def workspace(self, dtype: np.dtype) -> dict[str, object]:
         """Per-dtype buffers and per-chunk summation matrices reused by every step (the
-        buffers' contents are valid until the next step)."""
+        buffers' contents are valid until the next step).
+
+        The summation matrices are float64 (one set, shared by every dtype), and "wide"
+        holds float64 copies of a chunk's point blocks and residuals for a float32 step
+        (None for float64): the per-point elimination accumulates in float64 whatever the
+        step's dtype (`SchurStep`).
+        """
         dtype = np.dtype(dtype)
         if dtype not in self._workspaces:
             n = self.num_observations
-            chunk_sums = [
-                (summation_matrix(self.sorted_point[s:e] - p0, p1 - p0, dtype),
-                 summation_matrix(self.sorted_camera[s:e], self.num_cameras, dtype),
-                 self.sorted_point[s:e] - p0)
-                for s, e, p0, p1 in self.observation_chunks]
+            chunk_sums = next((ws["chunk_sums"] for ws in self._workspaces.values()), None)
+            if chunk_sums is None:
+                chunk_sums = [
+                    (summation_matrix(self.sorted_point[s:e] - p0, p1 - p0, np.float64),
+                     summation_matrix(self.sorted_camera[s:e], self.num_cameras, np.float64),
+                     self.sorted_point[s:e] - p0)
+                    for s, e, p0, p1 in self.observation_chunks]
             width = max((e - s for s, e, _, _ in self.observation_chunks), default=0)
+            wide = None if dtype == np.float64 else {
+                "jp": np.empty((width, 2, POINT_SIZE)),
+                "jp_t": np.empty((width, POINT_SIZE, 2)),
+                "r": np.empty((width, 2)),
+            }
             self._workspaces[dtype] = {
                 "zt": np.empty((n, POINT_SIZE, CAMERA_SIZE), dtype),
                 "jc": np.empty((width, 2, CAMERA_SIZE), dtype),
                 "jp": np.empty((width, 2, POINT_SIZE), dtype),
                 "r": np.empty((width, 2), dtype),
                 "jp_t": np.empty((width, POINT_SIZE, 2), dtype),
+                "wide": wide,
                 "chunk_sums": chunk_sums,
             }
         return self._workspaces[dtype]
@@ -260,9 +274,11 @@ def batched_cholesky_inverse(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(L^-1, ok) for a stack of symmetric 3x3 matrices V = L L^T, in closed form.
 
     About 20x faster than np.linalg.inv on many tiny matrices; `ok[p]` is False where V_p
-    is not numerically positive definite (its rows of L^-1 are then not finite).
+    is not numerically positive definite (its rows of L^-1 are then not finite). Computed
+    and returned in float64 for any input: the closed form loses cond(V_p) digits (up to
+    ~3e4 on Ladybug), which float32 cannot spare, so float32 callers round the result.
     """
-    a = v.reshape(-1, 9)
+    a = v.reshape(-1, 9).astype(np.float64, copy=False)
     with np.errstate(invalid="ignore", divide="ignore"):
         l00 = np.sqrt(a[:, 0])
         l10 = a[:, 3] / l00
@@ -302,9 +318,10 @@ class SchurStep:
         ws = st.workspace(dtype)
         self.zt = ws["zt"]
         self._jp_t = ws["jp_t"]
+        self._wide = ws["wide"]
         self.point_inverse = np.empty((st.num_points, POINT_SIZE, POINT_SIZE), dtype)
         self.scaled_gp = np.empty((st.num_points, POINT_SIZE), dtype)
-        rhs = np.zeros((st.num_cameras, CAMERA_SIZE), dtype)
+        rhs = np.zeros((st.num_cameras, CAMERA_SIZE))
         r2 = np.asarray(residual, dtype=dtype).reshape(-1, 2)
         self.num_bad_points = 0
         # Chunks of whole points, small enough to stay in cache: V, L^-1, Zt, rhs in one pass.
@@ -315,7 +332,7 @@ class SchurStep:
                 self.num_bad_points += self._eliminate_chunk(
                     jc, jp, r, point_d2[p0:p1], sums, slice(s, e), slice(p0, p1), rhs)
         self.points_ok = self.num_bad_points == 0
-        self.rhs = rhs.ravel()
+        self.rhs = rhs.ravel().astype(dtype, copy=False)
         self.zp = sp.bsr_matrix((self.zt, st.zp_columns, st.point_indptr),
                                 shape=(POINT_SIZE * st.num_points, nc))
 
@@ -335,27 +352,45 @@ class SchurStep:
                          point_d2: np.ndarray, sums: tuple, obs: slice, points: slice,
                          rhs: np.ndarray) -> int:
         """Fill L^-1, scaled g_p and Zt of the chunk's points, add its part of the reduced
-        right-hand side -g_c + W V^-1 g_p; return how many of its V_p are not SPD."""
+        right-hand side -g_c + W V^-1 g_p (float64 `rhs`); return how many of its V_p are
+        not SPD.
+
+        V_p, L_p^-1, g_p, L_p^-1 g_p and the right-hand side are computed in float64 for any
+        step dtype, as mixed-precision solvers do: they cost little next to the CG
+        iterations, while in float32 they lose cond(V_p) digits and b cancels (on Ladybug,
+        float32 arithmetic is 1e-4 off for L^-1 and 1e-5 for b). Only what CG streams is
+        rounded to the step's dtype: L^-1, L^-1 g_p and Zt, the last formed from the
+        rounded L^-1 as the OpenCL kernels do.
+        """
         point_sum, camera_sum, local = sums
+        n = len(jp)
         # Contiguous operands keep numpy's batched matmul on its fast path.
-        jp_t = self._jp_t[:len(jp)]
+        jp_t = self._jp_t[:n]
         np.copyto(jp_t, jp.transpose(0, 2, 1))
-        v = point_sum @ np.matmul(jp_t, jp).reshape(-1, 9)
+        if self._wide is None:
+            jp_w, jp_t_w, r_w = jp, jp_t, r
+        else:  # float64 copies: a mixed-dtype einsum would cast inside, 3x slower
+            jp_w, jp_t_w, r_w = (self._wide[k][:n] for k in ("jp", "jp_t", "r"))
+            for wide, narrow in ((jp_w, jp), (jp_t_w, jp_t), (r_w, r)):
+                np.copyto(wide, narrow)
+        v = point_sum @ np.matmul(jp_t_w, jp_w).reshape(-1, 9)
         v[:, ::4] += point_d2
         linv, ok = batched_cholesky_inverse(v)
         self.point_inverse[points] = linv
         # Batched matrix-vector products: einsum beats matmul with a unit dimension ~2x.
-        g_p = point_sum @ np.einsum("kij,kj->ki", jp_t, r)
+        g_p = point_sum @ np.einsum("kij,kj->ki", jp_t_w, r_w)
         sgp = np.einsum("kij,kj->ki", linv, g_p)
         self.scaled_gp[points] = sgp
         # Zt_k = L_p^-1 Jp_k^T Jc_k.
-        np.matmul(np.matmul(linv[local], jp_t), jc, out=self.zt[obs])
+        np.matmul(np.matmul(self.point_inverse[points][local], jp_t), jc, out=self.zt[obs])
         # Per observation Zt_k^T (L_p^-1 g_p) - Jc_k^T r_k = Jc_k^T (Jp_k u_p - r_k) with
-        # u_p = V_p^-1 g_p: 2-vectors instead of 3x9 blocks, then summed by camera.
+        # u_p = V_p^-1 g_p: 2-vectors instead of 3x9 blocks, then summed by camera. y_k,
+        # where the terms cancel, is float64; its product with Jc_k is formed in the step's
+        # dtype (as the kernels form their terms) and summed in float64.
         u = np.einsum("kji,kj->ki", linv, sgp)
-        y = np.einsum("kij,kj->ki", jp, u[local])
-        y -= r
-        rhs += camera_sum @ np.einsum("ki,kij->kj", y, jc)
+        y = np.einsum("kij,kj->ki", jp_w, u[local])
+        y -= r_w
+        rhs += camera_sum @ np.einsum("ki,kij->kj", y.astype(jc.dtype, copy=False), jc)
         return int((~ok).sum())
 
     def camera_hessian(self) -> np.ndarray:
@@ -396,28 +431,150 @@ class SchurStep:
             self.dtype, copy=False)
 
 
+# From this many observations per camera on average, `ImplicitSchurOperator` multiplies by
+# Zt camera by camera (`CameraMajorZ`); with fewer, two BLAS calls per camera and product
+# cost more than they save and it uses BSR products (`BlockSparseZ`). Measured on 3e5
+# observations: camera-major is faster from ~50 per camera in float32, ~150 in float64.
+CAMERA_MAJOR_MIN_OBSERVATIONS = 100
+
+
 class ImplicitSchurOperator:
     """x -> S x = (U + D_c^2) x - Zc (Zp x), O(nobs) per product, S never formed.
 
-    Zp (points x cameras, 3x9 blocks Zt_k: the step's point-major Zt as is) and Zc
-    (cameras x points, 9x3 blocks Zt_k^T, one gather per step) are block-sparse (BSR)
-    matrices, so each product is three C loops.
+    Zp x sums Zt_k x_c[camera k] by point (the 3-vectors L_p^-1 (W^T x)_p); Zc y sums
+    Zt_k^T y[point k] by camera. Both are computed by a `CameraMajorZ` when cameras have
+    many observations on average, else by a `BlockSparseZ`; it is built once per structure
+    and dtype (in its workspace) and loaded with each step's Zt, so an operator is valid
+    until the next step of its structure.
     """
 
     def __init__(self, step: SchurStep, camera_hessian: np.ndarray) -> None:
-        st = step.structure
-        nc, npt = CAMERA_SIZE * st.num_cameras, POINT_SIZE * st.num_points
-        self.by_point = step.zp
+        st = self.structure = step.structure
         ws = st.workspace(step.dtype)
-        if "zc" not in ws:
-            ws["zc"] = np.empty((st.num_observations, CAMERA_SIZE, POINT_SIZE), step.dtype)
-        zc = ws["zc"]
-        np.take(step.zt.transpose(0, 2, 1), st.camera_major, axis=0, out=zc, mode="wrap")
-        self.by_camera = sp.bsr_matrix((zc, st.zc_columns, st.camera_indptr), shape=(nc, npt))
+        if "z_products" not in ws:
+            many = (st.num_observations
+                    >= CAMERA_MAJOR_MIN_OBSERVATIONS * max(st.num_cameras, 1))
+            ws["z_products"] = (CameraMajorZ if many else BlockSparseZ)(st, step.dtype)
+        self.z = ws["z_products"]
+        self.z.load(step)
+        self.dtype = step.dtype
+        self._step, self._camera_hessian = step, camera_hessian
+        nc = CAMERA_SIZE * st.num_cameras
         diag = np.arange(st.num_cameras + 1, dtype=np.int32)
         self.hessian = sp.bsr_matrix(
             (camera_hessian.reshape(-1, CAMERA_SIZE, CAMERA_SIZE), diag[:-1], diag),
             shape=(nc, nc))
 
+    def diagonal_blocks(self) -> np.ndarray:
+        """The 9x9 diagonal blocks of S, num_cameras x 81 (the Schur-Jacobi preconditioner):
+        U_c + D_c^2 - sum over the camera's observations of Zt_k^T Zt_k, one Gram product
+        Z_c Z_c^T per camera where the camera-major copy allows it."""
+        gram = self.z.gram_blocks()
+        if gram is None:
+            st = self.structure
+            return self._step.schur_blocks(self._camera_hessian)[st.diagonal_block]
+        return self._camera_hessian - gram
+
+    def point_sums(self, x: np.ndarray) -> np.ndarray:
+        """Zp x (3 per point) for a camera vector x."""
+        return self.z.point_sums(np.asarray(x, self.dtype))
+
+    def camera_sums(self, y: np.ndarray) -> np.ndarray:
+        """Zc y (9 per camera) for a point vector y."""
+        return self.z.camera_sums(np.asarray(y, self.dtype))
+
     def matvec(self, x: np.ndarray) -> np.ndarray:
-        return self.hessian @ x - self.by_camera @ (self.by_point @ x)
+        x = np.asarray(x, self.dtype)
+        return self.hessian @ x - self.z.camera_sums(self.z.point_sums(x))
+
+
+class BlockSparseZ:
+    """Zp and Zc as scipy BSR matrices: Zp (3x9 blocks) is the step's point-major Zt as is,
+    Zc (9x3 blocks Zt_k^T) one transposing gather per step. Their products are scalar loops
+    over the blocks, in float32 only ~15 % faster than in float64."""
+
+    def __init__(self, structure: SchurStructure, dtype: np.dtype) -> None:
+        self.structure = structure
+        self._zc = np.empty((structure.num_observations, CAMERA_SIZE, POINT_SIZE), dtype)
+
+    def load(self, step: SchurStep) -> None:
+        st = self.structure
+        self.by_point = step.zp
+        np.take(step.zt.transpose(0, 2, 1), st.camera_major, axis=0, out=self._zc, mode="wrap")
+        self.by_camera = sp.bsr_matrix((self._zc, st.zc_columns, st.camera_indptr),
+                                       shape=(CAMERA_SIZE * st.num_cameras,
+                                              POINT_SIZE * st.num_points))
+
+    def gram_blocks(self) -> None:
+        """Not computed here: `SchurStep.schur_blocks` sums them."""
+        return None
+
+    def point_sums(self, x: np.ndarray) -> np.ndarray:
+        return self.by_point @ x
+
+    def camera_sums(self, y: np.ndarray) -> np.ndarray:
+        return self.by_camera @ y
+
+
+class CameraMajorZ:
+    """Zt copied once per step, camera by camera, into contiguous 9 x 3n_c arrays Z_c:
+    column 3j + i of camera c's is row i of Zt for the camera's j-th observation.
+
+    Per camera, the per-observation rows of Zp x are x_c^T Z_c (then summed by point) and
+    (Zc y)_c is Z_c y_c (y gathered per observation): BLAS gemv on contiguous memory,
+    memory-bound, so in float32 they take half the float64 time and the whole S x ~0.6x
+    (the point sums and gather are index-bound; BSR products: ~0.85x). 10^6 observations,
+    1000 cameras: S x 33 ms float32, 54 ms float64 (BSR: 65 and 79 ms).
+    """
+
+    def __init__(self, structure: SchurStructure, dtype: np.dtype) -> None:
+        st = self.structure = structure
+        n = st.num_observations
+        self.points = st.sorted_point[st.camera_major]
+        self._point_sum = summation_matrix(self.points, st.num_points, dtype)
+        self._flat = np.empty(n * POINT_SIZE * CAMERA_SIZE, dtype)
+        self._rows = np.empty((n, POINT_SIZE), dtype)
+        self._camera_out = np.empty((st.num_cameras, CAMERA_SIZE), dtype)
+        ptr = [int(p) for p in st.camera_indptr]
+        self._ranges = list(zip(ptr[:-1], ptr[1:], strict=True))
+        width = max((b - a for a, b in self._ranges), default=0)
+        self._gathered = np.empty((width, POINT_SIZE * CAMERA_SIZE), dtype)
+        cameras = st.sorted_camera[st.camera_major]
+        # A camera seeing a point twice adds cross terms Zt_a^T Zt_b to its diagonal block of
+        # S (within a camera the observations are in point order).
+        self.distinct = not np.any((self.points[1:] == self.points[:-1])
+                                   & (cameras[1:] == cameras[:-1]))
+        self._gram = np.empty((st.num_cameras, CAMERA_SIZE, CAMERA_SIZE), dtype)
+        rows = self._rows.ravel()
+        block = POINT_SIZE * CAMERA_SIZE
+        self._z = [self._flat[block * a:block * b].reshape(CAMERA_SIZE, POINT_SIZE * (b - a))
+                   for a, b in self._ranges]
+        self._row_views = [rows[POINT_SIZE * a:POINT_SIZE * b] for a, b in self._ranges]
+
+    def load(self, step: SchurStep) -> None:
+        zt = step.zt.reshape(len(self.points), -1)
+        order = self.structure.camera_major
+        for (a, b), z in zip(self._ranges, self._z, strict=True):
+            rows = np.take(zt, order[a:b], axis=0, out=self._gathered[:b - a], mode="wrap")
+            np.copyto(z, rows.reshape(-1, CAMERA_SIZE).T)
+
+    def gram_blocks(self) -> np.ndarray | None:
+        """Per camera sum of Zt_k^T Zt_k (num_cameras x 81), or None where a camera sees a
+        point more than once."""
+        if not self.distinct:
+            return None
+        for z, out in zip(self._z, self._gram, strict=True):
+            np.dot(z, z.T, out=out)
+        return self._gram.reshape(len(self._gram), -1)
+
+    def point_sums(self, x: np.ndarray) -> np.ndarray:
+        for z, xc, out in zip(self._z, x.reshape(-1, CAMERA_SIZE), self._row_views,
+                              strict=True):
+            np.dot(xc, z, out=out)
+        return (self._point_sum @ self._rows).ravel()
+
+    def camera_sums(self, y: np.ndarray) -> np.ndarray:
+        np.take(y.reshape(-1, POINT_SIZE), self.points, axis=0, out=self._rows, mode="wrap")
+        for z, yc, out in zip(self._z, self._row_views, self._camera_out, strict=True):
+            np.dot(z, yc, out=out)
+        return self._camera_out.ravel().copy()
