@@ -80,8 +80,9 @@ class SolverOptions(BaseModel):
     observation_sigma_px: float = Field(
         1.0, gt=0, description="Standard deviation of every observation, in pixels.")
     device: str = Field(
-        "cpu", description="Where the pcg step runs: cpu (numpy), opencl (first OpenCL "
-        "device) or opencl:PLATFORM:DEVICE (indices or name substrings).")
+        "cpu", description="Where the camera model, the Jacobian and the pcg step run: cpu "
+        "(numpy), opencl (first OpenCL device) or opencl:PLATFORM:DEVICE (indices or name "
+        "substrings).")
 
     @field_validator("device")
     @classmethod
