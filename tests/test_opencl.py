@@ -164,12 +164,13 @@ def ladybug():
     return {dtype: ladybug_linearization(dtype) for dtype in ("float64", "float32")}
 
 
-def device_and_numpy_steps(jacobian, residual, diagonal, ctx=None):
+def device_and_numpy_steps(jacobian, residual, diagonal, ctx=None, point_major_zt=None):
     from solver.backends.opencl import get_context
     from solver.backends.opencl_schur import DeviceSchurStep, DeviceSchurStructure
     args = (jacobian.camera_index, jacobian.point_index, jacobian.num_cameras,
             jacobian.num_points)
-    structure = DeviceSchurStructure(ctx or get_context("opencl"), *args, jacobian.dtype)
+    structure = DeviceSchurStructure(ctx or get_context("opencl"), *args, jacobian.dtype,
+                                     point_major_zt=point_major_zt)
     device = DeviceSchurStep(structure, jacobian, residual, diagonal)
     host_structure = SchurStructure(*args, pairs=False)
     return device, SchurStep(host_structure, jacobian, residual, diagonal), host_structure
@@ -188,16 +189,18 @@ FLOAT32_BOUNDS = {"schur_product": 2e-5, "preconditioner": 5e-5}
 
 
 def compare_kernels(jacobian, residual, diagonal, tolerance, reference_dtype=None,
-                    bounds=None, ctx=None):
+                    bounds=None, ctx=None, point_major_zt=None):
     """Every device stage against numpy; the numpy side in reference_dtype if given;
-    `bounds` overrides the tolerance of named stages; `ctx` is the device context."""
+    `bounds` overrides the tolerance of named stages; `ctx` is the device context;
+    `point_major_zt` the Zt layouts (None: the structure's default for the type)."""
     if reference_dtype is not None:
         ref = BAJacobian(jacobian.camera_blocks.astype(reference_dtype),
                          jacobian.point_blocks.astype(reference_dtype),
                          jacobian.camera_index, jacobian.point_index,
                          jacobian.num_cameras, jacobian.num_points)
         host_args = (ref, residual.astype(reference_dtype), diagonal.astype(reference_dtype))
-    device, _, structure = device_and_numpy_steps(jacobian, residual, diagonal, ctx)
+    device, _, structure = device_and_numpy_steps(jacobian, residual, diagonal, ctx,
+                                                  point_major_zt)
     host = SchurStep(structure, *host_args) if reference_dtype else SchurStep(
         structure, jacobian, residual, diagonal)
     assert device.points_ok and host.points_ok
@@ -209,6 +212,9 @@ def compare_kernels(jacobian, residual, diagonal, tolerance, reference_dtype=Non
     errors = {
         "point_inverse": rel(device.point_inverse_host(), host.point_inverse),
         "zt": rel(device.zt_host()[point_major], host.zt),
+        # The point-major copy, where there is one, holds the same values.
+        "zt_point_major": 0.0 if device.point_major_zt_host() is None else rel(
+            device.point_major_zt_host(), device.zt_host()),
         "camera_hessian": rel(device.camera_hessian_host(), hessian),
         "schur_diagonal": rel(device.schur_diagonal_host(), diagonal_blocks),
         "rhs": rel(device.rhs_host(), host.rhs),
@@ -229,8 +235,57 @@ def compare_kernels(jacobian, residual, diagonal, tolerance, reference_dtype=Non
 
 @needs_opencl
 @pytest.mark.parametrize(("dtype", "tolerance"), PRECISIONS)
-def test_kernels_match_numpy_on_random_data(dtype, tolerance):
-    compare_kernels(*random_linearization(dtype), tolerance)
+@pytest.mark.parametrize("point_major_zt", [False, True])
+def test_kernels_match_numpy_on_random_data(dtype, tolerance, point_major_zt):
+    compare_kernels(*random_linearization(dtype), tolerance, point_major_zt=point_major_zt)
+
+
+@needs_opencl
+@pytest.mark.parametrize(("dtype", "tolerance"), PRECISIONS)
+def test_cg_iteration_kernels_match_numpy(dtype, tolerance):
+    """One CG iteration's fused kernels: camera_product's per-camera p^T S p terms summed
+    by sum_partials, and cg_update (x, r, z = M r, r.r, r.z) against numpy in float64."""
+    jacobian, residual, diagonal = random_linearization(dtype)
+    device, host, _ = device_and_numpy_steps(jacobian, residual, diagonal)
+    assert device.invert_preconditioner()
+    st, n = device.st, 9 * jacobian.num_cameras
+    rng = np.random.default_rng(2)
+    vectors = {name: rng.standard_normal(n).astype(dtype) for name in ("p", "x", "res")}
+    for name, value in vectors.items():
+        st.write(name, value)
+    device.apply("p", "q")
+    st.sum_partials("xy", st.num_cameras, 1, 0)
+    q = st.read("q", (n,)).astype(np.float64)
+    p, x, r = (vectors[name].astype(np.float64) for name in ("p", "x", "res"))
+    assert rel(st.read_scalars(1)[0], p @ q) <= tolerance
+    alpha = 0.37
+    st.cg_update(alpha)
+    m = device.preconditioner_host().astype(np.float64)
+    r_new = r - st.real(alpha) * q
+    z = np.einsum("cij,cj->ci", m, r_new.reshape(-1, 9)).ravel()
+    got = {"x": st.read("x", (n,)), "res": st.read("res", (n,)), "z": st.read("z", (n,)),
+           "dots": np.array(st.read_scalars(2))}
+    want = {"x": x + st.real(alpha) * p, "res": r_new, "z": z,
+            "dots": np.array([r_new @ r_new, r_new @ z])}
+    errors = {name: rel(got[name], want[name]) for name in got}
+    assert all(err <= tolerance for err in errors.values()), errors
+
+
+@needs_opencl
+def test_dot_products_accumulate_in_double_where_the_device_has_it():
+    """A float32 dot product whose float32 running sum loses digits (a large term, then
+    many small ones) matches numpy's float64 sum of the same float32 values."""
+    jacobian, residual, diagonal = random_linearization("float32")
+    device, _, _ = device_and_numpy_steps(jacobian, residual, diagonal)
+    st, n = device.st, 9 * jacobian.num_cameras
+    a = np.full(n, 1e-4, np.float32)
+    a[0] = 1e4
+    st.write("p", a)
+    st.write("q", np.ones(n, np.float32))
+    st.dot("p", "q", n, 0)
+    want = float(a.astype(np.float64).sum())
+    assert st.acc_dtype == (np.float64 if FP64 else np.float32)
+    assert abs(st.read_scalars(1)[0] - want) <= (1e-12 if FP64 else 1e-6) * want
 
 
 @needs_opencl

@@ -113,6 +113,31 @@ def test_single_precision_copy_is_made_on_the_device_and_reused():
 
 @needs_opencl
 @pytest.mark.parametrize(("dtype", "tol"), PRECISIONS)
+@pytest.mark.parametrize("loss", ["trivial", "huber"])
+def test_linearization_residual_stays_on_the_device(dtype, tol, loss):
+    """linearize attaches its residual's device copy (the corrected one with a robust loss)
+    to the Jacobian: J^T r from it equals J^T r uploaded, also after a cost evaluation at
+    another point, and the float32 companion carries a float32 copy."""
+    evaluator = device_evaluator(dtype, loss, 2.5)
+    x0 = evaluator.x0()
+    _, residual, jacobian = evaluator.linearize(x0)
+    assert jacobian.residual_buffer(residual) is not None
+    assert jacobian.residual_buffer(residual.copy()) is None
+    assert not residual.flags.writeable
+    uploaded = jacobian.rmatvec(residual.copy())
+    evaluator.cost(x0 * 1.01)
+    assert rel(jacobian.rmatvec(residual), uploaded) <= tol
+    if dtype == "float64":
+        single = jacobian.single_precision()
+        assert single.residual_buffer(residual) is not None
+        assert rel(single.rmatvec(residual), single.rmatvec(residual.copy())) <= 1e-6
+    _, again, _ = evaluator.linearize(x0)
+    assert jacobian.residual_buffer(residual) is None
+    assert jacobian.residual_buffer(again) is not None
+
+
+@needs_opencl
+@pytest.mark.parametrize(("dtype", "tol"), PRECISIONS)
 def test_correction_kernel_matches_the_host_corrector(dtype, tol):
     """With rho'' > 0 (alpha != 0, which no built-in loss reaches) and without."""
     from solver.backends.device_jacobian import DeviceJacobian, ObservationLayout
@@ -289,6 +314,7 @@ def block_transfer_spy(monkeypatch):
 
     def write(self, name, array, original=DeviceSchurStructure.write):
         assert name not in ("jc", "jp"), "Jacobian blocks were uploaded to the Schur step"
+        assert name != "r", "the residual was uploaded again to the Schur step"
         original(self, name, array)
 
     def prepare_spy(self, jacobian, *args, original=OpenCLSchurPCGSolver._prepare):

@@ -130,7 +130,8 @@ class DeviceCamera:
 
     Indices, observations and the weights (1/sigma per observation, or None) are uploaded
     once; each call uploads the parameters. `linearize` leaves the blocks in `jacobian`
-    (a `DeviceJacobian`) and the residual in the device buffer `residual`.
+    (a `DeviceJacobian`) and the residual in the device buffer `residual`; `residuals`
+    (cost evaluations) writes its own buffer, so that one stays the linearization's.
     """
 
     def __init__(self, ctx: DeviceContext, camera_index: np.ndarray, point_index: np.ndarray,
@@ -152,16 +153,17 @@ class DeviceCamera:
         self.cameras = layout.allocate(CAMERA_SIZE * self.num_cameras, self.dtype)
         self.points = layout.allocate(POINT_SIZE * self.num_points, self.dtype)
         self.residual = layout.allocate(2 * nobs, self.dtype)
+        self.trial_residual = layout.allocate(2 * nobs, self.dtype)
         self.jacobian = DeviceJacobian(layout, self.dtype)
         limit = min(ctx.device.max_work_group_size, self.kernels["camera_jacobian"]
                     .get_work_group_info(cl.kernel_work_group_info.WORK_GROUP_SIZE, ctx.device))
         self.local = min(LOCAL_SIZE, limit)
 
-    def _read_residual(self) -> np.ndarray:
-        return self.layout.read(self.residual, (self.num_observations, 2), self.dtype)
+    def _read(self, residual: object) -> np.ndarray:
+        return self.layout.read(residual, (self.num_observations, 2), self.dtype)
 
     def _launch(self, name: str, cameras: np.ndarray, points: np.ndarray, whiten: bool,
-                *blocks: object) -> None:
+                residual: object, *blocks: object) -> None:
         write = self.layout.write
         write(self.cameras, cameras, self.dtype, CAMERA_SIZE * self.num_cameras, "cameras")
         write(self.points, points, self.dtype, POINT_SIZE * self.num_points, "points")
@@ -171,21 +173,21 @@ class DeviceCamera:
         ix = self.layout.index
         self.kernels[name](self.queue, (round_up(n, self.local),), (self.local,), np.int32(n),
                            ix["obs_camera"], ix["obs_point"], self.observations, self.cameras,
-                           self.points, self.weights if whiten else None, self.residual,
-                           *blocks)
+                           self.points, self.weights if whiten else None, residual, *blocks)
 
     def residuals(self, cameras: np.ndarray, points: np.ndarray) -> np.ndarray:
         """Unweighted reprojection residuals (nobs x 2) of `cameras` (n x 9) and `points`
         (m x 3)."""
-        self._launch("camera_residuals", cameras, points, False)
-        return self._read_residual()
+        self._launch("camera_residuals", cameras, points, False, self.trial_residual)
+        return self._read(self.trial_residual)
 
     def linearize(self, cameras: np.ndarray, points: np.ndarray) -> np.ndarray:
         """Weighted residuals (nobs x 2, also left in `residual`) and blocks, left in
         `jacobian`."""
         j = self.jacobian
-        self._launch("camera_jacobian", cameras, points, True, j.jc, j.jp)
-        return self._read_residual()
+        j.detach_residual()
+        self._launch("camera_jacobian", cameras, points, True, self.residual, j.jc, j.jp)
+        return self._read(self.residual)
 
     def residuals_and_jacobian(self, cameras: np.ndarray, points: np.ndarray
                                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -193,5 +195,6 @@ class DeviceCamera:
         d r / d point (nobs x 2 x 3) as host copies, as `solver.camera.
         residuals_and_jacobian` computes them."""
         j = self.jacobian
-        self._launch("camera_jacobian", cameras, points, False, j.jc, j.jp)
-        return self._read_residual(), j.camera_blocks, j.point_blocks
+        j.detach_residual()
+        self._launch("camera_jacobian", cameras, points, False, self.residual, j.jc, j.jp)
+        return self._read(self.residual), j.camera_blocks, j.point_blocks

@@ -257,6 +257,9 @@ class DeviceJacobian:
         self.group = 1 << (self.local.bit_length() - 1)
         self._single: DeviceJacobian | None = None
         self._coefficients: tuple[Any, Any] | None = None
+        # (host residual, device buffer holding it): see `attach_residual`.
+        self._residual: tuple[np.ndarray, Any] | None = None
+        self._single_residual: Any = None
 
     # -- transfers --------------------------------------------------------------------------
 
@@ -324,9 +327,12 @@ class DeviceJacobian:
         return self._read(self.columns, (self.shape[1],))
 
     def rmatvec(self, r: np.ndarray) -> np.ndarray:
-        """J.T @ r."""
-        self._write(self.rows, r, self.shape[0], "r")
-        return self._reduce(self.rows)
+        """J.T @ r (r not uploaded when it is the attached residual)."""
+        buffer = self.residual_buffer(r)
+        if buffer is None:
+            self._write(self.rows, r, self.shape[0], "r")
+            buffer = self.rows
+        return self._reduce(buffer)
 
     def column_norms_sq(self) -> np.ndarray:
         """diag(J.T @ J)."""
@@ -340,6 +346,23 @@ class DeviceJacobian:
                               np.int32(self.num_camera_params), self.jc, self.jp)
 
     # -- evaluator and mixed-precision support ----------------------------------------------
+
+    def attach_residual(self, residual: np.ndarray, buffer: Any) -> None:
+        """Record that device `buffer` holds host `residual` (the evaluator's, which it
+        made read-only), so `rmatvec` and the Schur step given that very array read the
+        buffer instead of uploading it again."""
+        residual.flags.writeable = False
+        self._residual = (residual, buffer)
+
+    def detach_residual(self) -> None:
+        """Forget the attached residual (its buffer is about to be overwritten)."""
+        self._residual = None
+
+    def residual_buffer(self, residual: np.ndarray) -> Any | None:
+        """The device buffer attached to `residual` (by identity), or None."""
+        if self._residual is not None and residual is self._residual[0]:
+            return self._residual[1]
+        return None
 
     def correct(self, residual: Any, factor: np.ndarray, alpha_sq: np.ndarray | None) -> None:
         """Ceres' Corrector on the blocks: J_k <- factor_k (J_k - alpha_sq_k r_k r_k^T J_k),
@@ -357,13 +380,21 @@ class DeviceJacobian:
                               None if alpha_sq is None else alpha_buffer, self.jc, self.jp)
 
     def single_precision(self) -> DeviceJacobian:
-        """A float32 copy of the blocks made on the device (one companion, reused)."""
+        """A float32 copy of the blocks made on the device (one companion, reused), with a
+        float32 copy of the attached residual attached to it."""
         if self.dtype == np.float32:
             return self
         if self._single is None:
             self._single = DeviceJacobian(self.layout, np.dtype(np.float32))
-        for src, dst, size in ((self.jc, self._single.jc, 18), (self.jp, self._single.jp, 6)):
-            n = size * self.layout.num_observations
+        nobs = self.layout.num_observations
+        copies = [(self.jc, self._single.jc, 18 * nobs), (self.jp, self._single.jp, 6 * nobs)]
+        self._single._residual = None
+        if self._residual is not None:
+            if self._single_residual is None:
+                self._single_residual = self.layout.allocate(2 * nobs, np.float32)
+            copies.append((self._residual[1], self._single_residual, 2 * nobs))
+            self._single._residual = (self._residual[0], self._single_residual)
+        for src, dst, n in copies:
             if n:
                 self.kernels["to_single"](self.queue, (round_up(n, self.local),),
                                           (self.local,), np.int32(n), src, dst)

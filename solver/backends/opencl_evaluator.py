@@ -4,10 +4,13 @@ Same interface and results as `BundleAdjustmentEvaluator` (whitening by 1/sigma,
 robust loss with Ceres' Corrector), but `linearize` runs the camera kernels and returns a
 `DeviceJacobian`: the blocks are written on the device, whitened there, corrected there
 and never copied to the host. What crosses per linearization is x up, the residual
-(2 nobs) down and, with a robust loss, one coefficient per observation up: rho and the
-Corrector's coefficients are computed on the host from s = |r_k|^2 by the same
-`solver.loss` code as the host path (one definition of each loss), then applied to the
-blocks by a kernel. `cost` and `statistics` evaluate the residuals on the device.
+(2 nobs) down and, with a robust loss, one coefficient per observation and the corrected
+residual up: rho and the Corrector's coefficients are computed on the host from
+s = |r_k|^2 by the same `solver.loss` code as the host path (one definition of each loss),
+then applied to the blocks by a kernel. The returned residual (read-only) is attached to
+the Jacobian with its device copy, so J^T r and the Schur step do not upload it again.
+`cost` and `statistics` evaluate the residuals on the device (into
+another buffer, so the linearization's stays valid).
 
 As in the host evaluator, the returned residual and Jacobian alias buffers that the next
 `linearize` overwrites.
@@ -60,4 +63,8 @@ class OpenCLEvaluator(BundleAdjustmentEvaluator):
             jacobian.correct(self.device.residual, factor,
                              alpha_sq if np.any(alpha_sq != 0) else None)
             r *= scaling.astype(self.dtype, copy=False)[:, None]
-        return cost, r.reshape(-1), jacobian
+            # The device copy becomes the corrected residual (the blocks are corrected).
+            self.device.layout.write(self.device.residual, r, self.dtype, r.size, "r")
+        r = r.reshape(-1)
+        jacobian.attach_residual(r, self.device.residual)
+        return cost, r, jacobian

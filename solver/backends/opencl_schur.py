@@ -2,9 +2,12 @@
 
 `DeviceSchurStructure` uploads the index structure once per solve (the orderings of
 observations by point and by camera) and allocates every buffer once: later steps only
-upload the residuals and damping, and the Jacobian blocks when they are on the host (a
-`BAJacobian`); a `DeviceJacobian` of the same context and type is read in place, its
-buffers passed to the kernels. `DeviceSchurStep` mirrors
+upload the damping, and the residual and Jacobian blocks when they are on the host; a
+`DeviceJacobian` of the same context and type is read in place, its buffers (and the
+residual buffer its evaluation attached) passed to the kernels. Zt is formed once a step
+in camera order, and by default also in point order (`POINT_MAJOR_ZT`): on PoCL, each
+product streaming its own copy made float64 CG iterations 1.5x and float32 ones 1.15x
+faster than one copy gathered by the point product. `DeviceSchurStep` mirrors
 `solver.linear.schur.SchurStep` (point elimination, Zt, U + D^2, Schur-Jacobi blocks,
 reduced right-hand side, S x, back-substitution) with all arrays kept on the device;
 the `*_host` methods copy results back for tests and diagnostics only.
@@ -22,6 +25,9 @@ from .schur_kernels import SCHUR_PCG_SOURCE
 
 LOCAL_SIZE = 64
 REDUCTION_GROUPS = 64
+# Whether form_zt also writes a point-major copy of Zt, so that point_product streams it
+# as camera_product streams the camera-major one (memory: one more 27 nobs buffer).
+POINT_MAJOR_ZT = {np.dtype(np.float32): True, np.dtype(np.float64): True}
 
 
 def _csr_order(index: np.ndarray, n: int, secondary: np.ndarray | None = None
@@ -38,10 +44,15 @@ class DeviceSchurStructure:
     """Index buffers, work buffers and kernels of one problem structure on one device."""
 
     def __init__(self, ctx: DeviceContext, camera_index: np.ndarray, point_index: np.ndarray,
-                 num_cameras: int, num_points: int, dtype: np.dtype) -> None:
+                 num_cameras: int, num_points: int, dtype: np.dtype,
+                 point_major_zt: bool | None = None) -> None:
         cl = _cl()
         self.ctx, self.queue = ctx, ctx.queue
         self.dtype = np.dtype(dtype)
+        # Accumulations (dot products, their partial sums) are acc_real, as in the kernels.
+        self.acc_dtype = np.dtype(np.float64 if ctx.fp64 else self.dtype)
+        self.point_major_zt = (POINT_MAJOR_ZT[self.dtype] if point_major_zt is None
+                               else bool(point_major_zt))
         self.num_cameras, self.num_points = int(num_cameras), int(num_points)
         camera_index = np.asarray(camera_index, dtype=np.int64)
         point_index = np.asarray(point_index, dtype=np.int64)
@@ -55,7 +66,7 @@ class DeviceSchurStructure:
         self.kernels = {name: cl.Kernel(self.program, name) for name in (
             "eliminate_points", "form_zt", "camera_system", "reduced_rhs", "invert_blocks",
             "point_product", "camera_product", "block_apply", "back_substitute",
-            "update_xr", "update_p", "dot_partial", "dot_final", "scale_point_gradient",
+            "cg_update", "update_p", "dot_partial", "sum_partials", "scale_point_gradient",
             "reduced_rhs_gradient")}
         point_ptr, point_obs = _csr_order(point_index, self.num_points)
         camera_ptr, camera_obs = _csr_order(camera_index, self.num_cameras, point_index)
@@ -65,6 +76,12 @@ class DeviceSchurStructure:
             np.zeros(0, np.int64)
         run_ptr = np.r_[run_start, nobs].astype(np.int32)
         camera_run_ptr = np.searchsorted(run_start, camera_ptr).astype(np.int32)
+        # Positions: Zt is stored in camera order (camera_pos[k] = where k is there).
+        camera_pos = np.empty(nobs, np.int32)
+        camera_pos[camera_obs] = np.arange(nobs, dtype=np.int32)
+        point_pos = np.empty(nobs, np.int32)
+        point_pos[point_obs] = np.arange(nobs, dtype=np.int32)
+        self.camera_obs, self.point_order = camera_obs, point_obs
         mf = cl.mem_flags
 
         def upload(a: np.ndarray) -> object:
@@ -75,8 +92,10 @@ class DeviceSchurStructure:
             "point_ptr": upload(point_ptr), "point_obs": upload(point_obs),
             "camera_ptr": upload(camera_ptr), "camera_obs": upload(camera_obs),
             "run_ptr": upload(run_ptr), "camera_run_ptr": upload(camera_run_ptr),
-            "obs_camera": upload(camera_index.astype(np.int32)),
-            "obs_point": upload(point_index.astype(np.int32)),
+            # The other index of each position of the camera / point ordering.
+            "camera_point": upload(point_index[camera_obs].astype(np.int32)),
+            "point_camera": upload(camera_index[point_obs].astype(np.int32)),
+            "point_pos": upload(point_pos), "zt_slot": upload(camera_pos[point_obs]),
         }
         item = self.dtype.itemsize
         nc, npt = CAMERA_SIZE * self.num_cameras, POINT_SIZE * self.num_points
@@ -84,18 +103,28 @@ class DeviceSchurStructure:
                  "linv": 9 * self.num_points, "sgp": npt, "zt": nobs * 27,
                  "u": 81 * self.num_cameras, "s": 81 * self.num_cameras,
                  "m": 81 * self.num_cameras, "b": nc, "w": npt, "dp": npt,
-                 "x": nc, "res": nc, "z": nc, "p": nc, "q": nc, "gc": nc, "gp": npt,
-                 "partial": REDUCTION_GROUPS, "scalars": 4}
+                 "x": nc, "res": nc, "z": nc, "p": nc, "q": nc, "gc": nc, "gp": npt}
+        if self.point_major_zt:
+            sizes["ztp"] = nobs * 27
         self.buffers = {name: cl.Buffer(ctx.context, mf.READ_WRITE, max(1, n) * item)
                         for name, n in sizes.items()}
         self.bad = cl.Buffer(ctx.context, mf.READ_WRITE, 4)
-        limit = min(ctx.device.max_work_group_size, self.kernels["dot_partial"]
-                    .get_work_group_info(cl.kernel_work_group_info.WORK_GROUP_SIZE, ctx.device))
+        limit = min(ctx.device.max_work_group_size, *(
+            self.kernels[name].get_work_group_info(
+                cl.kernel_work_group_info.WORK_GROUP_SIZE, ctx.device)
+            for name in ("dot_partial", "cg_update", "sum_partials")))
         self.local = min(LOCAL_SIZE, limit)
         self.reduction_size = 1 << (min(256, limit).bit_length() - 1)
         self.group = min(LOCAL_SIZE, self.reduction_size)
         self.group_scratch = cl.LocalMemory(self.group * CAMERA_SIZE * item)
-        self.scalars = np.zeros(4, dtype=self.dtype)
+        self.acc_scratch = cl.LocalMemory(self.reduction_size * self.acc_dtype.itemsize)
+        self.update_groups = max(1, -(-self.num_cameras // self.group))
+        acc_sizes = {"xy": self.num_cameras, "scalars": 4,
+                     "partial": max(REDUCTION_GROUPS, 2 * self.update_groups)}
+        self.buffers |= {name: cl.Buffer(ctx.context, mf.READ_WRITE,
+                                         max(1, n) * self.acc_dtype.itemsize)
+                         for name, n in acc_sizes.items()}
+        self.scalars = np.zeros(4, dtype=self.acc_dtype)
         # Steps whose Jacobian blocks were uploaded from the host (a diagnostic).
         self.block_uploads = 0
 
@@ -114,6 +143,17 @@ class DeviceSchurStructure:
         self.write("jp", jacobian.point_blocks)
         self.block_uploads += 1
         return self.buffers["jc"], self.buffers["jp"]
+
+    def residual(self, jacobian: BAJacobian | DeviceJacobian, residual: np.ndarray) -> object:
+        """The device buffer holding `residual`: the one `jacobian`'s evaluation left on
+        this device in this type when it is that array, else this structure's, uploaded."""
+        if (isinstance(jacobian, DeviceJacobian) and jacobian.ctx is self.ctx
+                and jacobian.dtype == self.dtype):
+            buffer = jacobian.residual_buffer(residual)
+            if buffer is not None:
+                return buffer
+        self.write("r", residual)
+        return self.buffers["r"]
 
     # -- launching ------------------------------------------------------------------------
 
@@ -163,15 +203,30 @@ class DeviceSchurStructure:
         return int(out[0])
 
     def dot(self, a: str, b: str, n: int, slot: int) -> None:
-        """scalars[slot] <- a . b on the device (read with `read_scalars`)."""
-        cl = _cl()
+        """scalars[slot] <- a . b on the device, summed in acc_real (read with
+        `read_scalars`)."""
         size, buf = self.reduction_size, self.buffers
         groups = max(1, min(REDUCTION_GROUPS, -(-n // size)))
-        scratch = cl.LocalMemory(size * self.dtype.itemsize)
         self.kernels["dot_partial"](self.queue, (groups * size,), (size,), np.int32(n),
-                                    buf[a], buf[b], buf["partial"], scratch)
-        self.kernels["dot_final"](self.queue, (size,), (size,), np.int32(groups),
-                                  buf["partial"], buf["scalars"], np.int32(slot), scratch)
+                                    buf[a], buf[b], buf["partial"], self.acc_scratch)
+        self.sum_partials("partial", groups, 1, slot)
+
+    def sum_partials(self, name: str, count: int, width: int, slot: int) -> None:
+        """scalars[slot + j] <- sum over i < count of buffers[name][width i + j], j < width."""
+        size = self.reduction_size
+        self.kernels["sum_partials"](self.queue, (size,), (size,), np.int32(count),
+                                     np.int32(width), self.buffers[name],
+                                     self.buffers["scalars"], np.int32(slot),
+                                     self.acc_scratch)
+
+    def cg_update(self, alpha: float) -> None:
+        """x += alpha p, res -= alpha q, z = M res; scalars[0:2] <- (res.res, res.z)."""
+        b = self.buffers
+        self.kernels["cg_update"](
+            self.queue, (self.update_groups * self.group,), (self.group,),
+            np.int32(self.num_cameras), self.real(alpha), b["m"], b["p"], b["q"], b["x"],
+            b["res"], b["z"], b["partial"], self.group_scratch)
+        self.sum_partials("partial", self.update_groups, 2, 0)
 
     def read_scalars(self, count: int) -> list[float]:
         """The first `count` device scalars (one small blocking transfer)."""
@@ -191,22 +246,24 @@ class DeviceSchurStep:
         nc = CAMERA_SIZE * st.num_cameras
         d2 = np.square(np.asarray(diagonal, dtype=np.float64))
         jc, jp = st.blocks(jacobian)
-        st.write("r", residual)
+        r = st.residual(jacobian, residual)
         st.write("dc2", d2[:nc])
         st.write("dp2", d2[nc:])
         b, ix = st.buffers, st.index
         st.reset_bad()
         st.run("eliminate_points", st.num_points, ix["point_ptr"], ix["point_obs"], jp,
-               b["r"], b["dp2"], b["linv"], b["sgp"], st.bad)
+               r, b["dp2"], b["linv"], b["sgp"], st.bad)
         self.num_bad_points = st.read_bad()
         self.points_ok = self.num_bad_points == 0
         if not self.points_ok:
             return
-        st.run("form_zt", st.num_observations, ix["obs_point"], jc, jp, b["linv"], b["zt"])
+        ztp = b["ztp"] if st.point_major_zt else None
+        st.run("form_zt", st.num_observations, ix["camera_obs"], ix["camera_point"],
+               ix["point_pos"], jc, jp, b["linv"], b["zt"], ztp)
         st.run_per_camera("camera_system", ix["camera_run_ptr"], ix["run_ptr"],
                           ix["camera_obs"], jc, b["zt"], b["dc2"], b["u"], b["s"])
-        st.run_per_camera("reduced_rhs", ix["camera_ptr"], ix["camera_obs"], ix["obs_point"],
-                          jc, b["r"], b["zt"], b["sgp"], b["b"])
+        st.run_per_camera("reduced_rhs", ix["camera_ptr"], ix["camera_obs"],
+                          ix["camera_point"], jc, r, b["zt"], b["sgp"], b["b"])
 
     def set_gradient(self, gradient: np.ndarray) -> None:
         """Make the system's right-hand side -gradient instead of -J^T r (the matrix is
@@ -216,8 +273,8 @@ class DeviceSchurStep:
         st.write("gc", gradient[:nc])
         st.write("gp", gradient[nc:])
         st.run("scale_point_gradient", st.num_points, b["linv"], b["gp"], b["sgp"])
-        st.run_per_camera("reduced_rhs_gradient", ix["camera_ptr"], ix["camera_obs"],
-                          ix["obs_point"], b["zt"], b["sgp"], b["gc"], b["b"])
+        st.run_per_camera("reduced_rhs_gradient", ix["camera_ptr"], ix["camera_point"],
+                          b["zt"], b["sgp"], b["gc"], b["b"])
 
     def invert_preconditioner(self) -> bool:
         """M = blockwise inverse of the Schur diagonal blocks; False if one is not SPD."""
@@ -226,13 +283,20 @@ class DeviceSchurStep:
         st.run("invert_blocks", st.num_cameras, st.buffers["s"], st.buffers["m"], st.bad)
         return st.read_bad() == 0
 
-    def apply(self, x: str, y: str) -> None:
-        """buffers[y] <- S buffers[x] (uses buffers["w"])."""
+    def point_product(self, x: str) -> None:
+        """buffers["w"] <- L_p^-1 W^T buffers[x], from the point-major Zt when there is one."""
         st, b, ix = self.st, self.st.buffers, self.st.index
-        st.run("point_product", st.num_points, ix["point_ptr"], ix["point_obs"],
-               ix["obs_camera"], b["zt"], b[x], b["w"])
-        st.run_per_camera("camera_product", ix["camera_ptr"], ix["camera_obs"],
-                          ix["obs_point"], b["zt"], b["u"], b[x], b["w"], b[y])
+        zt, slot = (b["ztp"], None) if st.point_major_zt else (b["zt"], ix["zt_slot"])
+        st.run("point_product", st.num_points, ix["point_ptr"], ix["point_camera"], slot,
+               zt, b[x], b["w"])
+
+    def apply(self, x: str, y: str) -> None:
+        """buffers[y] <- S buffers[x] (uses buffers["w"]); buffers["xy"] gets the per-camera
+        terms of x^T S x."""
+        st, b, ix = self.st, self.st.buffers, self.st.index
+        self.point_product(x)
+        st.run_per_camera("camera_product", ix["camera_ptr"], ix["camera_point"], b["zt"],
+                          b["u"], b[x], b["w"], b[y], b["xy"])
 
     def precondition(self, r: str, z: str) -> None:
         """buffers[z] <- M buffers[r]."""
@@ -242,9 +306,8 @@ class DeviceSchurStep:
 
     def back_substitute(self, x: str = "x") -> np.ndarray:
         """The full step [d_c, d_p] on the host, d_p = V^-1 (-g_p - W^T d_c)."""
-        st, b, ix = self.st, self.st.buffers, self.st.index
-        st.run("point_product", st.num_points, ix["point_ptr"], ix["point_obs"],
-               ix["obs_camera"], b["zt"], b[x], b["w"])
+        st, b = self.st, self.st.buffers
+        self.point_product(x)
         st.run("back_substitute", st.num_points, b["linv"], b["w"], b["sgp"], b["dp"])
         nc, npt = CAMERA_SIZE * st.num_cameras, POINT_SIZE * st.num_points
         return np.concatenate([st.read(x, (nc,)), st.read("dp", (npt,))])
@@ -255,8 +318,20 @@ class DeviceSchurStep:
         return self.st.read("linv", (self.st.num_points, 3, 3))
 
     def zt_host(self) -> np.ndarray:
-        """Zt in observation order (nobs x 3 x 9)."""
-        return self.st.read("zt", (self.st.num_observations, POINT_SIZE, CAMERA_SIZE))
+        """Zt in observation order (nobs x 3 x 9), from the camera-major device copy."""
+        st = self.st
+        out = np.empty((st.num_observations, POINT_SIZE, CAMERA_SIZE), st.dtype)
+        out[st.camera_obs] = st.read("zt", out.shape)
+        return out
+
+    def point_major_zt_host(self) -> np.ndarray | None:
+        """The point-major device copy of Zt in observation order, if there is one."""
+        st = self.st
+        if not st.point_major_zt:
+            return None
+        out = np.empty((st.num_observations, POINT_SIZE, CAMERA_SIZE), st.dtype)
+        out[st.point_order] = st.read("ztp", out.shape)
+        return out
 
     def camera_hessian_host(self) -> np.ndarray:
         return self.st.read("u", (self.st.num_cameras, 81))

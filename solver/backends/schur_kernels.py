@@ -8,14 +8,16 @@ inverses of S_cc, back-substitution, and the sums over a camera's observations o
 and the reduced right-hand side (S_cc and -g_c + W V^-1 g_p cancel), whose per-observation
 terms are formed in `real`. On Ladybug in float32, all-float code is 1e-4 .. 1e-3 off;
 this is within 1e-5 of a float64 evaluation of the same inputs at every stage
-(tests/test_opencl.py). The CG iterations' kernels (products, updates, dots) compute in
-`real`. Layout (row-major):
+(tests/test_opencl.py). The CG iterations' products and updates compute in `real`; their
+dot products sum in `acc_real` (as numpy's float64 sums; it costs nothing measurable).
+Layout (row-major):
 jc = nobs x 2 x 9, jp = nobs x 2 x 3, r = nobs x 2 in observation order; linv = points x 3 x 3
-(L_p^-1 with V_p + D_p^2 = L_p L_p^T), zt = nobs x 3 x 9 (Zt_k = L_p^-1 Jp_k^T Jc_k);
-u and m = cameras x 9 x 9. Sums over a point's or a camera's observations are segmented
-reductions over precomputed orderings (point_ptr/point_obs, camera_ptr/camera_obs, the
-latter sorted by point within each camera), so no kernel needs float atomics and results
-do not depend on scheduling.
+(L_p^-1 with V_p + D_p^2 = L_p L_p^T); zt = nobs x 3 x 9 (Zt_k = L_p^-1 Jp_k^T Jc_k) in the
+camera ordering, so the camera-side kernels stream it, and optionally ztp, the same in the
+point ordering, for point_product; u and m = cameras x 9 x 9. Sums over a point's or a
+camera's observations are segmented reductions over precomputed orderings
+(point_ptr/point_obs, camera_ptr/camera_obs, the latter sorted by point within each
+camera), so no kernel needs float atomics and results do not depend on scheduling.
 """
 
 SCHUR_PCG_SOURCE = r"""
@@ -73,14 +75,18 @@ __kernel void eliminate_points(
         atomic_inc(bad);
 }
 
-/* Per observation: Zt_k = L_p^-1 Jp_k^T Jc_k (3 x 9). */
+/* Per position t of the camera ordering, k = camera_obs[t]: Zt_k = L_p^-1 Jp_k^T Jc_k
+   (3 x 9) into zt at t (camera-major) and, when ztp is given, into ztp at k's position
+   in the point ordering (point-major), so each product streams its own copy. */
 __kernel void form_zt(
-    const int num_obs, __global const int *obs_point, __global const real *jc,
-    __global const real *jp, __global const real *linv, __global real *zt)
+    const int num_obs, __global const int *camera_obs, __global const int *camera_point,
+    __global const int *point_pos, __global const real *jc, __global const real *jp,
+    __global const real *linv, __global real *zt, __global real *ztp)
 {
-    int k = get_global_id(0);
-    if (k >= num_obs) return;
-    __global const real *l = linv + 9 * (long)obs_point[k];
+    int t = get_global_id(0);
+    if (t >= num_obs) return;
+    long k = camera_obs[t];
+    __global const real *l = linv + 9 * (long)camera_point[t];
     __global const real *a = jp + 6 * (long)k;
     __global const real *c = jc + 18 * (long)k;
     real b[6];   /* B = L^-1 Jp^T, 3 x 2 */
@@ -88,10 +94,14 @@ __kernel void form_zt(
         b[2 * i] = l[3 * i] * a[0] + l[3 * i + 1] * a[1] + l[3 * i + 2] * a[2];
         b[2 * i + 1] = l[3 * i] * a[3] + l[3 * i + 1] * a[4] + l[3 * i + 2] * a[5];
     }
-    __global real *z = zt + 27 * (long)k;
+    __global real *z = zt + 27 * (long)t;
+    __global real *zp = ztp ? ztp + 27 * (long)point_pos[k] : z;
     for (int i = 0; i < 3; ++i)
-        for (int j = 0; j < CS; ++j)
-            z[CS * i + j] = b[2 * i] * c[j] + b[2 * i + 1] * c[CS + j];
+        for (int j = 0; j < CS; ++j) {
+            real v = b[2 * i] * c[j] + b[2 * i + 1] * c[CS + j];
+            z[CS * i + j] = v;
+            zp[CS * i + j] = v;
+        }
 }
 
 /* Work-group sum of each item's v[0..width): the sums end in scratch[0..width).
@@ -151,7 +161,7 @@ __kernel void camera_system(
         for (int t = run_ptr[q]; t < run_ptr[q + 1]; ++t) {
             long k = camera_obs[t];
             __global const real *a = jc + 18 * k;
-            __global const real *z = zt + 27 * k;
+            __global const real *z = zt + 27 * (long)t;
             for (int e = 0; e < 27; ++e) zs[e] += z[e];
             int e = 0;
             for (int i = 0; i < CS; ++i)
@@ -183,7 +193,7 @@ __kernel void camera_system(
    their sum (which cancels) in acc_real. */
 __kernel void reduced_rhs(
     __global const int *camera_ptr, __global const int *camera_obs,
-    __global const int *obs_point, __global const real *jc, __global const real *r,
+    __global const int *camera_point, __global const real *jc, __global const real *r,
     __global const real *zt, __global const real *sgp, __global real *b,
     __local real *scratch)
 {
@@ -191,8 +201,8 @@ __kernel void reduced_rhs(
     acc_real acc[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
     for (int t = camera_ptr[c] + lid; t < camera_ptr[c + 1]; t += size) {
         long k = camera_obs[t];
-        __global const real *z = zt + 27 * k;
-        __global const real *g = sgp + 3 * (long)obs_point[k];
+        __global const real *z = zt + 27 * (long)t;
+        __global const real *g = sgp + 3 * (long)camera_point[t];
         __global const real *a = jc + 18 * k;
         real r0 = r[2 * k], r1 = r[2 * k + 1];
         for (int i = 0; i < CS; ++i)
@@ -221,16 +231,15 @@ __kernel void scale_point_gradient(
 
 /* One work-group per camera: b_c = sum_k Zt_k^T L_p^-1 g_p - g_c for a given gradient. */
 __kernel void reduced_rhs_gradient(
-    __global const int *camera_ptr, __global const int *camera_obs,
-    __global const int *obs_point, __global const real *zt, __global const real *sgp,
+    __global const int *camera_ptr, __global const int *camera_point,
+    __global const real *zt, __global const real *sgp,
     __global const real *gc, __global real *b, __local real *scratch)
 {
     int c = get_group_id(0), lid = get_local_id(0), size = get_local_size(0);
     acc_real acc[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
     for (int t = camera_ptr[c] + lid; t < camera_ptr[c + 1]; t += size) {
-        long k = camera_obs[t];
-        __global const real *z = zt + 27 * k;
-        __global const real *g = sgp + 3 * (long)obs_point[k];
+        __global const real *z = zt + 27 * (long)t;
+        __global const real *g = sgp + 3 * (long)camera_point[t];
         for (int i = 0; i < CS; ++i)
             acc[i] += z[i] * g[0] + z[CS + i] * g[1] + z[2 * CS + i] * g[2];
     }
@@ -278,19 +287,20 @@ __kernel void invert_blocks(
     if (!ok) atomic_inc(bad);
 }
 
-/* Per point: w_p = sum_k Zt_k x_c(k) = L_p^-1 (W^T x)_p. */
+/* Per point: w_p = sum_k Zt_k x_c(k) = L_p^-1 (W^T x)_p, over the positions t of the point
+   ordering: Zt at zt_slot[t] of the camera-major zt, or at t of a point-major copy
+   (zt_slot null). */
 __kernel void point_product(
-    const int num_points, __global const int *point_ptr, __global const int *point_obs,
-    __global const int *obs_camera, __global const real *zt, __global const real *x,
+    const int num_points, __global const int *point_ptr, __global const int *point_camera,
+    __global const int *zt_slot, __global const real *zt, __global const real *x,
     __global real *w)
 {
     int p = get_global_id(0);
     if (p >= num_points) return;
     real a0 = 0, a1 = 0, a2 = 0;
     for (int t = point_ptr[p]; t < point_ptr[p + 1]; ++t) {
-        long k = point_obs[t];
-        __global const real *z = zt + 27 * k;
-        __global const real *xc = x + CS * (long)obs_camera[k];
+        __global const real *z = zt + 27 * (long)(zt_slot ? zt_slot[t] : t);
+        __global const real *xc = x + CS * (long)point_camera[t];
         for (int j = 0; j < CS; ++j) {
             a0 += z[j] * xc[j];
             a1 += z[CS + j] * xc[j];
@@ -302,30 +312,38 @@ __kernel void point_product(
     w[3 * (long)p + 2] = a2;
 }
 
-/* One work-group per camera: y = (U + D^2) x - sum_k Zt_k^T w_p(k). */
+/* One work-group per camera: y = (U + D^2) x - sum_k Zt_k^T w_p(k), Zt camera-major, and
+   xy[c] = x_c . y_c (acc_real), the camera's share of CG's p^T S p. */
 __kernel void camera_product(
-    __global const int *camera_ptr, __global const int *camera_obs,
-    __global const int *obs_point, __global const real *zt, __global const real *u,
-    __global const real *x, __global const real *w, __global real *y,
+    __global const int *camera_ptr, __global const int *camera_point,
+    __global const real *zt, __global const real *u, __global const real *x,
+    __global const real *w, __global real *y, __global acc_real *xy,
     __local real *scratch)
 {
     int c = get_group_id(0), lid = get_local_id(0), size = get_local_size(0);
     real acc[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
     for (int t = camera_ptr[c] + lid; t < camera_ptr[c + 1]; t += size) {
-        long k = camera_obs[t];
-        __global const real *z = zt + 27 * k;
-        __global const real *wp = w + 3 * (long)obs_point[k];
+        __global const real *z = zt + 27 * (long)t;
+        __global const real *wp = w + 3 * (long)camera_point[t];
         real w0 = wp[0], w1 = wp[1], w2 = wp[2];
         for (int i = 0; i < CS; ++i)
             acc[i] += z[i] * w0 + z[CS + i] * w1 + z[2 * CS + i] * w2;
     }
     group_sum(scratch, acc, CS);
+    __global const real *xc = x + CS * (long)c;
     if (lid < CS) {
         __global const real *uc = u + 81 * (long)c + CS * lid;
-        __global const real *xc = x + CS * (long)c;
         real hx = 0;
         for (int j = 0; j < CS; ++j) hx += uc[j] * xc[j];
-        y[CS * (long)c + lid] = hx - scratch[lid];
+        real yi = hx - scratch[lid];
+        y[CS * (long)c + lid] = yi;
+        scratch[lid] = yi;
+    }
+    barrier(CLK_LOCAL_MEM_FENCE);
+    if (lid == 0) {
+        acc_real d = 0;
+        for (int j = 0; j < CS; ++j) d += (acc_real)xc[j] * scratch[j];
+        xy[c] = d;
     }
 }
 
@@ -359,14 +377,38 @@ __kernel void back_substitute(
     dp[3 * (long)p + 2] = -(l[8] * y2);
 }
 
-/* x += alpha p; r -= alpha q. */
-__kernel void update_xr(const int n, const real alpha, __global const real *p,
-                        __global const real *q, __global real *x, __global real *r)
+/* One CG iteration's updates, per camera c: x += alpha p, r -= alpha q, z = M r, and
+   the work-group's sums of r.r and r.z (acc_real) into partial[2 g], partial[2 g + 1]
+   (one launch instead of an update, the preconditioner and two dot products). */
+__kernel void cg_update(
+    const int num_cameras, const real alpha, __global const real *m,
+    __global const real *p, __global const real *q, __global real *x, __global real *r,
+    __global real *z, __global acc_real *partial, __local real *scratch)
 {
-    int i = get_global_id(0);
-    if (i >= n) return;
-    x[i] += alpha * p[i];
-    r[i] -= alpha * q[i];
+    int c = get_global_id(0);
+    acc_real v[2] = {0, 0};
+    if (c < num_cameras) {
+        long o = CS * (long)c;
+        real rc[9];
+        for (int i = 0; i < CS; ++i) {
+            x[o + i] += alpha * p[o + i];
+            rc[i] = r[o + i] - alpha * q[o + i];
+            r[o + i] = rc[i];
+        }
+        __global const real *mc = m + 81 * (long)c;
+        for (int i = 0; i < CS; ++i) {
+            real zi = 0;
+            for (int j = 0; j < CS; ++j) zi += mc[CS * i + j] * rc[j];
+            z[o + i] = zi;
+            v[0] += (acc_real)rc[i] * rc[i];
+            v[1] += (acc_real)rc[i] * zi;
+        }
+    }
+    group_sum_acc(scratch, v, 2);
+    if (get_local_id(0) == 0) {
+        partial[2 * get_group_id(0)] = v[0];
+        partial[2 * get_group_id(0) + 1] = v[1];
+    }
 }
 
 /* p = z + beta p. */
@@ -378,13 +420,15 @@ __kernel void update_p(const int n, const real beta, __global const real *z,
     p[i] = z[i] + beta * p[i];
 }
 
-/* First stage of a dot product: one partial sum per work-group (size a power of two). */
+/* First stage of a dot product: one acc_real partial sum per work-group (size a power
+   of two). */
 __kernel void dot_partial(const int n, __global const real *a, __global const real *b,
-                          __global real *partial, __local real *scratch)
+                          __global acc_real *partial, __local acc_real *scratch)
 {
     int lid = get_local_id(0), size = get_local_size(0);
-    real acc = 0;
-    for (int i = get_global_id(0); i < n; i += get_global_size(0)) acc += a[i] * b[i];
+    acc_real acc = 0;
+    for (int i = get_global_id(0); i < n; i += get_global_size(0))
+        acc += (acc_real)a[i] * b[i];
     scratch[lid] = acc;
     barrier(CLK_LOCAL_MEM_FENCE);
     for (int step = size / 2; step > 0; step /= 2) {
@@ -394,19 +438,24 @@ __kernel void dot_partial(const int n, __global const real *a, __global const re
     if (lid == 0) partial[get_group_id(0)] = scratch[0];
 }
 
-/* Second stage, one work-group: out[slot] = sum of the partials. */
-__kernel void dot_final(const int count, __global const real *partial, __global real *out,
-                        const int slot, __local real *scratch)
+/* Second stage, one work-group: out[slot + j] = sum over i < count of partial[width i + j],
+   for j < width. */
+__kernel void sum_partials(const int count, const int width,
+                           __global const acc_real *partial, __global acc_real *out,
+                           const int slot, __local acc_real *scratch)
 {
     int lid = get_local_id(0), size = get_local_size(0);
-    real acc = 0;
-    for (int i = lid; i < count; i += size) acc += partial[i];
-    scratch[lid] = acc;
-    barrier(CLK_LOCAL_MEM_FENCE);
-    for (int step = size / 2; step > 0; step /= 2) {
-        if (lid < step) scratch[lid] += scratch[lid + step];
+    for (int j = 0; j < width; ++j) {
+        acc_real acc = 0;
+        for (int i = lid; i < count; i += size) acc += partial[width * i + j];
         barrier(CLK_LOCAL_MEM_FENCE);
+        scratch[lid] = acc;
+        barrier(CLK_LOCAL_MEM_FENCE);
+        for (int step = size / 2; step > 0; step /= 2) {
+            if (lid < step) scratch[lid] += scratch[lid + step];
+            barrier(CLK_LOCAL_MEM_FENCE);
+        }
+        if (lid == 0) out[slot + j] = scratch[0];
     }
-    if (lid == 0) out[slot] = scratch[0];
 }
 """

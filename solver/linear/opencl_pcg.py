@@ -1,13 +1,15 @@
 """`pcg` on an OpenCL device: the implicit-Schur PCG of `pcg.py`, every vector on the device.
 
-Per LM step the residuals and damping are uploaded once, and the Jacobian blocks only
-when they are on the host (a `BAJacobian`; the OpenCL evaluator's `DeviceJacobian` is
-read in place); the point elimination, Zt, U + D^2, the Schur-Jacobi preconditioner and
-the reduced right-hand side are built by kernels (`solver.backends.opencl_schur`); each
-CG iteration is the S product, the preconditioner, the vector updates and dot products on
-the device, with only three scalars read back. Same stopping rule as the numpy pcg:
-|S x - b| <= eta |b| after at least min_linear_iterations, or max_linear_iterations. The
-arithmetic type is the Jacobian's (float64 needs cl_khr_fp64).
+Per LM step the damping is uploaded once, and the residual and Jacobian blocks only when
+they are on the host (a `BAJacobian`; the OpenCL evaluator's `DeviceJacobian` and the
+residual it attached are read in place); the point elimination, Zt, U + D^2, the Schur-
+Jacobi preconditioner and the reduced right-hand side are built by kernels
+(`solver.backends.opencl_schur`); each CG iteration is five kernel launches (the point and
+camera products, the latter also giving p^T S p by camera; one fused update of x, r, z = M
+r with r.r and r.z; the p update) and two sums of partials, with three scalars read back;
+dot products sum in acc_real. Same stopping rule as the numpy pcg: |S x - b| <= eta |b|
+after at least min_linear_iterations, or max_linear_iterations. The arithmetic type is the
+Jacobian's (float64 needs cl_khr_fp64).
 """
 
 from __future__ import annotations
@@ -106,15 +108,11 @@ class OpenCLSchurPCGSolver:
         rz = st.read_scalars(1)[0]
         for iteration in range(1, self.max_iterations + 1):
             step.apply("p", "q")
-            st.dot("p", "q", n, 0)
+            st.sum_partials("xy", st.num_cameras, 1, 0)
             pq = st.read_scalars(1)[0]
             if not pq > 0 or not math.isfinite(pq):
                 return False, iteration, "S is not positive definite (p^T S p <= 0 in CG)"
-            st.run("update_xr", n, st.real(rz / pq), st.buffers["p"], st.buffers["q"],
-                   st.buffers["x"], st.buffers["res"])
-            step.precondition("res", "z")
-            st.dot("res", "res", n, 0)
-            st.dot("res", "z", n, 1)
+            st.cg_update(rz / pq)
             rr, rz_new = st.read_scalars(2)
             r_norm = math.sqrt(max(rr, 0.0))
             self.relative_residual = r_norm / b_norm
@@ -130,7 +128,8 @@ class MixedPrecisionPCGSolver(OpenCLSchurPCGSolver):
     """float32 Schur/PCG on the device for a float64 Jacobian, refined in float64.
 
     The Jacobian, Schur products and CG run in float32 (a `DeviceJacobian` is converted
-    by a kernel, a host `BAJacobian` copied on the host); the step is then checked in
+    by a kernel, with its residual; a host `BAJacobian` copied on the host into the same
+    arrays every step); the step is then checked in
     float64 against the full normal equations, (J^T J + D^2) d = -J^T r (by the
     Jacobian's own products: kernels for a DeviceJacobian), and
     corrected by float32 solves of the same system with the float64 residual as
@@ -141,6 +140,7 @@ class MixedPrecisionPCGSolver(OpenCLSchurPCGSolver):
     """
 
     max_refinements = 4
+    _single_host: BAJacobian | None = None
 
     @property
     def device_dtype(self) -> np.dtype:
@@ -152,8 +152,10 @@ class MixedPrecisionPCGSolver(OpenCLSchurPCGSolver):
         eta = self.options.eta if eta is None else eta
         t0 = time.perf_counter()
         zero = np.zeros(jacobian.shape[1], np.float64)
-        single = (jacobian.single_precision() if isinstance(jacobian, DeviceJacobian)
-                  else single_precision_copy(jacobian))
+        if isinstance(jacobian, DeviceJacobian):
+            single = jacobian.single_precision()
+        else:   # the float32 host copy's arrays are reused from step to step
+            single = self._single_host = single_precision_copy(jacobian, into=self._single_host)
         step = self._prepare(single, residual, diagonal, zero, " (float32)")
         if isinstance(step, StepResult):
             return step
