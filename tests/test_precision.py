@@ -205,8 +205,9 @@ def test_float32_cg_alone_misses_a_tight_forcing_tolerance(name):
 
 
 def test_single_precision_copy_reuses_the_previous_copy():
-    """Each mixed step writes the float32 blocks into the previous step's arrays."""
-    evaluator, jacobian, residual, diagonal, _ = linearization("trafalgar")
+    """The OpenCL mixed solver's host Jacobians: each step's float32 blocks are written into
+    the previous step's arrays."""
+    _, jacobian, _, _, _ = linearization("trafalgar")
     first = single_precision_copy(jacobian)
     camera_blocks = first.camera_blocks
     jacobian.scale_columns(np.full(jacobian.shape[1], 2.0))
@@ -216,11 +217,17 @@ def test_single_precision_copy_reuses_the_previous_copy():
     assert np.array_equal(again.point_blocks, jacobian.point_blocks.astype(np.float32))
     other = linearization("trafalgar")[1]  # another evaluator: not the same observations
     assert single_precision_copy(other, first) is not first
-    # A solver's consecutive steps share one copy.
+
+
+def test_mixed_step_streams_float32_from_the_float64_jacobian():
+    """The CPU mixed solver makes no float32 copy of J: its Schur step reads the float64
+    blocks and writes float32 Zt, U + D^2, right-hand side and preconditioner."""
+    evaluator, jacobian, residual, diagonal, _ = linearization("trafalgar")
     solver = MixedImplicitSchurPCGSolver(evaluator.camera_index, evaluator.point_index,
                                          evaluator.num_cameras, evaluator.num_points,
                                          SolverOptions(linear_solver="pcg"))
-    solver.solve(jacobian, residual, diagonal, 0.1)
-    copy = solver._single
-    assert solver.solve(jacobian, residual, diagonal, 0.1).success
-    assert solver._single is copy
+    prepared = solver._prepare(jacobian, residual, diagonal, np.zeros(0), "", np.float32)
+    step, preconditioner, operator = prepared
+    assert step.jacobian is jacobian and jacobian.dtype == np.float64
+    assert step.zt.dtype == step.rhs.dtype == preconditioner.dtype == np.float32
+    assert operator.dtype == np.float32

@@ -249,6 +249,46 @@ def test_float32_step_is_the_rounded_float64_elimination(ladybug) -> None:
             1e-6 if name == "zt" else 1e-7), name
 
 
+def test_float32_step_from_float64_blocks(ladybug) -> None:
+    """A float32 step of the float64 Jacobian (`mixed` pcg, no float32 copy of J): L_p^-1,
+    L_p^-1 g_p and b are the float64 step's, rounded (exactly); U + D^2 within float32
+    rounding of it; Zt within 1e-6, as for float32 inputs. The step of the rounded blocks
+    (what a float32 copy of J gave) is within 2e-6 of it (6e-7 measured), and S x agrees
+    to float32 products (FLOAT32_BOUNDS in test_opencl)."""
+    jac, residual, diagonal, _ = ladybug
+    structure = SchurStructure(jac.camera_index, jac.point_index, jac.num_cameras,
+                               jac.num_points, pairs=False)
+    double = SchurStep(structure, jac, residual, diagonal)
+    reference = {name: getattr(double, name).copy()
+                 for name in ("point_inverse", "scaled_gp", "rhs", "zt")}
+    reference["camera_hessian"] = double.camera_hessian()
+    mixed = SchurStep(structure, jac, residual, diagonal, np.float32)
+    single = SchurStep(SchurStructure(jac.camera_index, jac.point_index, jac.num_cameras,
+                                      jac.num_points, pairs=False),
+                       cast(jac, np.float32), residual.astype(np.float32),
+                       diagonal.astype(np.float32))
+    assert mixed.points_ok and mixed.dtype == np.float32
+    values = {name: getattr(mixed, name) for name in ("point_inverse", "scaled_gp", "rhs",
+                                                      "zt")}
+    values["camera_hessian"] = mixed.camera_hessian()
+    for name in ("point_inverse", "scaled_gp", "rhs"):
+        assert values[name].dtype == np.float32, name
+        assert np.array_equal(values[name], reference[name].astype(np.float32)), name
+    assert relative_error(values["zt"].astype(np.float64), reference["zt"]) < 1e-6
+    assert relative_error(values["camera_hessian"].astype(np.float64),
+                          reference["camera_hessian"]) < 1e-7
+    single_values = {name: getattr(single, name) for name in values if name != "camera_hessian"}
+    single_values["camera_hessian"] = single.camera_hessian()
+    for name, value in values.items():
+        assert relative_error(value.astype(np.float64),
+                              single_values[name].astype(np.float64)) < 2e-6, name
+    x = np.random.default_rng(5).standard_normal(9 * jac.num_cameras).astype(np.float32)
+    product = mixed.reduced_operator(values["camera_hessian"]).matvec(x)
+    assert product.dtype == np.float32
+    assert relative_error(product.astype(np.float64), single.reduced_operator(
+        single_values["camera_hessian"]).matvec(x).astype(np.float64)) < 2e-5
+
+
 def test_structure_pattern_counts() -> None:
     """Two cameras sharing one point: blocks (0,0), (1,1), (1,0); pairs 3; 1 pair only
     on the diagonal-only structure per observation."""
@@ -361,6 +401,13 @@ def test_implicit_schur_products_match_the_dense_reduced_system(layout, duplicat
     zp = step.zp.toarray()
     assert relative_error(operator.camera_sums(y), zp.T @ y) < 1e-12
     assert relative_error(operator.point_sums(x), zp @ x) < 1e-12
+    # The back-substitution through the operator's point sums is the BSR one.
+    assert relative_error(step.back_substitute(x, operator), step.back_substitute(x)) < 1e-12
+    # A float32 step of the float64 blocks: U + D^2 rounded (cast while gathered).
+    single = schur.SchurStep(structure, jac, residual, diagonal, np.float32)
+    hessian = single.camera_hessian()
+    assert hessian.dtype == np.float32
+    assert relative_error(hessian.astype(np.float64), step.camera_hessian()) < 1e-6
 
 
 def test_pcg_steps_agree_across_product_layouts(ladybug, monkeypatch) -> None:

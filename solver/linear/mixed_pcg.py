@@ -1,8 +1,10 @@
 """`pcg` in mixed precision on the CPU: float32 Schur and PCG, the step refined in float64.
 
-The LM driver hands a float64 Jacobian and residual. A float32 copy of the Jacobian blocks
-feeds the point elimination, the implicit Schur product and the Schur-Jacobi preconditioner
-(half the bytes moved per CG iteration); CG runs in float32 to the forcing tolerance. The
+The LM driver hands a float64 Jacobian and residual. The point elimination reads the
+float64 blocks and writes a float32 step (`SchurStep` with dtype float32: Zt, U + D^2, the
+reduced right-hand side), which feeds the implicit Schur product and the Schur-Jacobi
+preconditioner (half the bytes moved per CG iteration); no float32 copy of J is made. CG
+runs in float32 to the forcing tolerance. The
 step is then checked in float64 against the full normal equations,
 (J^T J + D^2) d = -J^T r, and corrected by float32 solves of the same system with the
 float64 defect as right-hand side (iterative refinement) until |defect| <= eta |b|, b the
@@ -20,12 +22,14 @@ import numpy as np
 from ..jacobian import BAJacobian
 from ..options import SolverOptions
 from .base import StepResult
+from .blas import single_threaded_blas
 from .pcg import ImplicitSchurPCGSolver
 from .schur import CAMERA_SIZE, POINT_SIZE, ImplicitSchurOperator, SchurStep
 
 
 def single_precision_copy(jacobian: BAJacobian, into: BAJacobian | None = None) -> BAJacobian:
-    """The same Jacobian with float32 copies of its blocks (structure shared).
+    """The same Jacobian with float32 copies of its blocks (structure shared), for the
+    OpenCL mixed solver's host Jacobians.
 
     With `into` (an earlier copy of a Jacobian of the same problem) the blocks are written
     into its arrays, and it is returned: no fresh 100 MB allocation (and page faults) per
@@ -45,7 +49,9 @@ def normal_equations_defect(jacobian: BAJacobian, residual: np.ndarray, d2: np.n
                             step: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(-J^T r - (J^T J + D^2) step, J step), in the Jacobian's precision (float64 here).
 
-    Written -J^T (r + J step) - D^2 step: one product with J and one with J^T.
+    Written -J^T (r + J step) - D^2 step: one product with J and one with J^T (a fused
+    single pass over the blocks measured no faster: the per-observation einsums, not the
+    memory traffic, take most of the ~120 ms on 10^6 observations).
     """
     jd = jacobian.matvec(step)
     return -jacobian.rmatvec(residual + jd) - d2 * step, jd
@@ -60,7 +66,6 @@ class MixedImplicitSchurPCGSolver(ImplicitSchurPCGSolver):
                  num_points: int, options: SolverOptions) -> None:
         super().__init__(camera_index, point_index, num_cameras, num_points, options)
         self.rhs_norm = float("nan")
-        self._single: BAJacobian | None = None
 
     def solve(self, jacobian: BAJacobian, residual: np.ndarray, diagonal: np.ndarray,
               eta: float | None = None) -> StepResult:
@@ -68,8 +73,8 @@ class MixedImplicitSchurPCGSolver(ImplicitSchurPCGSolver):
         eta = self.options.eta if eta is None else eta
         t0 = time.perf_counter()
         zero = np.zeros(jacobian.shape[1], np.float64)
-        self._single = single_precision_copy(jacobian, self._single)
-        prepared = self._prepare(self._single, residual, diagonal, zero, " (float32)")
+        prepared = self._prepare(jacobian, residual, diagonal, zero, " (float32)",
+                                 np.float32)
         if isinstance(prepared, StepResult):
             return prepared
         step, preconditioner, operator = prepared
@@ -78,7 +83,8 @@ class MixedImplicitSchurPCGSolver(ImplicitSchurPCGSolver):
         if camera_step is None:
             return StepResult(zero, iterations=iterations, success=False, message=message)
         b_norm = self.rhs_norm = float(np.linalg.norm(step.rhs.astype(np.float64)))
-        d = step.back_substitute(camera_step).astype(np.float64)
+        with single_threaded_blas():
+            d = step.back_substitute(camera_step, operator).astype(np.float64)
         r64 = np.asarray(residual, np.float64)
         d2 = np.square(np.asarray(diagonal, np.float64))
         refinements = 0
@@ -96,7 +102,8 @@ class MixedImplicitSchurPCGSolver(ImplicitSchurPCGSolver):
             iterations += more
             if correction is None:
                 return StepResult(zero, iterations=iterations, success=False, message=message)
-            d += step.back_substitute(correction)
+            with single_threaded_blas():
+                d += step.back_substitute(correction, operator)
         self.timings = {"build_s": t1 - t0, "cg": t2 - t1,
                         "refine": time.perf_counter() - t2, "refinements": refinements}
         state = "converged" if defect_norm <= eta * b_norm else (

@@ -75,16 +75,18 @@ class ImplicitSchurPCGSolver:
         if camera_step is None:
             self.timings = {"build_s": t1 - t0, "cg": t2 - t1}
             return StepResult(zero, iterations=iterations, success=False, message=message)
-        full = step.back_substitute(camera_step)
+        with single_threaded_blas():
+            full = step.back_substitute(camera_step, operator)
         self.timings = {"build_s": t1 - t0, "cg": t2 - t1,
                         "back_substitute": time.perf_counter() - t2}
         return StepResult(full, iterations=iterations, message=message)
 
     def _prepare(self, jacobian: BAJacobian, residual: np.ndarray, diagonal: np.ndarray,
-                 zero: np.ndarray, note: str = ""
+                 zero: np.ndarray, note: str = "", dtype: np.dtype | None = None
                  ) -> tuple[SchurStep, np.ndarray, ImplicitSchurOperator] | StepResult:
-        """(Schur step, preconditioner, implicit S) for one LM step, or the failed result."""
-        step = SchurStep(self.structure, jacobian, residual, diagonal)
+        """(Schur step, preconditioner, implicit S) for one LM step, or the failed result;
+        `dtype` is the step's (`SchurStep`), the Jacobian's by default."""
+        step = SchurStep(self.structure, jacobian, residual, diagonal, dtype)
         if not step.points_ok:
             return StepResult(zero, success=False, message=f"{step.num_bad_points} point "
                               f"blocks of J^T J + D^2 are not positive definite{note}")

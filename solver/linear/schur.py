@@ -25,6 +25,14 @@ from ..jacobian import CAMERA_SIZE, POINT_SIZE, BAJacobian
 BLOCK = CAMERA_SIZE * CAMERA_SIZE
 DEFAULT_CHUNK = 1 << 13
 OBSERVATION_CHUNK = 1 << 13
+# From this many observations per camera on average, `ImplicitSchurOperator` multiplies by
+# Zt camera by camera (`CameraMajorZ`) and `SchurStep.camera_hessian` sums U by one Gram
+# product per camera; with fewer, the BLAS calls per camera cost more than they save and
+# BSR products (`BlockSparseZ`) and the `PairReducer` are used. Measured on 3e5
+# observations: camera-major is faster from ~50 per camera in float32, ~150 in float64.
+CAMERA_MAJOR_MIN_OBSERVATIONS = 100
+
+
 def summation_matrix(index: np.ndarray, n: int, dtype: np.dtype) -> sp.csr_matrix:
     """R (n x len(index)) with R[index[k], k] = 1: R @ values sums rows of values by index."""
     order = np.argsort(index, kind="stable").astype(np.int32)
@@ -42,6 +50,8 @@ class PairReducer:
     summing happens inside matmul rather than over 81-wide per-pair products. A chunk of
     units covers a contiguous range of targets; its unit sums are added into that range by
     a sparse matrix of ones. Padding slots gather item 0 and are zeroed after the gather.
+    Items are gathered into buffers of the output's dtype (so float64 items can feed a
+    float32 sum without a whole copy), and once when every pair is (a, a).
     """
 
     def __init__(self, left: np.ndarray, right: np.ndarray, target: np.ndarray,
@@ -63,6 +73,7 @@ class PairReducer:
         self.right = np.zeros(slots, dtype=np.int32)
         self.left[slot] = left
         self.right[slot] = right
+        self.symmetric = bool(np.array_equal(left, right))
         is_pad = np.ones(slots, dtype=bool)
         is_pad[slot] = False
         unit_target = np.repeat(np.arange(num_targets), units)
@@ -94,17 +105,20 @@ class PairReducer:
                    sign: float = 1.0) -> None:
         """out[t] += sign * sum over pairs of target t of x_left[a]^T x_right[b].
 
-        x_left, x_right: items x q x 9 (contiguous); out: num_targets x 81.
+        x_left, x_right: items x q x 9 (contiguous); out: num_targets x 81, whose dtype the
+        products are formed in.
         """
         q = x_left.shape[1]
-        a_buf, b_buf, p_buf, ones, cols = self._buffers_for(x_left.dtype, q)
+        a_buf, b_buf, p_buf, ones, cols = self._buffers_for(out.dtype, q)
+        same = self.symmetric and x_left is x_right
         unit = self.unit
         for u0, u1, t0, nloc, indptr, pads in self._chunks:
             nu, s, e = u1 - u0, u0 * unit, u1 * unit
             # mode="wrap": with out= and the default mode numpy buffers the gather (2x).
             a = np.take(x_left, self.left[s:e], axis=0, out=a_buf[:e - s], mode="wrap")
-            b = np.take(x_right, self.right[s:e], axis=0, out=b_buf[:e - s], mode="wrap")
             a[pads] = 0
+            b = a if same else np.take(x_right, self.right[s:e], axis=0, out=b_buf[:e - s],
+                                       mode="wrap")
             p = np.matmul(a.reshape(nu, unit * q, CAMERA_SIZE).transpose(0, 2, 1),
                           b.reshape(nu, unit * q, CAMERA_SIZE), out=p_buf[:nu])
             reduce = sp.csr_matrix((ones[:nu], cols[:nu], indptr), shape=(nloc, nu))
@@ -173,6 +187,11 @@ class SchurStructure:
         self.camera_indptr = np.zeros(self.num_cameras + 1, dtype=np.int32)
         np.cumsum(np.bincount(self.camera_index, minlength=self.num_cameras),
                   out=self.camera_indptr[1:])
+        self.camera_major_products = (self.num_observations
+                                      >= CAMERA_MAJOR_MIN_OBSERVATIONS * max(self.num_cameras, 1))
+        # Observations (in the Jacobian's order) camera by camera, for per-camera Gram sums.
+        self.camera_observations = (self.camera_major if self.point_order is None
+                                    else self.point_order[self.camera_major])
         self.observation_chunks = self._point_aligned_chunks(OBSERVATION_CHUNK)
         self._workspaces: dict[np.dtype, dict[str, object]] = {}
 
@@ -237,10 +256,11 @@ class SchurStructure:
         """Per-dtype buffers and per-chunk summation matrices reused by every step (the
         buffers' contents are valid until the next step).
 
-        The summation matrices are float64 (one set, shared by every dtype), and "wide"
-        holds float64 copies of a chunk's point blocks and residuals for a float32 step
-        (None for float64): the per-point elimination accumulates in float64 whatever the
-        step's dtype (`SchurStep`).
+        A step takes "zt" (and the operator's products) from its own dtype's workspace and
+        the chunk-sized input buffers from its Jacobian's. The summation matrices are
+        float64 (one set, shared by every dtype), and "wide" holds float64 copies of a
+        chunk's point blocks and residuals for a float32 Jacobian (None for float64): the
+        per-point elimination accumulates in float64 whatever the dtypes (`SchurStep`).
         """
         dtype = np.dtype(dtype)
         if dtype not in self._workspaces:
@@ -304,25 +324,30 @@ class SchurStep:
     reused buffer: valid until the next step), the reduced right-hand side and the damped
     camera diagonal; builds S blocks, applies S, back-substitutes the points. When a point
     block is not positive definite (`points_ok` False) it stops there.
+
+    `dtype` is the step's type (what CG streams; the Jacobian's by default). A float64
+    Jacobian with dtype float32 (the `mixed` pcg) gives the float32 step of its rounded
+    blocks, to float32 rounding, without a float32 copy of J: the per-point algebra reads
+    the float64 blocks and only the results are rounded.
     """
 
     def __init__(self, structure: SchurStructure, jacobian: BAJacobian, residual: np.ndarray,
-                 diagonal: np.ndarray) -> None:
+                 diagonal: np.ndarray, dtype: np.dtype | None = None) -> None:
         self.structure = st = structure
         self.jacobian = jacobian
-        self.dtype = dtype = jacobian.dtype
+        self.dtype = dtype = np.dtype(jacobian.dtype if dtype is None else dtype)
         nc = CAMERA_SIZE * st.num_cameras
-        d2 = np.square(np.asarray(diagonal, dtype=dtype))
-        self.camera_d2 = d2[:nc].reshape(-1, CAMERA_SIZE)
+        d2 = np.square(np.asarray(diagonal, dtype=jacobian.dtype))
+        self.camera_d2 = d2[:nc].reshape(-1, CAMERA_SIZE).astype(dtype, copy=False)
         point_d2 = d2[nc:].reshape(-1, POINT_SIZE)
-        ws = st.workspace(dtype)
-        self.zt = ws["zt"]
+        ws = st.workspace(jacobian.dtype)
+        self.zt = st.workspace(dtype)["zt"]
         self._jp_t = ws["jp_t"]
         self._wide = ws["wide"]
         self.point_inverse = np.empty((st.num_points, POINT_SIZE, POINT_SIZE), dtype)
         self.scaled_gp = np.empty((st.num_points, POINT_SIZE), dtype)
         rhs = np.zeros((st.num_cameras, CAMERA_SIZE))
-        r2 = np.asarray(residual, dtype=dtype).reshape(-1, 2)
+        r2 = np.asarray(residual, dtype=jacobian.dtype).reshape(-1, 2)
         self.num_bad_points = 0
         # Chunks of whole points, small enough to stay in cache: V, L^-1, Zt, rhs in one pass.
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -381,12 +406,15 @@ class SchurStep:
         g_p = point_sum @ np.einsum("kij,kj->ki", jp_t_w, r_w)
         sgp = np.einsum("kij,kj->ki", linv, g_p)
         self.scaled_gp[points] = sgp
-        # Zt_k = L_p^-1 Jp_k^T Jc_k.
-        np.matmul(np.matmul(self.point_inverse[points][local], jp_t), jc, out=self.zt[obs])
+        # Zt_k = L_p^-1 Jp_k^T Jc_k, in the step's dtype (float64 blocks of a float32 step
+        # rounded first, so it is the float32 input's Zt).
+        np.matmul(np.matmul(self.point_inverse[points][local],
+                            jp_t.astype(self.dtype, copy=False)),
+                  jc.astype(self.dtype, copy=False), out=self.zt[obs])
         # Per observation Zt_k^T (L_p^-1 g_p) - Jc_k^T r_k = Jc_k^T (Jp_k u_p - r_k) with
         # u_p = V_p^-1 g_p: 2-vectors instead of 3x9 blocks, then summed by camera. y_k,
-        # where the terms cancel, is float64; its product with Jc_k is formed in the step's
-        # dtype (as the kernels form their terms) and summed in float64.
+        # where the terms cancel, is float64; its product with Jc_k is formed in the
+        # Jacobian's dtype (as the kernels form their terms) and summed in float64.
         u = np.einsum("kji,kj->ki", linv, sgp)
         y = np.einsum("kij,kj->ki", jp_w, u[local])
         y -= r_w
@@ -394,13 +422,33 @@ class SchurStep:
         return int((~ok).sum())
 
     def camera_hessian(self) -> np.ndarray:
-        """U + D_c^2 as num_cameras x 81 (each row a 9x9 block)."""
+        """U + D_c^2 as num_cameras x 81 (each row a 9x9 block), in the step's dtype (from
+        the Jacobian's blocks, rounded as they are gathered)."""
         st = self.structure
-        u = np.zeros((st.num_cameras, BLOCK), dtype=self.dtype)
         jc = self.jacobian.camera_blocks
-        st.camera_pairs.accumulate(jc, jc, u)
+        if st.camera_major_products:
+            u = self._camera_grams(jc).astype(self.dtype, copy=False)
+        else:
+            u = np.zeros((st.num_cameras, BLOCK), dtype=self.dtype)
+            st.camera_pairs.accumulate(jc, jc, u)
         u[:, ::CAMERA_SIZE + 1] += self.camera_d2
         return u
+
+    def _camera_grams(self, jc: np.ndarray) -> np.ndarray:
+        """U_c = Jc_c^T Jc_c per camera (num_cameras x 81, in the Jacobian's dtype): the
+        camera's 2x9 blocks gathered into one 2n_c x 9 array, one BLAS Gram product."""
+        st = self.structure
+        ptr = st.camera_indptr
+        rows = jc.reshape(len(jc), 2 * CAMERA_SIZE)
+        width = int(np.diff(ptr).max(initial=0))
+        gathered = np.empty((width, 2 * CAMERA_SIZE), jc.dtype)
+        u = np.empty((st.num_cameras, CAMERA_SIZE, CAMERA_SIZE), jc.dtype)
+        for c in range(st.num_cameras):
+            a, b = int(ptr[c]), int(ptr[c + 1])
+            g = np.take(rows, st.camera_observations[a:b], axis=0, out=gathered[:b - a],
+                        mode="wrap").reshape(-1, CAMERA_SIZE)
+            np.dot(g.T, g, out=u[c])
+        return u.reshape(st.num_cameras, BLOCK)
 
     def schur_blocks(self, camera_hessian: np.ndarray | None = None) -> np.ndarray:
         """The stored blocks of S (num_blocks x 81, block [r, c] = S[9i + r, 9j + c]).
@@ -423,19 +471,23 @@ class SchurStep:
         """sum over observations k of point p of Zt_k x_c[camera k] = L_p^-1 (W^T x)_p."""
         return (self.zp @ xc.ravel()).reshape(-1, POINT_SIZE)
 
-    def back_substitute(self, camera_step: np.ndarray) -> np.ndarray:
-        """Full step [d_c, d_p] with d_p = V^-1 (-g_p - W^T d_c)."""
-        y = self._point_sums(camera_step.reshape(-1, CAMERA_SIZE)) + self.scaled_gp
+    def back_substitute(self, camera_step: np.ndarray,
+                        operator: ImplicitSchurOperator | None = None) -> np.ndarray:
+        """Full step [d_c, d_p] with d_p = V^-1 (-g_p - W^T d_c).
+
+        With `operator` (this step's) its point sums W^T d_c are used: camera-major
+        products are faster than the BSR one.
+        """
+        if operator is None:
+            sums = self._point_sums(camera_step.reshape(-1, CAMERA_SIZE))
+        else:
+            sums = operator.point_sums(camera_step).reshape(-1, POINT_SIZE)
+        y = sums + self.scaled_gp
         point_step = -np.matmul(self.point_inverse.transpose(0, 2, 1), y[:, :, None])[:, :, 0]
         return np.concatenate([camera_step.ravel(), point_step.ravel()]).astype(
             self.dtype, copy=False)
 
 
-# From this many observations per camera on average, `ImplicitSchurOperator` multiplies by
-# Zt camera by camera (`CameraMajorZ`); with fewer, two BLAS calls per camera and product
-# cost more than they save and it uses BSR products (`BlockSparseZ`). Measured on 3e5
-# observations: camera-major is faster from ~50 per camera in float32, ~150 in float64.
-CAMERA_MAJOR_MIN_OBSERVATIONS = 100
 
 
 class ImplicitSchurOperator:
@@ -452,9 +504,8 @@ class ImplicitSchurOperator:
         st = self.structure = step.structure
         ws = st.workspace(step.dtype)
         if "z_products" not in ws:
-            many = (st.num_observations
-                    >= CAMERA_MAJOR_MIN_OBSERVATIONS * max(st.num_cameras, 1))
-            ws["z_products"] = (CameraMajorZ if many else BlockSparseZ)(st, step.dtype)
+            products = CameraMajorZ if st.camera_major_products else BlockSparseZ
+            ws["z_products"] = products(st, step.dtype)
         self.z = ws["z_products"]
         self.z.load(step)
         self.dtype = step.dtype
