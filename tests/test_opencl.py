@@ -176,16 +176,14 @@ def device_and_numpy_steps(jacobian, residual, diagonal, ctx=None, point_major_z
     return device, SchurStep(host_structure, jacobian, residual, diagonal), host_structure
 
 
-# Two float32 Ladybug stages the numpy path computes in float32 arithmetic, so the kernels
-# cannot agree with it to 1e-5 (they meet 1e-5 against the float64 reference):
-# - the CG product S x = U x - Zc (Zp x), float32 on both sides by design (what CG streams):
-#   |U||x| + |Zc||Zp||x| is 34 |S x|, so each evaluation is 3e-6 .. 7e-6 from the exact
-#   product of the same rounded inputs, and two differ by up to 1.2e-5 (the kernels and
-#   scipy's BSR loops; 7e-6 with numpy's camera-major sums);
-# - the preconditioner: numpy sums U and S_cc = U - sum Zt^T Zt in float32 (`camera_hessian`,
-#   `schur_blocks`), U 2.6e-7 off, and cond(S_cc) of 1e7 .. 2e8 makes that 3.2e-5 in S_cc^-1
-#   (the kernels sum in double: 2.5e-6; numpy summing in float64 would agree to 3.8e-6).
-FLOAT32_BOUNDS = {"schur_product": 2e-5, "preconditioner": 5e-5}
+# One float32 Ladybug stage gets a looser bound against the float32 numpy path (it meets
+# 1e-5 against the float64 reference): the CG product S x = U x - Zc (Zp x), float32 on both
+# sides by design (what CG streams): |U||x| + |Zc||Zp||x| is 34 |S x|, so each evaluation is
+# 3e-6 .. 7e-6 from the exact product of the same rounded inputs, and two may differ by up to
+# 1.2e-5 (the kernels and scipy's BSR loops; 7e-6 with numpy's camera-major sums). The
+# preconditioner, where U and S_cc = U - sum Zt^T Zt cancel (cond(S_cc) 1e7 .. 2e8), meets
+# 1e-5 because both paths sum those blocks in double before inverting them.
+FLOAT32_BOUNDS = {"schur_product": 2e-5}
 
 
 def compare_kernels(jacobian, residual, diagonal, tolerance, reference_dtype=None,

@@ -93,6 +93,8 @@ class ImplicitSchurPCGSolver:
         with single_threaded_blas():  # per-camera BLAS calls (see `_cg`)
             operator = step.reduced_operator(step.camera_hessian())
             preconditioner = block_jacobi_inverse(operator.diagonal_blocks())
+        if preconditioner is not None:
+            preconditioner = preconditioner.astype(step.dtype, copy=False)
         if preconditioner is None:
             return StepResult(zero, success=False, message="Schur-Jacobi preconditioner: a "
                               f"diagonal block of S is not positive definite{note}")

@@ -423,30 +423,42 @@ class SchurStep:
 
     def camera_hessian(self) -> np.ndarray:
         """U + D_c^2 as num_cameras x 81 (each row a 9x9 block), in the step's dtype (from
-        the Jacobian's blocks, rounded as they are gathered)."""
+        the Jacobian's blocks, rounded as they are gathered).
+
+        A float32 step of float32 blocks with camera-major products also keeps U + D_c^2
+        summed in float64 (`exact_camera_hessian`): the Schur-Jacobi blocks U - sum Zt^T Zt
+        cancel, and the kernels sum them in double too.
+        """
         st = self.structure
         jc = self.jacobian.camera_blocks
+        self.exact_camera_hessian = None
         if st.camera_major_products:
-            u = self._camera_grams(jc).astype(self.dtype, copy=False)
+            exact = self.dtype == np.float32 and jc.dtype == np.float32
+            u_acc = self._camera_grams(jc, np.float64 if exact else None)
+            if exact:
+                self.exact_camera_hessian = u_acc.copy()
+                self.exact_camera_hessian[:, ::CAMERA_SIZE + 1] += self.camera_d2
+            u = u_acc.astype(self.dtype, copy=False)
         else:
             u = np.zeros((st.num_cameras, BLOCK), dtype=self.dtype)
             st.camera_pairs.accumulate(jc, jc, u)
         u[:, ::CAMERA_SIZE + 1] += self.camera_d2
         return u
 
-    def _camera_grams(self, jc: np.ndarray) -> np.ndarray:
-        """U_c = Jc_c^T Jc_c per camera (num_cameras x 81, in the Jacobian's dtype): the
-        camera's 2x9 blocks gathered into one 2n_c x 9 array, one BLAS Gram product."""
+    def _camera_grams(self, jc: np.ndarray, dtype: np.dtype | None = None) -> np.ndarray:
+        """U_c = Jc_c^T Jc_c per camera (num_cameras x 81, in the Jacobian's dtype or
+        `dtype`): the camera's 2x9 blocks gathered into one 2n_c x 9 array, one BLAS Gram
+        product."""
         st = self.structure
         ptr = st.camera_indptr
         rows = jc.reshape(len(jc), 2 * CAMERA_SIZE)
         width = int(np.diff(ptr).max(initial=0))
         gathered = np.empty((width, 2 * CAMERA_SIZE), jc.dtype)
-        u = np.empty((st.num_cameras, CAMERA_SIZE, CAMERA_SIZE), jc.dtype)
+        u = np.empty((st.num_cameras, CAMERA_SIZE, CAMERA_SIZE), dtype or jc.dtype)
         for c in range(st.num_cameras):
             a, b = int(ptr[c]), int(ptr[c + 1])
             g = np.take(rows, st.camera_observations[a:b], axis=0, out=gathered[:b - a],
-                        mode="wrap").reshape(-1, CAMERA_SIZE)
+                        mode="wrap").reshape(-1, CAMERA_SIZE).astype(u.dtype, copy=False)
             np.dot(g.T, g, out=u[c])
         return u.reshape(st.num_cameras, BLOCK)
 
@@ -520,6 +532,11 @@ class ImplicitSchurOperator:
         """The 9x9 diagonal blocks of S, num_cameras x 81 (the Schur-Jacobi preconditioner):
         U_c + D_c^2 - sum over the camera's observations of Zt_k^T Zt_k, one Gram product
         Z_c Z_c^T per camera where the camera-major copy allows it."""
+        exact = getattr(self._step, "exact_camera_hessian", None)
+        if exact is not None:
+            gram = self.z.gram_blocks(exact.dtype)
+            if gram is not None:
+                return exact - gram
         gram = self.z.gram_blocks()
         if gram is None:
             st = self.structure
@@ -556,7 +573,7 @@ class BlockSparseZ:
                                        shape=(CAMERA_SIZE * st.num_cameras,
                                               POINT_SIZE * st.num_points))
 
-    def gram_blocks(self) -> None:
+    def gram_blocks(self, dtype: np.dtype | None = None) -> None:
         """Not computed here: `SchurStep.schur_blocks` sums them."""
         return None
 
@@ -609,14 +626,18 @@ class CameraMajorZ:
             rows = np.take(zt, order[a:b], axis=0, out=self._gathered[:b - a], mode="wrap")
             np.copyto(z, rows.reshape(-1, CAMERA_SIZE).T)
 
-    def gram_blocks(self) -> np.ndarray | None:
-        """Per camera sum of Zt_k^T Zt_k (num_cameras x 81), or None where a camera sees a
-        point more than once."""
+    def gram_blocks(self, dtype: np.dtype | None = None) -> np.ndarray | None:
+        """Per camera sum of Zt_k^T Zt_k (num_cameras x 81; summed in `dtype` if given), or
+        None where a camera sees a point more than once."""
         if not self.distinct:
             return None
-        for z, out in zip(self._z, self._gram, strict=True):
+        gram = self._gram
+        if dtype is not None and np.dtype(dtype) != gram.dtype:
+            gram = np.empty(gram.shape, dtype)
+        for z, out in zip(self._z, gram, strict=True):
+            z = z.astype(gram.dtype, copy=False)
             np.dot(z, z.T, out=out)
-        return self._gram.reshape(len(self._gram), -1)
+        return gram.reshape(len(gram), -1)
 
     def point_sums(self, x: np.ndarray) -> np.ndarray:
         for z, xc, out in zip(self._z, x.reshape(-1, CAMERA_SIZE), self._row_views,
