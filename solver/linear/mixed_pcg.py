@@ -16,10 +16,11 @@ corrections. The OpenCL counterpart is `opencl_pcg.MixedPrecisionPCGSolver`.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import numpy as np
 
-from ..jacobian import BAJacobian
+from ..jacobian import BAJacobian, Jacobian
 from ..options import SolverOptions
 from .base import StepResult
 from .blas import single_threaded_blas
@@ -57,6 +58,42 @@ def normal_equations_defect(jacobian: BAJacobian, residual: np.ndarray, d2: np.n
     return -jacobian.rmatvec(residual + jd) - d2 * step, jd
 
 
+Correction = Callable[[np.ndarray, float], tuple[np.ndarray | None, int, str]]
+
+
+def refine_in_float64(jacobian: Jacobian, residual: np.ndarray, diagonal: np.ndarray,
+                      step: np.ndarray, b_norm: float, eta: float, correct: Correction,
+                      max_refinements: int, iterations: int) -> tuple[StepResult, float, int]:
+    """Iterative refinement of a float32 step in float64, shared by the CPU and OpenCL
+    mixed solvers: (result, float64 relative residual, corrections made).
+
+    Checks `step` (float64, updated in place) against the full normal equations and adds
+    `correct(-defect, inner_eta)` (a float32 solve of the same system: correction, CG
+    iterations, message; None on failure) until |defect| <= eta |b| or `max_refinements`.
+    """
+    r64 = np.asarray(residual, np.float64)
+    d2 = np.square(np.asarray(diagonal, np.float64))
+    refinements = 0
+    while True:
+        defect, jd = normal_equations_defect(jacobian, r64, d2, step)
+        defect_norm = float(np.linalg.norm(defect))
+        relative = defect_norm / b_norm if b_norm > 0 else 0.0
+        if defect_norm <= eta * b_norm or refinements == max_refinements:
+            break
+        refinements += 1
+        correction, more, message = correct(-defect, min(0.5, eta * b_norm / defect_norm))
+        iterations += more
+        if correction is None:
+            return (StepResult(np.zeros_like(step), iterations=iterations, success=False,
+                               message=message), relative, refinements)
+        step += correction
+    state = "converged" if defect_norm <= eta * b_norm else (
+        f"stopped after {refinements} refinements")
+    return StepResult(step, iterations=iterations, jacobian_step=jd, message=(
+        f"{state}: float64 relative residual {relative:.3g} "
+        f"({refinements} float32 corrections)")), relative, refinements
+
+
 class MixedImplicitSchurPCGSolver(ImplicitSchurPCGSolver):
     """Inexact LM steps: float32 implicit-Schur PCG, float64 iterative refinement."""
 
@@ -85,32 +122,23 @@ class MixedImplicitSchurPCGSolver(ImplicitSchurPCGSolver):
         b_norm = self.rhs_norm = float(np.linalg.norm(step.rhs.astype(np.float64)))
         with single_threaded_blas():
             d = step.back_substitute(camera_step, operator).astype(np.float64)
-        r64 = np.asarray(residual, np.float64)
-        d2 = np.square(np.asarray(diagonal, np.float64))
-        refinements = 0
-        t2 = time.perf_counter()
-        while True:
-            defect, jd = normal_equations_defect(jacobian, r64, d2, d)
-            defect_norm = float(np.linalg.norm(defect))
-            self.relative_residual = defect_norm / b_norm if b_norm > 0 else 0.0
-            if defect_norm <= eta * b_norm or refinements == self.max_refinements:
-                break
-            refinements += 1
-            reduced = _set_gradient(step, operator, (-defect).astype(np.float32))
-            inner_eta = min(0.5, eta * b_norm / defect_norm)
+
+        def correct(gradient: np.ndarray, inner_eta: float
+                    ) -> tuple[np.ndarray | None, int, str]:
+            reduced = _set_gradient(step, operator, gradient.astype(np.float32))
             correction, more, message = self._cg(operator, reduced, preconditioner, inner_eta)
-            iterations += more
-            if correction is None:
-                return StepResult(zero, iterations=iterations, success=False, message=message)
-            with single_threaded_blas():
-                d += step.back_substitute(correction, operator)
+            if correction is not None:
+                with single_threaded_blas():
+                    correction = step.back_substitute(correction, operator)
+            return correction, more, message
+
+        t2 = time.perf_counter()
+        result, self.relative_residual, refinements = refine_in_float64(
+            jacobian, residual, diagonal, d, b_norm, eta, correct, self.max_refinements,
+            iterations)
         self.timings = {"build_s": t1 - t0, "cg": t2 - t1,
                         "refine": time.perf_counter() - t2, "refinements": refinements}
-        state = "converged" if defect_norm <= eta * b_norm else (
-            f"stopped after {refinements} refinements")
-        return StepResult(d, iterations=iterations, jacobian_step=jd, message=(
-            f"{state}: float64 relative residual {self.relative_residual:.3g} "
-            f"({refinements} float32 corrections)"))
+        return result
 
 
 def _set_gradient(step: SchurStep, operator: ImplicitSchurOperator,

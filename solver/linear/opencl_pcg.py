@@ -25,7 +25,7 @@ from ..backends.opencl_schur import DeviceSchurStep, DeviceSchurStructure
 from ..jacobian import CAMERA_SIZE, BAJacobian
 from ..options import SolverOptions
 from .base import StepResult
-from .mixed_pcg import normal_equations_defect, single_precision_copy
+from .mixed_pcg import refine_in_float64, single_precision_copy
 
 
 class OpenCLSchurPCGSolver:
@@ -165,30 +165,18 @@ class MixedPrecisionPCGSolver(OpenCLSchurPCGSolver):
             return StepResult(zero, iterations=iterations, success=False, message=message)
         b_norm = self.rhs_norm
         d = step.back_substitute("x").astype(np.float64)
-        r64 = np.asarray(residual, np.float64)
-        d2 = np.square(np.asarray(diagonal, np.float64))
-        refinements = 0
+
+        def correct(gradient: np.ndarray, inner_eta: float
+                    ) -> tuple[np.ndarray | None, int, str]:
+            step.set_gradient(gradient)
+            ok, more, message = self._cg(step, inner_eta)
+            return (step.back_substitute("x") if ok else None), more, message
+
         t2 = time.perf_counter()
-        while True:
-            defect, jd = normal_equations_defect(jacobian, r64, d2, d)
-            defect_norm = float(np.linalg.norm(defect))
-            self.relative_residual = defect_norm / b_norm if b_norm > 0 else 0.0
-            if defect_norm <= eta * b_norm or refinements == self.max_refinements:
-                break
-            refinements += 1
-            step.set_gradient(-defect)
-            ok, more, message = self._cg(step, min(0.5, eta * b_norm / defect_norm))
-            iterations += more
-            if not ok:
-                break
-            d += step.back_substitute("x")
+        result, self.relative_residual, refinements = refine_in_float64(
+            jacobian, residual, diagonal, d, b_norm, eta, correct, self.max_refinements,
+            iterations)
         self.rhs_norm = b_norm
         self.timings = {"build_s": t1 - t0, "cg": t2 - t1,
                         "refine": time.perf_counter() - t2, "refinements": refinements}
-        if not ok:
-            return StepResult(zero, iterations=iterations, success=False, message=message)
-        state = "converged" if defect_norm <= eta * b_norm else (
-            f"stopped after {refinements} refinements")
-        return StepResult(d, iterations=iterations, jacobian_step=jd, message=(
-            f"{state}: float64 relative residual {self.relative_residual:.3g} "
-            f"({refinements} float32 corrections)"))
+        return result
