@@ -357,6 +357,7 @@ class SchurStep:
                 self.num_bad_points += self._eliminate_chunk(
                     jc, jp, r, point_d2[p0:p1], sums, slice(s, e), slice(p0, p1), rhs)
         self.points_ok = self.num_bad_points == 0
+        self.exact_camera_hessian: np.ndarray | None = None   # set by camera_hessian
         self.rhs = rhs.ravel().astype(dtype, copy=False)
         self.zp = sp.bsr_matrix((self.zt, st.zp_columns, st.point_indptr),
                                 shape=(POINT_SIZE * st.num_points, nc))
@@ -532,7 +533,7 @@ class ImplicitSchurOperator:
         """The 9x9 diagonal blocks of S, num_cameras x 81 (the Schur-Jacobi preconditioner):
         U_c + D_c^2 - sum over the camera's observations of Zt_k^T Zt_k, one Gram product
         Z_c Z_c^T per camera where the camera-major copy allows it."""
-        exact = getattr(self._step, "exact_camera_hessian", None)
+        exact = self._step.exact_camera_hessian
         if exact is not None:
             gram = self.z.gram_blocks(exact.dtype)
             if gram is not None:
