@@ -4,7 +4,7 @@ one problem, same step solver and device, each a full `solver.solve`.
     python -m bench.precision_bench --synthetic 1000 200000 --max-iterations 5 \
         --devices cpu opencl
     python -m bench.precision_bench --bal tests/data/ladybug-problem-49-7776-pre.txt.bz2
-    python -m bench.precision_bench ... --write docs/benchmarks.md
+    python -m bench.precision_bench ... --threads 0 1 --write docs/benchmarks.md
 
 Reports the final cost, its gap to the float64 one, iterations, wall time, time per
 iteration and the linear-solver share, and the ratio of each strategy's time to
@@ -23,14 +23,16 @@ from pathlib import Path
 
 from bench.markdown import machine_info, replace_block
 from solver import SolverOptions, read_bal, solve
+from solver.parallel import resolve_threads
 from solver.synthetic import make_synthetic
 
 STRATEGIES = ("float64", "mixed", "float32-then-float64", "float32")
 
 
-def run(problem, precision: str, device: str, args: argparse.Namespace) -> dict:
+def run(problem, precision: str, device: str, threads: int, args: argparse.Namespace) -> dict:
     options = SolverOptions(precision=precision, linear_solver=args.linear_solver,
-                            device=device, max_iterations=args.max_iterations)
+                            device=device, max_iterations=args.max_iterations,
+                            num_threads=threads)
     t0 = time.perf_counter()
     summary = solve(problem, options)
     wall = time.perf_counter() - t0
@@ -63,6 +65,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--linear-solver", default="pcg")
     parser.add_argument("--devices", nargs="+", default=["cpu"],
                         help="cpu (numpy) and/or opencl[:P:D]; one table each")
+    parser.add_argument("--threads", nargs="+", type=int, default=[0],
+                        help="num_threads values (0: every CPU); one table each, for cpu")
     parser.add_argument("--max-iterations", type=int, default=10)
     parser.add_argument("--repeat", type=int, default=1,
                         help="runs per strategy, interleaved; the fastest is reported "
@@ -78,13 +82,18 @@ def main(argv: list[str] | None = None) -> int:
         name = args.bal.name
     strategies = ["float64"] + [s for s in args.strategies if s != "float64"]
     tables = []
-    for device in args.devices:
-        runs: dict[str, list[dict]] = {s: [] for s in strategies}
-        for _ in range(args.repeat):
+    cases = [(device, threads) for device in args.devices
+             for threads in (args.threads if device == "cpu" else [0])]
+    runs: dict[tuple, list[dict]] = {(c, s): [] for c in cases for s in strategies}
+    for _ in range(args.repeat):  # every case and strategy interleaved
+        for device, threads in cases:
             for s in strategies:
-                runs[s].append(run(problem, s, device, args))
-        rows = [min(runs[s], key=lambda r: r["wall_s"]) for s in strategies]
-        tables.append(f"device={device}:\n\n{table(rows)}")
+                runs[(device, threads), s].append(run(problem, s, device, threads, args))
+    for device, threads in cases:
+        rows = [min(runs[(device, threads), s], key=lambda r: r["wall_s"]) for s in strategies]
+        label = f"device={device}" + (f", num_threads={threads} ({resolve_threads(threads)} "
+                                      "used)" if device == "cpu" else "")
+        tables.append(f"{label}:\n\n{table(rows)}")
         print(tables[-1], flush=True)
     text = "\n\n".join(tables)
     if args.write:

@@ -79,6 +79,10 @@ class SolverOptions(BaseModel):
         "cauchy:s, soft_l1:s, two_gaussian:k:chi2_cutoff.")
     observation_sigma_px: float = Field(
         1.0, gt=0, description="Standard deviation of every observation, in pixels.")
+    num_threads: int = Field(
+        0, ge=0, le=1024, description="CPU threads of the numpy step solvers' per-camera "
+        "and per-chunk loops (point elimination, implicit Schur products): 0 uses every "
+        "CPU the process may run on; more than that is capped.")
     device: str = Field(
         "cpu", description="Where the camera model, the Jacobian and the pcg step run: cpu "
         "(numpy), opencl (first OpenCL device) or opencl:PLATFORM:DEVICE (indices or name "

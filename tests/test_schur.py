@@ -346,8 +346,10 @@ def test_pcg_on_ladybug(ladybug) -> None:
     assert relative_error(result.step, ref) < 1e-6
 
 
-def test_chunking_does_not_change_the_step(problem, monkeypatch) -> None:
-    """Many small pair chunks and observation chunks give the same S and right-hand side."""
+@pytest.mark.parametrize("threads", [1, 3])
+def test_chunking_does_not_change_the_step(problem, monkeypatch, threads: int) -> None:
+    """Many small pair chunks and observation chunks give the same S and right-hand side,
+    also when runs of chunks are eliminated by several threads."""
     from solver.linear import schur
 
     jac, residual, diagonal, _ = problem
@@ -355,8 +357,9 @@ def test_chunking_does_not_change_the_step(problem, monkeypatch) -> None:
     whole = schur.SchurStep(schur.SchurStructure(*args), jac, residual, diagonal)
     blocks, rhs = whole.schur_blocks(), whole.rhs.copy()
     monkeypatch.setattr(schur, "OBSERVATION_CHUNK", 64)
-    small = schur.SchurStructure(*args, chunk=50)
+    small = schur.SchurStructure(*args, chunk=50, threads=threads)
     assert len(small.observation_chunks) > 5 and len(small.schur_pairs._chunks) > 5
+    assert len(small.chunk_parts) == threads
     step = schur.SchurStep(small, jac, residual, diagonal)
     assert np.allclose(step.schur_blocks(), blocks, rtol=1e-12, atol=1e-12)
     assert np.allclose(step.rhs, rhs, rtol=1e-12, atol=1e-12)
@@ -372,12 +375,14 @@ def duplicated_jacobian(dtype: type = np.float64) -> BAJacobian:
                       rng.standard_normal((len(ci), 2, 3)).astype(dtype), ci, pi, 6, 40)
 
 
-@pytest.mark.parametrize("layout", ["CameraMajorZ", "BlockSparseZ"])
+@pytest.mark.parametrize(("layout", "threads"), [("CameraMajorZ", 1), ("CameraMajorZ", 3),
+                                                 ("BlockSparseZ", 1)])
 @pytest.mark.parametrize("duplicates", [False, True])
-def test_implicit_schur_products_match_the_dense_reduced_system(layout, duplicates,
+def test_implicit_schur_products_match_the_dense_reduced_system(layout, threads, duplicates,
                                                                 monkeypatch) -> None:
     """S x, Zc y and the diagonal blocks of S from either product layout against S formed
-    densely from the full matrix, with and without a camera seeing a point twice."""
+    densely from the full matrix, with and without a camera seeing a point twice, and with
+    the camera-major loops split over threads."""
     from solver.linear import schur
 
     monkeypatch.setattr(schur, "CAMERA_MAJOR_MIN_OBSERVATIONS",
@@ -386,7 +391,8 @@ def test_implicit_schur_products_match_the_dense_reduced_system(layout, duplicat
     residual, diagonal = damping(jac)
     dense, _ = reduced_system(jac, diagonal, residual)
     structure = schur.SchurStructure(jac.camera_index, jac.point_index, jac.num_cameras,
-                                     jac.num_points, pairs=False)
+                                     jac.num_points, pairs=False, threads=threads)
+    assert len(structure.camera_parts) == threads
     step = schur.SchurStep(structure, jac, residual, diagonal)
     operator = step.reduced_operator(step.camera_hessian())
     assert type(operator.z).__name__ == layout

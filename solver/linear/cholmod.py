@@ -20,6 +20,7 @@ from sksparse.cholmod import CholmodError, CholmodNotPositiveDefiniteError, Chol
 from ..errors import LinearSolverError
 from ..jacobian import BAJacobian
 from ..options import SolverOptions
+from ..parallel import resolve_threads
 from .base import StepResult
 from .blas import factorization_blas
 from .schur import BLOCK, CAMERA_SIZE, SchurStep, SchurStructure
@@ -68,7 +69,8 @@ class CholmodSchurSolver:
             raise LinearSolverError(f"ordering {options.ordering!r} is not supported by "
                                     f"cholmod; use one of {', '.join(ORDERINGS)}")
         self.options = options
-        self.structure = SchurStructure(camera_index, point_index, num_cameras, num_points)
+        self.structure = SchurStructure(camera_index, point_index, num_cameras, num_points,
+                                        threads=resolve_threads(options.num_threads))
         self.matrix, self._gather = block_pattern(self.structure)
         self.matrix.data[:] = 1.0
         try:

@@ -18,6 +18,7 @@ from scipy.linalg.lapack import dpotrf, dpotrs
 from ..errors import LinearSolverError
 from ..jacobian import BAJacobian
 from ..options import SolverOptions
+from ..parallel import resolve_threads
 from .base import StepResult
 from .blas import factorization_blas
 from .schur import BLOCK, CAMERA_SIZE, SchurStep, SchurStructure
@@ -50,7 +51,8 @@ class DenseSchurSolver:
                 f"dense_schur holds S densely ({9 * num_cameras}^2 entries); {num_cameras} "
                 f"cameras is more than its limit of {MAX_DENSE_CAMERAS}: use cholmod or pcg")
         self.options = options
-        self.structure = SchurStructure(camera_index, point_index, num_cameras, num_points)
+        self.structure = SchurStructure(camera_index, point_index, num_cameras, num_points,
+                                        threads=resolve_threads(options.num_threads))
         self._positions = dense_positions(self.structure).ravel()
         n = CAMERA_SIZE * self.structure.num_cameras
         self._dense = np.zeros((n, n))

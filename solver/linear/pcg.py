@@ -16,6 +16,7 @@ import numpy as np
 
 from ..jacobian import BAJacobian
 from ..options import SolverOptions
+from ..parallel import resolve_threads
 from .base import StepResult
 from .blas import single_threaded_blas
 from .schur import CAMERA_SIZE, ImplicitSchurOperator, SchurStep, SchurStructure
@@ -54,7 +55,7 @@ class ImplicitSchurPCGSolver:
                  num_points: int, options: SolverOptions) -> None:
         self.options = options
         self.structure = SchurStructure(camera_index, point_index, num_cameras, num_points,
-                                        pairs=False)
+                                        pairs=False, threads=resolve_threads(options.num_threads))
         self.max_iterations = max(options.max_linear_iterations, options.min_linear_iterations)
         self.timings: dict[str, float] = {}
         self.relative_residual = float("nan")

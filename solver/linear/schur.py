@@ -21,6 +21,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..jacobian import CAMERA_SIZE, POINT_SIZE, BAJacobian
+from ..parallel import balanced_ranges, run_parts
 
 BLOCK = CAMERA_SIZE * CAMERA_SIZE
 DEFAULT_CHUNK = 1 << 13
@@ -145,11 +146,14 @@ class SchurStructure:
     sums are contiguous and Zt is directly the data of the points x cameras BSR matrix.
     `pairs=True` builds every observation pair of every point (the full S pattern, for
     cholmod); `pairs=False` only the pairs that land on diagonal blocks (the Schur-Jacobi
-    preconditioner of pcg).
+    preconditioner of pcg). `threads`: how many CPU threads its per-step loops (the point
+    elimination, U, the camera-major products) run in (`solver.parallel`).
     """
 
     def __init__(self, camera_index: np.ndarray, point_index: np.ndarray, num_cameras: int,
-                 num_points: int, *, pairs: bool = True, chunk: int = DEFAULT_CHUNK) -> None:
+                 num_points: int, *, pairs: bool = True, chunk: int = DEFAULT_CHUNK,
+                 threads: int = 1) -> None:
+        self.threads = max(1, int(threads))
         self.camera_index = np.ascontiguousarray(camera_index, dtype=np.intp)
         self.point_index = np.ascontiguousarray(point_index, dtype=np.intp)
         self.num_cameras = int(num_cameras)
@@ -187,12 +191,17 @@ class SchurStructure:
         self.camera_indptr = np.zeros(self.num_cameras + 1, dtype=np.int32)
         np.cumsum(np.bincount(self.camera_index, minlength=self.num_cameras),
                   out=self.camera_indptr[1:])
+        # Camera ranges of about equal observation counts, one per thread.
+        self.camera_parts = balanced_ranges(self.camera_indptr, self.threads)
         self.camera_major_products = (self.num_observations
                                       >= CAMERA_MAJOR_MIN_OBSERVATIONS * max(self.num_cameras, 1))
         # Observations (in the Jacobian's order) camera by camera, for per-camera Gram sums.
         self.camera_observations = (self.camera_major if self.point_order is None
                                     else self.point_order[self.camera_major])
         self.observation_chunks = self._point_aligned_chunks(OBSERVATION_CHUNK)
+        # Runs of whole chunks of about equal observation counts, one per thread.
+        chunk_ends = np.r_[0, [e for _, e, _, _ in self.observation_chunks]]
+        self.chunk_parts = balanced_ranges(chunk_ends, self.threads)
         self._workspaces: dict[np.dtype, dict[str, object]] = {}
 
     def _point_aligned_chunks(self, size: int) -> list[tuple[int, int, int, int]]:
@@ -252,15 +261,30 @@ class SchurStructure:
         a, b = np.array(pairs, dtype=np.intp).T
         return a, b
 
+    @staticmethod
+    def _scratch(width: int, dtype: np.dtype) -> dict[str, object]:
+        """One thread's chunk-sized input buffers (see `workspace`)."""
+        wide = None if dtype == np.float64 else {
+            "jp": np.empty((width, 2, POINT_SIZE)),
+            "jp_t": np.empty((width, POINT_SIZE, 2)),
+            "r": np.empty((width, 2)),
+        }
+        return {"jc": np.empty((width, 2, CAMERA_SIZE), dtype),
+                "jp": np.empty((width, 2, POINT_SIZE), dtype),
+                "r": np.empty((width, 2), dtype),
+                "jp_t": np.empty((width, POINT_SIZE, 2), dtype),
+                "wide": wide}
+
     def workspace(self, dtype: np.dtype) -> dict[str, object]:
         """Per-dtype buffers and per-chunk summation matrices reused by every step (the
         buffers' contents are valid until the next step).
 
         A step takes "zt" (and the operator's products) from its own dtype's workspace and
-        the chunk-sized input buffers from its Jacobian's. The summation matrices are
-        float64 (one set, shared by every dtype), and "wide" holds float64 copies of a
-        chunk's point blocks and residuals for a float32 Jacobian (None for float64): the
-        per-point elimination accumulates in float64 whatever the dtypes (`SchurStep`).
+        the chunk-sized input buffers ("scratch", one set per thread) from its Jacobian's.
+        The summation matrices are float64 (one set, shared by every dtype), and a
+        scratch's "wide" holds float64 copies of a chunk's point blocks and residuals for a
+        float32 Jacobian (None for float64): the per-point elimination accumulates in
+        float64 whatever the dtypes (`SchurStep`).
         """
         dtype = np.dtype(dtype)
         if dtype not in self._workspaces:
@@ -273,18 +297,9 @@ class SchurStructure:
                      self.sorted_point[s:e] - p0)
                     for s, e, p0, p1 in self.observation_chunks]
             width = max((e - s for s, e, _, _ in self.observation_chunks), default=0)
-            wide = None if dtype == np.float64 else {
-                "jp": np.empty((width, 2, POINT_SIZE)),
-                "jp_t": np.empty((width, POINT_SIZE, 2)),
-                "r": np.empty((width, 2)),
-            }
             self._workspaces[dtype] = {
                 "zt": np.empty((n, POINT_SIZE, CAMERA_SIZE), dtype),
-                "jc": np.empty((width, 2, CAMERA_SIZE), dtype),
-                "jp": np.empty((width, 2, POINT_SIZE), dtype),
-                "r": np.empty((width, 2), dtype),
-                "jp_t": np.empty((width, POINT_SIZE, 2), dtype),
-                "wide": wide,
+                "scratch": [self._scratch(width, dtype) for _ in self.chunk_parts],
                 "chunk_sums": chunk_sums,
             }
         return self._workspaces[dtype]
@@ -342,20 +357,28 @@ class SchurStep:
         point_d2 = d2[nc:].reshape(-1, POINT_SIZE)
         ws = st.workspace(jacobian.dtype)
         self.zt = st.workspace(dtype)["zt"]
-        self._jp_t = ws["jp_t"]
-        self._wide = ws["wide"]
         self.point_inverse = np.empty((st.num_points, POINT_SIZE, POINT_SIZE), dtype)
         self.scaled_gp = np.empty((st.num_points, POINT_SIZE), dtype)
-        rhs = np.zeros((st.num_cameras, CAMERA_SIZE))
         r2 = np.asarray(residual, dtype=jacobian.dtype).reshape(-1, 2)
-        self.num_bad_points = 0
-        # Chunks of whole points, small enough to stay in cache: V, L^-1, Zt, rhs in one pass.
-        with np.errstate(invalid="ignore", divide="ignore"):
-            for (s, e, p0, p1), sums in zip(st.observation_chunks, ws["chunk_sums"],
-                                            strict=True):
-                jc, jp, r = self._chunk_inputs(jacobian, r2, s, e, ws)
-                self.num_bad_points += self._eliminate_chunk(
-                    jc, jp, r, point_d2[p0:p1], sums, slice(s, e), slice(p0, p1), rhs)
+        chunks = list(zip(st.observation_chunks, ws["chunk_sums"], strict=True))
+
+        def eliminate(i: int, part: tuple[int, int]) -> tuple[int, np.ndarray]:
+            """Chunks part[0]..part[1]-1 with thread i's buffers: (bad points, its rhs)."""
+            scratch, rhs, bad = ws["scratch"][i], np.zeros((st.num_cameras, CAMERA_SIZE)), 0
+            # Chunks of whole points, small enough to stay in cache: V, L^-1, Zt, rhs in
+            # one pass.
+            with np.errstate(invalid="ignore", divide="ignore"):
+                for (s, e, p0, p1), sums in chunks[part[0]:part[1]]:
+                    jc, jp, r = self._chunk_inputs(jacobian, r2, s, e, scratch)
+                    bad += self._eliminate_chunk(jc, jp, r, point_d2[p0:p1], sums,
+                                                 slice(s, e), slice(p0, p1), rhs, scratch)
+            return bad, rhs
+
+        parts = run_parts(eliminate, st.chunk_parts)
+        self.num_bad_points = sum(bad for bad, _ in parts)
+        rhs = parts[0][1]
+        for _, more in parts[1:]:
+            rhs += more
         self.points_ok = self.num_bad_points == 0
         self.exact_camera_hessian: np.ndarray | None = None   # set by camera_hessian
         self.rhs = rhs.ravel().astype(dtype, copy=False)
@@ -363,23 +386,24 @@ class SchurStep:
                                 shape=(POINT_SIZE * st.num_points, nc))
 
     def _chunk_inputs(self, jacobian: BAJacobian, r2: np.ndarray, s: int, e: int,
-                      ws: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                      scratch: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The chunk's Jacobian blocks and residuals in point-major order (views if the
         observations already are point-major, as BAL files are)."""
         order = self.structure.point_order
         if order is None:
             return jacobian.camera_blocks[s:e], jacobian.point_blocks[s:e], r2[s:e]
         idx, n = order[s:e], e - s
-        return (np.take(jacobian.camera_blocks, idx, axis=0, out=ws["jc"][:n], mode="wrap"),
-                np.take(jacobian.point_blocks, idx, axis=0, out=ws["jp"][:n], mode="wrap"),
-                np.take(r2, idx, axis=0, out=ws["r"][:n], mode="wrap"))
+        return (np.take(jacobian.camera_blocks, idx, axis=0, out=scratch["jc"][:n],
+                        mode="wrap"),
+                np.take(jacobian.point_blocks, idx, axis=0, out=scratch["jp"][:n], mode="wrap"),
+                np.take(r2, idx, axis=0, out=scratch["r"][:n], mode="wrap"))
 
     def _eliminate_chunk(self, jc: np.ndarray, jp: np.ndarray, r: np.ndarray,
                          point_d2: np.ndarray, sums: tuple, obs: slice, points: slice,
-                         rhs: np.ndarray) -> int:
+                         rhs: np.ndarray, scratch: dict) -> int:
         """Fill L^-1, scaled g_p and Zt of the chunk's points, add its part of the reduced
         right-hand side -g_c + W V^-1 g_p (float64 `rhs`); return how many of its V_p are
-        not SPD.
+        not SPD. `scratch`: the calling thread's buffers.
 
         V_p, L_p^-1, g_p, L_p^-1 g_p and the right-hand side are computed in float64 for any
         step dtype, as mixed-precision solvers do: they cost little next to the CG
@@ -391,14 +415,15 @@ class SchurStep:
         point_sum, camera_sum, local = sums
         n = len(jp)
         # Contiguous operands keep numpy's batched matmul on its fast path.
-        jp_t = self._jp_t[:n]
+        jp_t = scratch["jp_t"][:n]
         np.copyto(jp_t, jp.transpose(0, 2, 1))
-        if self._wide is None:
+        wide = scratch["wide"]
+        if wide is None:
             jp_w, jp_t_w, r_w = jp, jp_t, r
         else:  # float64 copies: a mixed-dtype einsum would cast inside, 3x slower
-            jp_w, jp_t_w, r_w = (self._wide[k][:n] for k in ("jp", "jp_t", "r"))
-            for wide, narrow in ((jp_w, jp), (jp_t_w, jp_t), (r_w, r)):
-                np.copyto(wide, narrow)
+            jp_w, jp_t_w, r_w = (wide[k][:n] for k in ("jp", "jp_t", "r"))
+            for copy, narrow in ((jp_w, jp), (jp_t_w, jp_t), (r_w, r)):
+                np.copyto(copy, narrow)
         v = point_sum @ np.matmul(jp_t_w, jp_w).reshape(-1, 9)
         v[:, ::4] += point_d2
         linv, ok = batched_cholesky_inverse(v)
@@ -453,14 +478,19 @@ class SchurStep:
         st = self.structure
         ptr = st.camera_indptr
         rows = jc.reshape(len(jc), 2 * CAMERA_SIZE)
-        width = int(np.diff(ptr).max(initial=0))
-        gathered = np.empty((width, 2 * CAMERA_SIZE), jc.dtype)
         u = np.empty((st.num_cameras, CAMERA_SIZE, CAMERA_SIZE), dtype or jc.dtype)
-        for c in range(st.num_cameras):
-            a, b = int(ptr[c]), int(ptr[c + 1])
-            g = np.take(rows, st.camera_observations[a:b], axis=0, out=gathered[:b - a],
-                        mode="wrap").reshape(-1, CAMERA_SIZE).astype(u.dtype, copy=False)
-            np.dot(g.T, g, out=u[c])
+
+        def grams(_: int, part: tuple[int, int]) -> None:
+            lo, hi = part
+            width = int(np.diff(ptr[lo:hi + 1]).max(initial=0))
+            gathered = np.empty((width, 2 * CAMERA_SIZE), jc.dtype)
+            for c in range(lo, hi):
+                a, b = int(ptr[c]), int(ptr[c + 1])
+                g = np.take(rows, st.camera_observations[a:b], axis=0, out=gathered[:b - a],
+                            mode="wrap").reshape(-1, CAMERA_SIZE).astype(u.dtype, copy=False)
+                np.dot(g.T, g, out=u[c])
+
+        run_parts(grams, st.camera_parts)
         return u.reshape(st.num_cameras, BLOCK)
 
     def schur_blocks(self, camera_hessian: np.ndarray | None = None) -> np.ndarray:
@@ -606,8 +636,10 @@ class CameraMajorZ:
         self._camera_out = np.empty((st.num_cameras, CAMERA_SIZE), dtype)
         ptr = [int(p) for p in st.camera_indptr]
         self._ranges = list(zip(ptr[:-1], ptr[1:], strict=True))
-        width = max((b - a for a, b in self._ranges), default=0)
-        self._gathered = np.empty((width, POINT_SIZE * CAMERA_SIZE), dtype)
+        self._parts = st.camera_parts
+        self._gathered = [np.empty((max((b - a for a, b in self._ranges[lo:hi]), default=0),
+                                    POINT_SIZE * CAMERA_SIZE), dtype)
+                          for lo, hi in self._parts]
         cameras = st.sorted_camera[st.camera_major]
         # A camera seeing a point twice adds cross terms Zt_a^T Zt_b to its diagonal block of
         # S (within a camera the observations are in point order).
@@ -623,9 +655,15 @@ class CameraMajorZ:
     def load(self, step: SchurStep) -> None:
         zt = step.zt.reshape(len(self.points), -1)
         order = self.structure.camera_major
-        for (a, b), z in zip(self._ranges, self._z, strict=True):
-            rows = np.take(zt, order[a:b], axis=0, out=self._gathered[:b - a], mode="wrap")
-            np.copyto(z, rows.reshape(-1, CAMERA_SIZE).T)
+
+        def copy(i: int, part: tuple[int, int]) -> None:
+            lo, hi = part
+            for (a, b), z in zip(self._ranges[lo:hi], self._z[lo:hi], strict=True):
+                rows = np.take(zt, order[a:b], axis=0, out=self._gathered[i][:b - a],
+                               mode="wrap")
+                np.copyto(z, rows.reshape(-1, CAMERA_SIZE).T)
+
+        run_parts(copy, self._parts)
 
     def gram_blocks(self, dtype: np.dtype | None = None) -> np.ndarray | None:
         """Per camera sum of Zt_k^T Zt_k (num_cameras x 81; summed in `dtype` if given), or
@@ -635,19 +673,38 @@ class CameraMajorZ:
         gram = self._gram
         if dtype is not None and np.dtype(dtype) != gram.dtype:
             gram = np.empty(gram.shape, dtype)
-        for z, out in zip(self._z, gram, strict=True):
-            z = z.astype(gram.dtype, copy=False)
-            np.dot(z, z.T, out=out)
+
+        def grams(_: int, part: tuple[int, int]) -> None:
+            lo, hi = part
+            for z, out in zip(self._z[lo:hi], gram[lo:hi], strict=True):
+                z = z.astype(gram.dtype, copy=False)
+                np.dot(z, z.T, out=out)
+
+        run_parts(grams, self._parts)
         return gram.reshape(len(gram), -1)
 
     def point_sums(self, x: np.ndarray) -> np.ndarray:
-        for z, xc, out in zip(self._z, x.reshape(-1, CAMERA_SIZE), self._row_views,
-                              strict=True):
-            np.dot(xc, z, out=out)
+        xs = x.reshape(-1, CAMERA_SIZE)
+
+        def rows(_: int, part: tuple[int, int]) -> None:
+            lo, hi = part
+            for z, xc, out in zip(self._z[lo:hi], xs[lo:hi], self._row_views[lo:hi],
+                                  strict=True):
+                np.dot(xc, z, out=out)
+
+        run_parts(rows, self._parts)
         return (self._point_sum @ self._rows).ravel()
 
     def camera_sums(self, y: np.ndarray) -> np.ndarray:
-        np.take(y.reshape(-1, POINT_SIZE), self.points, axis=0, out=self._rows, mode="wrap")
-        for z, yc, out in zip(self._z, self._row_views, self._camera_out, strict=True):
-            np.dot(z, yc, out=out)
+        y3 = y.reshape(-1, POINT_SIZE)
+
+        def sums(_: int, part: tuple[int, int]) -> None:
+            lo, hi = part
+            a, b = self._ranges[lo][0], self._ranges[hi - 1][1]
+            np.take(y3, self.points[a:b], axis=0, out=self._rows[a:b], mode="wrap")
+            for z, yc, out in zip(self._z[lo:hi], self._row_views[lo:hi],
+                                  self._camera_out[lo:hi], strict=True):
+                np.dot(z, yc, out=out)
+
+        run_parts(sums, self._parts)
         return self._camera_out.ravel().copy()

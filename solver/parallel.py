@@ -1,0 +1,87 @@
+"""CPU threads for the numpy loops of a step: disjoint ranges of cameras or chunks at once.
+
+numpy releases the GIL inside BLAS calls, `take`, einsum and ufunc loops, so Python
+threads running the same per-camera or per-chunk loop over disjoint ranges use several
+cores; what holds the GIL (scipy.sparse products, the loops' Python overhead) stays
+serial. On the 2-core machine the implicit Schur product of 10^6 observations went from
+25 to 15 ms in float32 and from 39 to 28 ms in float64 (docs/benchmarks.md).
+
+One pool per process, created on first use (and anew in a forked child: RQ's work horses
+fork); the caller's thread runs the first range itself.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor, wait
+from typing import TypeVar
+
+import numpy as np
+
+T = TypeVar("T")
+P = TypeVar("P")
+
+_pool: ThreadPoolExecutor | None = None
+_lock = threading.Lock()
+
+
+def available_cpus() -> int:
+    """CPUs this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def resolve_threads(requested: int) -> int:
+    """Threads to use for `num_threads = requested`: 0 means every available CPU, and more
+    than there are is capped (extra threads would only take turns)."""
+    cpus = available_cpus()
+    return cpus if requested <= 0 else min(int(requested), cpus)
+
+
+def balanced_ranges(indptr: np.ndarray, parts: int) -> list[tuple[int, int]]:
+    """Items 0..n-1, item i weighing indptr[i+1] - indptr[i], cut into at most `parts`
+    contiguous non-empty ranges of about equal weight (one range (0, n) for parts <= 1)."""
+    n = len(indptr) - 1
+    if parts <= 1 or n <= 1:
+        return [(0, max(n, 0))]
+    targets = float(indptr[-1]) * np.arange(1, parts) / parts
+    cuts = np.clip(np.searchsorted(indptr, targets), 0, n)
+    bounds = np.unique(np.r_[0, cuts, n])
+    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+
+
+def _reset_after_fork() -> None:
+    global _pool
+    _pool = None
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_reset_after_fork)
+
+
+def _shared_pool() -> ThreadPoolExecutor:
+    global _pool
+    with _lock:
+        if _pool is None:
+            _pool = ThreadPoolExecutor(max_workers=max(1, available_cpus() - 1),
+                                       thread_name_prefix="faisceau-step")
+        return _pool
+
+
+def run_parts(fn: Callable[[int, P], T], parts: Sequence[P]) -> list[T]:
+    """[fn(i, parts[i]) for every i], run at once: the first in this thread, the others on
+    the process's pool. `fn` must only write what its part owns (i picks its buffers).
+    Not to be nested: a part must not call run_parts."""
+    if len(parts) <= 1:
+        return [fn(i, part) for i, part in enumerate(parts)]
+    pool = _shared_pool()
+    futures = [pool.submit(fn, i, part) for i, part in enumerate(parts) if i > 0]
+    try:
+        first = fn(0, parts[0])
+    finally:  # every part has finished writing before this returns or raises
+        wait(futures)
+    return [first] + [f.result() for f in futures]
