@@ -16,7 +16,11 @@ dtype (``result_type(cameras, points)``), so float32 in gives float32 out.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
+
+from .parallel import balanced_ranges, run_parts
 
 # Columns of the per-camera table: R (row-major), t, f, k1, k2, then Jl (row-major).
 _R, _T, _F, _K1, _K2, _JL = 0, 9, 12, 13, 14, 15
@@ -97,19 +101,23 @@ class CameraWorkspace:
 
     _ROWS = {"cam": _TABLE_JAC, "pt": 3, "tmp": 19, "jac": 24}
 
-    def __init__(self, num_observations: int, dtype: np.dtype, chunk: int = CHUNK) -> None:
+    def __init__(self, num_observations: int, dtype: np.dtype, chunk: int = CHUNK,
+                 threads: int = 1) -> None:
         self.dtype = np.dtype(dtype)
         self.capacity = max(1, min(int(num_observations), int(chunk)))
-        self._flat = {name: np.empty(rows * self.capacity, dtype=self.dtype)
-                      for name, rows in self._ROWS.items()}
+        # One set of buffers per thread (`solver.parallel`), for as many chunks as it gets.
+        chunks = -(-max(int(num_observations), 1) // self.capacity)
+        self.threads = max(1, min(int(threads), chunks))
+        self._flat = [{name: np.empty(rows * self.capacity, dtype=self.dtype)
+                       for name, rows in self._ROWS.items()} for _ in range(self.threads)]
 
     def fits(self, dtype: np.dtype) -> bool:
         return np.dtype(dtype) == self.dtype
 
-    def views(self, length: int) -> dict[str, np.ndarray]:
-        """Contiguous (rows x length) views of every buffer, length <= capacity."""
+    def views(self, length: int, thread: int = 0) -> dict[str, np.ndarray]:
+        """Contiguous (rows x length) views of thread's buffers, length <= capacity."""
         return {name: flat[:rows * length].reshape(rows, length)
-                for (name, rows), flat in zip(self._ROWS.items(), self._flat.values(),
+                for (name, rows), flat in zip(self._ROWS.items(), self._flat[thread].values(),
                                               strict=True)}
 
 
@@ -145,20 +153,29 @@ class _Inputs:
         self.point_index = np.asarray(point_index, dtype=np.intp)
         self.num_observations = len(self.camera_index)
 
-    def chunks(self, ws: CameraWorkspace):
-        """(slice, buffers) per chunk, the camera rows and points gathered into buffers.
+    def for_chunks(self, ws: CameraWorkspace,
+                   body: Callable[[slice, dict[str, np.ndarray]], None]) -> None:
+        """body(slice, buffers) for every chunk, the camera rows and points gathered into
+        the buffers; the workspace's runs of chunks run on threads at once (`body` must
+        write only its slice).
 
         `take(mode="clip")` skips numpy's per-element bounds check (about 2x faster); the
         indices were checked once (or by the caller, `check=False`).
         """
-        n = self.num_observations
-        for start in range(0, n, ws.capacity):
-            sl = slice(start, min(start + ws.capacity, n))
-            buf = ws.views(sl.stop - sl.start)
-            buf["cam"] = cam = buf["cam"][:len(self.table_t)]
-            np.take(self.table_t, self.camera_index[sl], axis=1, out=cam, mode="clip")
-            np.take(self.points_t, self.point_index[sl], axis=1, out=buf["pt"], mode="clip")
-            yield sl, buf
+        n, size = self.num_observations, ws.capacity
+        parts = balanced_ranges(np.arange(-(-n // size) + 1), ws.threads)
+
+        def run(thread: int, part: tuple[int, int]) -> None:
+            for k in range(*part):
+                sl = slice(k * size, min((k + 1) * size, n))
+                buf = ws.views(sl.stop - sl.start, thread)
+                buf["cam"] = cam = buf["cam"][:len(self.table_t)]
+                np.take(self.table_t, self.camera_index[sl], axis=1, out=cam, mode="clip")
+                np.take(self.points_t, self.point_index[sl], axis=1, out=buf["pt"],
+                        mode="clip")
+                body(sl, buf)
+
+        run_parts(run, parts)
 
 
 def _project_soa(cam: np.ndarray, pt: np.ndarray, tmp: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -210,11 +227,14 @@ def project(
     inputs = _Inputs(cameras, points, camera_index, point_index, dtype, False, check)
     ws = _workspace(workspace, inputs.num_observations, dtype)
     out = np.empty((inputs.num_observations, 2), dtype=dtype) if out is None else out
-    for sl, buf in inputs.chunks(ws):
+
+    def body(sl: slice, buf: dict[str, np.ndarray]) -> None:
         *_, px, py, _, lf = _project_soa(buf["cam"], buf["pt"], buf["tmp"])
         lf *= buf["cam"][_F]
         np.multiply(lf, px, out=out[sl, 0])
         np.multiply(lf, py, out=out[sl, 1])
+
+    inputs.for_chunks(ws, body)
     return out
 
 
@@ -258,11 +278,14 @@ def residuals_and_jacobian(
         out = (np.empty((nobs, 2), dtype=dtype), np.empty((nobs, 2, 9), dtype=dtype),
                np.empty((nobs, 2, 3), dtype=dtype))
     r, jc, jp = out
-    for sl, buf in inputs.chunks(ws):
+
+    def body(sl: slice, buf: dict[str, np.ndarray]) -> None:
         _jacobian_chunk(buf["cam"], buf["pt"], buf["tmp"], buf["jac"], r[sl])
         length = sl.stop - sl.start
         jc[sl] = buf["jac"][:18].reshape(2, 9, length).transpose(2, 0, 1)
         jp[sl] = buf["jac"][18:].reshape(2, 3, length).transpose(2, 0, 1)
+
+    inputs.for_chunks(ws, body)
     r -= observations
     return r, jc, jp
 

@@ -21,6 +21,7 @@ from .camera import CameraWorkspace, check_indices, residuals, residuals_and_jac
 from .jacobian import CAMERA_SIZE, POINT_SIZE, BAJacobian, ObservationGrouping
 from .loss import correct, make_loss
 from .options import SolverOptions
+from .parallel import resolve_threads
 from .precision import working_dtype
 
 if TYPE_CHECKING:
@@ -48,12 +49,14 @@ class BundleAdjustmentEvaluator:
             check_indices(problem.camera_index, self.num_cameras, "camera"))
         self.point_index = np.ascontiguousarray(
             check_indices(problem.point_index, self.num_points, "point"))
+        threads = resolve_threads(options.num_threads)
         self._grouping = ObservationGrouping(
-            self.camera_index, self.point_index, self.num_cameras, self.num_points)
+            self.camera_index, self.point_index, self.num_cameras, self.num_points,
+            threads=threads)
         self.observations = np.ascontiguousarray(problem.observations, dtype=self.dtype)
         self.inv_sigma = self._inverse_sigma(problem, options)
         nobs, dtype = self.num_observations, self.dtype
-        self._workspace = CameraWorkspace(nobs, dtype)
+        self._workspace = CameraWorkspace(nobs, dtype, threads=threads)
         self._cost_residual = np.empty((nobs, 2), dtype=dtype)
         self._residual = np.empty((nobs, 2), dtype=dtype)
         self._camera_blocks = np.empty((nobs, 2, CAMERA_SIZE), dtype=dtype)

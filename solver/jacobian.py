@@ -15,6 +15,8 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 import scipy.sparse as sp
 
+from .parallel import balanced_ranges, run_parts
+
 CAMERA_SIZE = 9
 POINT_SIZE = 3
 
@@ -102,23 +104,47 @@ class _ChunkSum:
 class ObservationGrouping:
     """The observations cut into chunks, with what sums each chunk's rows by camera and by
     point, and reusable chunk-sized buffers. Built once per problem (the group counts are
-    implied by the indices: each chunk sums into the groups it sees)."""
+    implied by the indices: each chunk sums into the groups it sees).
+
+    `parts`: runs of chunks, one per thread (`solver.parallel`), each with its own buffers.
+    """
 
     def __init__(self, camera_index: np.ndarray, point_index: np.ndarray,
-                 num_cameras: int, num_points: int, chunk: int = CHUNK) -> None:
+                 num_cameras: int, num_points: int, chunk: int = CHUNK,
+                 threads: int = 1) -> None:
         nobs = len(camera_index)
         self.bounds = [(s, min(s + chunk, nobs)) for s in range(0, nobs, chunk)]
         self.chunk = min(chunk, nobs)
+        self.parts = balanced_ranges(np.arange(len(self.bounds) + 1), threads)
         self.camera_sums = [_ChunkSum(camera_index[s:e]) for s, e in self.bounds]
         self.point_sums = [_ChunkSum(point_index[s:e]) for s, e in self.bounds]
-        self._buffers: dict[tuple[str, int, np.dtype], np.ndarray] = {}
+        self._buffers: dict[tuple[str, int, np.dtype, int], np.ndarray] = {}
 
-    def buffer(self, name: str, width: int, dtype: np.dtype) -> np.ndarray:
-        """A reused chunk x width array (contents valid until the next call naming it)."""
-        key = (name, width, np.dtype(dtype))
+    def buffer(self, name: str, width: int, dtype: np.dtype, thread: int = 0) -> np.ndarray:
+        """A reused chunk x width array of one thread (contents valid until its next call
+        naming it)."""
+        key = (name, width, np.dtype(dtype), thread)
         if key not in self._buffers:
             self._buffers[key] = np.empty((self.chunk, width), dtype)
         return self._buffers[key]
+
+    def zeroed(self, size: int, dtype: np.dtype, thread: int) -> np.ndarray:
+        """A reused zero vector of one thread (a fresh one page-faults on first touch)."""
+        key = ("zeroed", size, np.dtype(dtype), thread)
+        if key not in self._buffers:
+            self._buffers[key] = np.zeros(size, dtype)
+        else:
+            self._buffers[key].fill(0)
+        return self._buffers[key]
+
+    def for_chunks(self, body: Callable[[int, int, int], None]) -> None:
+        """body(start, end, thread) for every chunk, the runs of chunks on threads at once
+        (`body` writes only its rows, or thread's buffers)."""
+        def run(thread: int, part: tuple[int, int]) -> None:
+            for s, e in self.bounds[part[0]:part[1]]:
+                body(s, e, thread)
+
+        run_parts(run, self.parts)
 
 
 class BAJacobian:
@@ -157,22 +183,22 @@ class BAJacobian:
 
     def matvec(self, x: np.ndarray) -> np.ndarray:
         out = np.empty((len(self.camera_index), 2), np.result_type(self.dtype, x.dtype))
-        for s, e in self.grouping.bounds:
-            self._chunk_matvec(x, s, e, out[s:e])
+        self.grouping.for_chunks(lambda s, e, t: self._chunk_matvec(x, s, e, out[s:e], t))
         return out.ravel()
 
-    def _chunk_matvec(self, x: np.ndarray, s: int, e: int, out: np.ndarray) -> np.ndarray:
-        """Rows [s, e) of J x, as (e - s) x 2, written into `out`."""
+    def _chunk_matvec(self, x: np.ndarray, s: int, e: int, out: np.ndarray,
+                      thread: int = 0) -> np.ndarray:
+        """Rows [s, e) of J x, as (e - s) x 2, written into `out` (thread's buffers)."""
         xc, xp = self.split(x)
         g, n = self.grouping, e - s
         # mode="wrap": with out= and the default mode numpy buffers the gather.
         c = np.take(xc, self.camera_index[s:e], axis=0, mode="wrap",
-                    out=g.buffer("x", CAMERA_SIZE, x.dtype)[:n])
+                    out=g.buffer("x", CAMERA_SIZE, x.dtype, thread)[:n])
         np.einsum("kij,kj->ki", self.camera_blocks[s:e], c, out=out)
         p = np.take(xp, self.point_index[s:e], axis=0, mode="wrap",
-                    out=g.buffer("x", POINT_SIZE, x.dtype)[:n])
+                    out=g.buffer("x", POINT_SIZE, x.dtype, thread)[:n])
         out += np.einsum("kij,kj->ki", self.point_blocks[s:e], p,
-                         out=g.buffer("jx", 2, out.dtype)[:n])
+                         out=g.buffer("jx", 2, out.dtype, thread)[:n])
         return out
 
     def _sums(self, terms: Callable[[int, int, np.ndarray, np.ndarray],
@@ -181,16 +207,24 @@ class BAJacobian:
         """A parameter vector: per camera and per point, the sum over its observations of a
         per-observation term. terms(s, e, out_c, out_p) gives the terms of observations
         [s, e) of the camera and of the point blocks (chunk x 9, chunk x 3, written into
-        the buffers it is handed)."""
-        out = np.zeros(self.shape[1], dtype)
-        out_c, out_p = self.split(out)
+        the buffers it is handed). Each thread sums into its own vector; they are added
+        at the end."""
         g = self.grouping
-        rows_c = g.buffer("sum", CAMERA_SIZE, dtype)
-        rows_p = g.buffer("sum", POINT_SIZE, dtype)
-        for (s, e), cameras, points in zip(g.bounds, g.camera_sums, g.point_sums, strict=True):
-            term_c, term_p = terms(s, e, rows_c[:e - s], rows_p[:e - s])
-            cameras.add(out_c, term_c)
-            points.add(out_p, term_p)
+        totals = [np.zeros(self.shape[1], dtype)] + [g.zeroed(self.shape[1], dtype, t)
+                                                      for t in range(1, len(g.parts))]
+
+        def add(s: int, e: int, thread: int) -> None:
+            k = s // g.chunk
+            out_c, out_p = self.split(totals[thread])
+            term_c, term_p = terms(s, e, g.buffer("sum", CAMERA_SIZE, dtype, thread)[:e - s],
+                                   g.buffer("sum", POINT_SIZE, dtype, thread)[:e - s])
+            g.camera_sums[k].add(out_c, term_c)
+            g.point_sums[k].add(out_p, term_p)
+
+        g.for_chunks(add)
+        out = totals[0]
+        for more in totals[1:]:
+            out += more
         return out
 
     def _transposed(self, s: int, e: int, r: np.ndarray, out_c: np.ndarray,
@@ -213,12 +247,16 @@ class BAJacobian:
     def scale_columns(self, s: np.ndarray) -> None:
         sc, spt = self.split(s.astype(self.dtype, copy=False))
         g = self.grouping
-        for blocks, scale, index in ((self.camera_blocks, sc, self.camera_index),
-                                     (self.point_blocks, spt, self.point_index)):
-            rows = g.buffer("x", scale.shape[1], self.dtype)
-            for a, b in g.bounds:
-                gathered = np.take(scale, index[a:b], axis=0, out=rows[:b - a], mode="wrap")
+
+        def scale(a: int, b: int, thread: int) -> None:
+            for blocks, factors, index in ((self.camera_blocks, sc, self.camera_index),
+                                           (self.point_blocks, spt, self.point_index)):
+                rows = g.buffer("x", factors.shape[1], self.dtype, thread)
+                gathered = np.take(factors, index[a:b], axis=0, out=rows[:b - a],
+                                   mode="wrap")
                 blocks[a:b] *= gathered[:, None, :]
+
+        g.for_chunks(scale)
 
     def to_sparse(self) -> sp.csr_matrix:
         """The assembled sparse matrix (for tests and general solvers)."""

@@ -190,12 +190,15 @@ def test_out_of_range_index_is_an_error():
         project(cameras, points, ci, -1 - pi)
 
 
-def test_chunked_evaluation_equals_single_chunk():
+@pytest.mark.parametrize("threads", [1, 3])
+def test_chunked_evaluation_equals_single_chunk(threads: int):
+    """Chunks of 7 observations, run by one thread or split over three, give bit for bit
+    the single chunk's values (every chunk is computed alike, only by another thread)."""
     cameras, points, ci, pi, obs = random_problem(np.random.default_rng(9), nobs=150)
     whole = residuals_and_jacobian(cameras, points, ci, pi, obs,
                                    workspace=CameraWorkspace(150, np.float64, chunk=150))
-    small = CameraWorkspace(150, np.float64, chunk=7)
-    assert small.capacity == 7
+    small = CameraWorkspace(150, np.float64, chunk=7, threads=threads)
+    assert small.capacity == 7 and small.threads == threads
     chunked = residuals_and_jacobian(cameras, points, ci, pi, obs, workspace=small)
     for got, want in zip(chunked, whole, strict=True):
         np.testing.assert_array_equal(got, want)

@@ -431,15 +431,18 @@ def test_pcg_steps_agree_across_product_layouts(ladybug, monkeypatch) -> None:
     assert relative_error(steps["camera-major"], ref) < 1e-6
 
 
+@pytest.mark.parametrize("threads", [1, 3])
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
-def test_chunked_jacobian_products_match_the_assembled_matrix(dtype) -> None:
+def test_chunked_jacobian_products_match_the_assembled_matrix(dtype, threads) -> None:
     """BAJacobian's chunked J x, J^T r, column norms and column scaling against its sparse
-    matrix, with chunks smaller than the problem and unsorted observations."""
+    matrix, with chunks smaller than the problem and unsorted observations, the chunks
+    run by one thread or by three."""
     from solver.jacobian import ObservationGrouping
 
     base = random_jacobian(7, 300, seed=6, dtype=dtype)
-    grouping = ObservationGrouping(base.camera_index, base.point_index, 7, 300, chunk=37)
-    assert len(grouping.bounds) > 10
+    grouping = ObservationGrouping(base.camera_index, base.point_index, 7, 300, chunk=37,
+                                   threads=threads)
+    assert len(grouping.bounds) > 10 and len(grouping.parts) == threads
     jac = BAJacobian(base.camera_blocks.copy(), base.point_blocks.copy(), base.camera_index,
                      base.point_index, 7, 300, grouping)
     a = jac.to_sparse().toarray().astype(np.float64)
