@@ -43,6 +43,11 @@ services:
   worker:
     <<: *faisceau
     command: ["python", "-m", "worker"]
+    # A job's step loops use every CPU by default; with several workers on one host, cap
+    # each job, e.g. FAISCEAU_MAX_THREADS_PER_JOB=1 docker compose up --scale worker=4
+    environment:
+      FAISCEAU_REDIS_URL: redis://redis:6379/0
+      FAISCEAU_MAX_THREADS_PER_JOB: ${FAISCEAU_MAX_THREADS_PER_JOB:-0}
     # Workers serve no HTTP: the image's /v1/health check applies to the api only.
     healthcheck:
       disable: true

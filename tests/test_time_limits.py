@@ -35,7 +35,7 @@ from conftest import (
 
 from solver import SolverOptions, read_bal
 from worker import jobs
-from worker.jobs import JobRun, within_budget
+from worker.jobs import JobRun, within_budget, within_thread_cap
 from worker.queue import queue_position, queue_position_async, rq_queue
 from worker.settings import Settings
 from worker.store import JobStore
@@ -52,6 +52,35 @@ def test_within_budget_lowers_only_a_larger_limit():
     assert within_budget(SolverOptions(), 12.5).max_wall_time_s == 12.5
     assert within_budget(SolverOptions(max_wall_time_s=3.0), 12.5).max_wall_time_s == 3.0
     assert within_budget(SolverOptions(), -4.0).max_wall_time_s == jobs.MIN_SOLVE_BUDGET_S
+
+
+def test_within_thread_cap_lowers_only_a_larger_count():
+    assert within_thread_cap(SolverOptions(), 0).num_threads == 0
+    assert within_thread_cap(SolverOptions(), 2).num_threads == 2
+    assert within_thread_cap(SolverOptions(num_threads=1), 2).num_threads == 1
+    assert within_thread_cap(SolverOptions(num_threads=8), 2).num_threads == 2
+
+
+def test_a_worker_caps_the_threads_of_its_jobs(fake_stack, monkeypatch):
+    """FAISCEAU_MAX_THREADS_PER_JOB reaches the solve; the job itself asked for every CPU."""
+    import solver
+
+    store, _, _ = fake_stack
+    job_id = submit_fake(fake_stack, DUBROVNIK.read_bytes(), max_iterations=2)
+    seen = []
+    real_solve = solver.solve
+
+    def spy(problem, options, *args, **kwargs):
+        seen.append(options.num_threads)
+        return real_solve(problem, options, *args, **kwargs)
+
+    monkeypatch.setattr(solver, "solve", spy)
+    monkeypatch.setenv("FAISCEAU_MAX_THREADS_PER_JOB", "1")
+    settings = Settings(heartbeat_s=0.2, redis_url=None)
+    assert settings.max_threads_per_job == 1
+    assert JobRun(store, settings, job_id, "w").run() == "succeeded"
+    assert seen == [1]
+    assert store.get_job(job_id)["options"] == {"max_iterations": 2}  # the job as submitted
 
 
 def test_a_job_out_of_time_succeeds_with_its_best_solution(fake_stack):

@@ -93,6 +93,7 @@ class JobRun:
         problem = read_bal(self.store.input_bytes(self.job_id),
                            max_decompressed_bytes=self.settings.max_decompressed_bytes)
         options = within_budget(options, self.settings.job_timeout_s - self._elapsed())
+        options = within_thread_cap(options, self.settings.max_threads_per_job)
         self.points_wanted = self.store.points_wanted(self.job_id)
         summary = solve(problem, options, self._on_iteration,
                         snapshot_every=self.settings.snapshot_every,
@@ -156,6 +157,14 @@ def within_budget(options: Any, remaining_s: float) -> Any:
     if options.max_wall_time_s <= budget:
         return options
     return options.model_copy(update={"max_wall_time_s": budget})
+
+
+def within_thread_cap(options: Any, cap: int) -> Any:
+    """`options` (SolverOptions) with `num_threads` at most `cap` (0: no cap); a job's 0
+    ("every CPU") becomes the cap."""
+    if cap <= 0 or 0 < options.num_threads <= cap:
+        return options
+    return options.model_copy(update={"num_threads": cap})
 
 
 def _describe(exc: BaseException) -> str:

@@ -58,6 +58,10 @@ class Settings(BaseSettings):
     max_points: int = Field(20_000_000, gt=0, description="Most points a problem may have.")
     max_observations: int = Field(
         200_000_000, gt=0, description="Most observations a problem may have.")
+    max_threads_per_job: int = Field(
+        0, ge=0, description="Cap on each job's `num_threads` on this worker (0: the job's "
+        "own value, whose default uses every CPU the worker may run on): set it when several "
+        "workers share a host's cores.")
     worker_name: str | None = Field(None, description="Name the worker advertises.")
     log_level: str = Field("info", description="Log level of the service and workers.")
 
