@@ -118,6 +118,8 @@ class _Minimizer:
         self.options = options
         self.callback = callback
         self.start = start_time
+        # Where the pcg step solvers stop CG: the end of the solve's max_wall_time_s.
+        self.deadline = start_time + options.max_wall_time_s
         self.dtype = np.dtype(evaluator.dtype)
         self.x = np.array(x0, dtype=self.dtype).ravel()
         self.x_norm = _norm(self.x)
@@ -168,7 +170,7 @@ class _Minimizer:
         diagonal = np.sqrt(lin.lm_diagonal_sq / self.strategy.radius)
         try:
             result = self.step_solver.solve(lin.jacobian, lin.residual, diagonal,
-                                            self.options.eta)
+                                            self.options.eta, deadline=self.deadline)
         except LinearSolverError as exc:
             result = StepResult(step=np.zeros(0, self.dtype), iterations=0, success=False,
                                 message=str(exc))

@@ -175,7 +175,7 @@ class _FailingSolver:
 
     name = "failing"
 
-    def solve(self, jacobian, residual, diagonal, eta):
+    def solve(self, jacobian, residual, diagonal, eta, deadline=None):
         return StepResult(step=np.zeros(jacobian.shape[1]), success=False, message="nope")
 
 
@@ -234,7 +234,7 @@ class _SpySolver(DenseQRSolver):
         self.points = points
         self.calls = []
 
-    def solve(self, jacobian, residual, diagonal, eta):
+    def solve(self, jacobian, residual, diagonal, eta, deadline=None):
         self.calls.append((self.points[-1], jacobian.toarray().copy(), diagonal.copy()))
         return super().solve(jacobian, residual, diagonal, eta)
 

@@ -456,3 +456,23 @@ def test_lm_with_mixed_steps_ends_near_the_float64_cost(path, iterations):
     result = minimize(evaluator, evaluator.x0(), mixed_solver(jacobian), options)
     assert result.x.dtype == np.float64
     assert abs(result.final_cost - reference.final_cost) <= 1e-4 * reference.final_cost
+
+
+@needs_opencl
+@pytest.mark.parametrize("mixed", [False, True])
+def test_device_cg_stops_at_the_deadline(ladybug, mixed):
+    """As the numpy pcg: a passed deadline stops the device CG after one iteration, with
+    a step that lowers the LM model, and says so."""
+    import time
+
+    from solver.linear.opencl_pcg import OpenCLSchurPCGSolver
+
+    jacobian, residual, diagonal = ladybug["float64"]
+    options = SolverOptions(device="opencl", max_linear_iterations=1000)
+    solver = mixed_solver(jacobian, options) if mixed else OpenCLSchurPCGSolver(
+        jacobian.camera_index, jacobian.point_index, jacobian.num_cameras,
+        jacobian.num_points, options)
+    result = solver.solve(jacobian, residual, diagonal, 1e-12, deadline=time.perf_counter())
+    assert result.success and result.iterations == 1 and "time limit" in result.message
+    g, jd = jacobian.rmatvec(residual), jacobian.matvec(result.step)
+    assert -(g @ result.step) - 0.5 * (jd @ jd + np.sum((diagonal * result.step) ** 2)) > 0

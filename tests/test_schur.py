@@ -456,3 +456,25 @@ def test_chunked_jacobian_products_match_the_assembled_matrix(dtype, threads) ->
     s = rng.uniform(0.5, 2.0, a.shape[1])
     jac.scale_columns(s)
     assert relative_error(jac.to_sparse().toarray(), a * s.astype(dtype)) < tol
+
+
+@pytest.mark.parametrize("precision", ["float64", "mixed"])
+def test_pcg_stops_at_the_deadline_with_its_iterate(ladybug, precision: str) -> None:
+    """A deadline already passed: CG stops after its first iteration (a usable step that
+    lowers the LM model), and says why; without one it runs on."""
+    import time
+
+    from solver.linear.mixed_pcg import MixedImplicitSchurPCGSolver
+
+    jac, residual, diagonal, ref = ladybug
+    cls = MixedImplicitSchurPCGSolver if precision == "mixed" else ImplicitSchurPCGSolver
+    solver = make(cls, jac, max_linear_iterations=1000)
+    stopped = solver.solve(jac, residual, diagonal, 1e-12, deadline=time.perf_counter())
+    assert stopped.success and stopped.iterations == 1
+    assert "time limit" in stopped.message
+    g = jac.rmatvec(residual)
+    jd = jac.matvec(stopped.step)
+    model = -(g @ stopped.step) - 0.5 * (jd @ jd + np.sum((diagonal * stopped.step) ** 2))
+    assert model > 0
+    free = solver.solve(jac, residual, diagonal, 1e-12, deadline=time.perf_counter() + 3600)
+    assert free.iterations > 10 and "time limit" not in free.message

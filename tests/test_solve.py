@@ -114,3 +114,17 @@ def test_robust_loss_counts_outliers():
     plain = solver.solve(synthetic.problem, solver.SolverOptions(
         observation_sigma_px=0.5, max_iterations=100))
     assert plain.num_outliers == 0
+
+
+@pytest.mark.parametrize("precision", ["float64", "mixed"])
+def test_max_wall_time_stops_a_long_cg_inside_the_step(precision: str) -> None:
+    """CG forced to run 10^5 iterations per step (~100 s here) stops at the solve's time
+    limit inside the first step, and the solve ends there with a better cost."""
+    problem = solver.read_bal(LADYBUG)
+    options = solver.SolverOptions(linear_solver="pcg", precision=precision,
+                                   max_wall_time_s=0.5, min_linear_iterations=100_000,
+                                   max_linear_iterations=100_000)
+    summary = solver.solve(problem, options)
+    assert summary.status == "max_wall_time"
+    assert summary.wall_time_s < 10.0
+    assert summary.final_cost < summary.initial_cost

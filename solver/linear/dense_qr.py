@@ -40,9 +40,11 @@ class DenseQRSolver:
         self.options = options
 
     def solve(
-        self, jacobian: Jacobian, residual: np.ndarray, diagonal: np.ndarray, eta: float
+        self, jacobian: Jacobian, residual: np.ndarray, diagonal: np.ndarray, eta: float,
+        deadline: float | None = None,
     ) -> StepResult:
-        """Solve (J.T J + diag(d)^2) x = -J.T r; `eta` is ignored (the solve is exact)."""
+        """Solve (J.T J + diag(d)^2) x = -J.T r; `eta` and `deadline` are ignored (the solve
+        is exact)."""
         j = dense_matrix(jacobian)
         m, n = j.shape
         dtype = np.result_type(j.dtype, residual.dtype)

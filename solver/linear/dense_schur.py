@@ -64,8 +64,9 @@ class DenseSchurSolver:
                           message=message)
 
     def solve(self, jacobian: BAJacobian, residual: np.ndarray, diagonal: np.ndarray,
-              eta: float = 0.0) -> StepResult:
-        """Solve (J^T J + diag(diagonal)^2) d = -J^T residual through S (eta unused)."""
+              eta: float = 0.0, deadline: float | None = None) -> StepResult:
+        """Solve (J^T J + diag(diagonal)^2) d = -J^T residual through S (eta and
+        deadline unused: the solve is exact)."""
         t0 = time.perf_counter()
         step = SchurStep(self.structure, jacobian, residual, diagonal)
         if not step.points_ok:

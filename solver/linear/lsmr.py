@@ -143,9 +143,11 @@ class LSMRSolver:
         self.max_iterations = options.max_linear_iterations if options else 500
 
     def solve(
-        self, jacobian: Jacobian, residual: np.ndarray, diagonal: np.ndarray, eta: float
+        self, jacobian: Jacobian, residual: np.ndarray, diagonal: np.ndarray, eta: float,
+        deadline: float | None = None,
     ) -> StepResult:
-        """Approximately solve (J.T J + diag(d)^2) x = -J.T r to relative residual eta."""
+        """Approximately solve (J.T J + diag(d)^2) x = -J.T r to relative residual eta
+        (`deadline` unused: scipy's lsmr takes no callback)."""
         m, n = jacobian.shape
         dtype = np.dtype(jacobian.dtype)
         products = _assembled(jacobian)

@@ -22,7 +22,7 @@ import numpy as np
 
 from ..jacobian import BAJacobian, Jacobian
 from ..options import SolverOptions
-from .base import StepResult
+from .base import StepResult, past
 from .blas import single_threaded_blas
 from .pcg import ImplicitSchurPCGSolver
 from .schur import CAMERA_SIZE, POINT_SIZE, ImplicitSchurOperator, SchurStep
@@ -63,13 +63,15 @@ Correction = Callable[[np.ndarray, float], tuple[np.ndarray | None, int, str]]
 
 def refine_in_float64(jacobian: Jacobian, residual: np.ndarray, diagonal: np.ndarray,
                       step: np.ndarray, b_norm: float, eta: float, correct: Correction,
-                      max_refinements: int, iterations: int) -> tuple[StepResult, float, int]:
+                      max_refinements: int, iterations: int, deadline: float | None = None
+                      ) -> tuple[StepResult, float, int]:
     """Iterative refinement of a float32 step in float64, shared by the CPU and OpenCL
     mixed solvers: (result, float64 relative residual, corrections made).
 
     Checks `step` (float64, updated in place) against the full normal equations and adds
     `correct(-defect, inner_eta)` (a float32 solve of the same system: correction, CG
-    iterations, message; None on failure) until |defect| <= eta |b| or `max_refinements`.
+    iterations, message; None on failure) until |defect| <= eta |b|, `max_refinements`
+    or the solve's `deadline`.
     """
     r64 = np.asarray(residual, np.float64)
     d2 = np.square(np.asarray(diagonal, np.float64))
@@ -78,7 +80,7 @@ def refine_in_float64(jacobian: Jacobian, residual: np.ndarray, diagonal: np.nda
         defect, jd = normal_equations_defect(jacobian, r64, d2, step)
         defect_norm = float(np.linalg.norm(defect))
         relative = defect_norm / b_norm if b_norm > 0 else 0.0
-        if defect_norm <= eta * b_norm or refinements == max_refinements:
+        if defect_norm <= eta * b_norm or refinements == max_refinements or past(deadline):
             break
         refinements += 1
         correction, more, message = correct(-defect, min(0.5, eta * b_norm / defect_norm))
@@ -88,6 +90,7 @@ def refine_in_float64(jacobian: Jacobian, residual: np.ndarray, diagonal: np.nda
                                message=message), relative, refinements)
         step += correction
     state = "converged" if defect_norm <= eta * b_norm else (
+        "stopped at the solve's time limit" if past(deadline) else
         f"stopped after {refinements} refinements")
     return StepResult(step, iterations=iterations, jacobian_step=jd, message=(
         f"{state}: float64 relative residual {relative:.3g} "
@@ -105,7 +108,7 @@ class MixedImplicitSchurPCGSolver(ImplicitSchurPCGSolver):
         self.rhs_norm = float("nan")
 
     def solve(self, jacobian: BAJacobian, residual: np.ndarray, diagonal: np.ndarray,
-              eta: float | None = None) -> StepResult:
+              eta: float | None = None, deadline: float | None = None) -> StepResult:
         """Solve (J^T J + diag(diagonal)^2) d = -J^T residual (float64 in and out)."""
         eta = self.options.eta if eta is None else eta
         t0 = time.perf_counter()
@@ -116,7 +119,8 @@ class MixedImplicitSchurPCGSolver(ImplicitSchurPCGSolver):
             return prepared
         step, preconditioner, operator = prepared
         t1 = time.perf_counter()
-        camera_step, iterations, message = self._cg(operator, step.rhs, preconditioner, eta)
+        camera_step, iterations, message = self._cg(operator, step.rhs, preconditioner, eta,
+                                                    deadline)
         if camera_step is None:
             return StepResult(zero, iterations=iterations, success=False, message=message)
         b_norm = self.rhs_norm = float(np.linalg.norm(step.rhs.astype(np.float64)))
@@ -126,7 +130,8 @@ class MixedImplicitSchurPCGSolver(ImplicitSchurPCGSolver):
         def correct(gradient: np.ndarray, inner_eta: float
                     ) -> tuple[np.ndarray | None, int, str]:
             reduced = _set_gradient(step, operator, gradient.astype(np.float32))
-            correction, more, message = self._cg(operator, reduced, preconditioner, inner_eta)
+            correction, more, message = self._cg(operator, reduced, preconditioner, inner_eta,
+                                                 deadline)
             if correction is not None:
                 with single_threaded_blas():
                     correction = step.back_substitute(correction, operator)
@@ -135,7 +140,7 @@ class MixedImplicitSchurPCGSolver(ImplicitSchurPCGSolver):
         t2 = time.perf_counter()
         result, self.relative_residual, refinements = refine_in_float64(
             jacobian, residual, diagonal, d, b_norm, eta, correct, self.max_refinements,
-            iterations)
+            iterations, deadline)
         self.timings = {"build_s": t1 - t0, "cg": t2 - t1,
                         "refine": time.perf_counter() - t2, "refinements": refinements}
         return result

@@ -24,7 +24,7 @@ from ..backends.opencl import get_context
 from ..backends.opencl_schur import DeviceSchurStep, DeviceSchurStructure
 from ..jacobian import CAMERA_SIZE, BAJacobian
 from ..options import SolverOptions
-from .base import StepResult
+from .base import StepResult, past, time_limit_message
 from .mixed_pcg import refine_in_float64, single_precision_copy
 
 
@@ -58,8 +58,10 @@ class OpenCLSchurPCGSolver:
         return self._structures[dtype]
 
     def solve(self, jacobian: BAJacobian | DeviceJacobian, residual: np.ndarray,
-              diagonal: np.ndarray, eta: float | None = None) -> StepResult:
-        """Solve (J^T J + diag(diagonal)^2) d = -J^T residual to relative residual eta."""
+              diagonal: np.ndarray, eta: float | None = None,
+              deadline: float | None = None) -> StepResult:
+        """Solve (J^T J + diag(diagonal)^2) d = -J^T residual to relative residual eta (CG
+        stops at `deadline` with its iterate)."""
         eta = self.options.eta if eta is None else eta
         t0 = time.perf_counter()
         zero = np.zeros(jacobian.shape[1], jacobian.dtype)
@@ -67,7 +69,7 @@ class OpenCLSchurPCGSolver:
         if isinstance(step, StepResult):
             return step
         t1 = time.perf_counter()
-        ok, iterations, message = self._cg(step, eta)
+        ok, iterations, message = self._cg(step, eta, deadline)
         t2 = time.perf_counter()
         if not ok:
             self.timings = {"build_s": t1 - t0, "cg": t2 - t1}
@@ -90,7 +92,8 @@ class OpenCLSchurPCGSolver:
                               f"diagonal block of S is not positive definite{note}")
         return step
 
-    def _cg(self, step: DeviceSchurStep, eta: float) -> tuple[bool, int, str]:
+    def _cg(self, step: DeviceSchurStep, eta: float, deadline: float | None = None
+            ) -> tuple[bool, int, str]:
         """PCG on S x = b in the device buffers x, res, z, p, q: (ok, iterations, message)."""
         st = step.st
         n = CAMERA_SIZE * st.num_cameras
@@ -118,6 +121,8 @@ class OpenCLSchurPCGSolver:
             self.relative_residual = r_norm / b_norm
             if r_norm <= tolerance and iteration >= self.options.min_linear_iterations:
                 return True, iteration, f"converged: relative residual {r_norm / b_norm:.3g}"
+            if past(deadline):
+                return True, iteration, time_limit_message(iteration, self.relative_residual)
             st.run("update_p", n, st.real(rz_new / rz), st.buffers["z"], st.buffers["p"])
             rz = rz_new
         return True, self.max_iterations, (f"reached {self.max_iterations} iterations: "
@@ -147,7 +152,8 @@ class MixedPrecisionPCGSolver(OpenCLSchurPCGSolver):
         return np.dtype(np.float32)
 
     def solve(self, jacobian: BAJacobian | DeviceJacobian, residual: np.ndarray,
-              diagonal: np.ndarray, eta: float | None = None) -> StepResult:
+              diagonal: np.ndarray, eta: float | None = None,
+              deadline: float | None = None) -> StepResult:
         """Solve (J^T J + diag(diagonal)^2) d = -J^T residual (float64 in and out)."""
         eta = self.options.eta if eta is None else eta
         t0 = time.perf_counter()
@@ -160,7 +166,7 @@ class MixedPrecisionPCGSolver(OpenCLSchurPCGSolver):
         if isinstance(step, StepResult):
             return step
         t1 = time.perf_counter()
-        ok, iterations, message = self._cg(step, eta)
+        ok, iterations, message = self._cg(step, eta, deadline)
         if not ok:
             return StepResult(zero, iterations=iterations, success=False, message=message)
         b_norm = self.rhs_norm
@@ -169,13 +175,13 @@ class MixedPrecisionPCGSolver(OpenCLSchurPCGSolver):
         def correct(gradient: np.ndarray, inner_eta: float
                     ) -> tuple[np.ndarray | None, int, str]:
             step.set_gradient(gradient)
-            ok, more, message = self._cg(step, inner_eta)
+            ok, more, message = self._cg(step, inner_eta, deadline)
             return (step.back_substitute("x") if ok else None), more, message
 
         t2 = time.perf_counter()
         result, self.relative_residual, refinements = refine_in_float64(
             jacobian, residual, diagonal, d, b_norm, eta, correct, self.max_refinements,
-            iterations)
+            iterations, deadline)
         self.rhs_norm = b_norm
         self.timings = {"build_s": t1 - t0, "cg": t2 - t1,
                         "refine": time.perf_counter() - t2, "refinements": refinements}

@@ -17,7 +17,7 @@ import numpy as np
 from ..jacobian import BAJacobian
 from ..options import SolverOptions
 from ..parallel import resolve_threads
-from .base import StepResult
+from .base import StepResult, past, time_limit_message
 from .blas import single_threaded_blas
 from .schur import CAMERA_SIZE, ImplicitSchurOperator, SchurStep, SchurStructure
 
@@ -61,8 +61,9 @@ class ImplicitSchurPCGSolver:
         self.relative_residual = float("nan")
 
     def solve(self, jacobian: BAJacobian, residual: np.ndarray, diagonal: np.ndarray,
-              eta: float | None = None) -> StepResult:
-        """Solve (J^T J + diag(diagonal)^2) d = -J^T residual to relative residual eta."""
+              eta: float | None = None, deadline: float | None = None) -> StepResult:
+        """Solve (J^T J + diag(diagonal)^2) d = -J^T residual to relative residual eta (CG
+        stops at `deadline` with its iterate)."""
         eta = self.options.eta if eta is None else eta
         t0 = time.perf_counter()
         zero = np.zeros(jacobian.shape[1], jacobian.dtype)
@@ -71,7 +72,8 @@ class ImplicitSchurPCGSolver:
             return prepared
         step, preconditioner, operator = prepared
         t1 = time.perf_counter()
-        camera_step, iterations, message = self._cg(operator, step.rhs, preconditioner, eta)
+        camera_step, iterations, message = self._cg(operator, step.rhs, preconditioner, eta,
+                                                    deadline)
         t2 = time.perf_counter()
         if camera_step is None:
             self.timings = {"build_s": t1 - t0, "cg": t2 - t1}
@@ -102,17 +104,18 @@ class ImplicitSchurPCGSolver:
         return step, preconditioner, operator
 
     def _cg(self, operator: ImplicitSchurOperator, b: np.ndarray, preconditioner: np.ndarray,
-            eta: float) -> tuple[np.ndarray | None, int, str]:
+            eta: float, deadline: float | None = None) -> tuple[np.ndarray | None, int, str]:
         """(camera step or None on failure, iterations, message) of PCG on S x = b.
 
         With one BLAS thread: the operator's per-camera gemv calls are too small to gain
         from a second one, which on a busy 2-core machine only spins.
         """
         with single_threaded_blas():
-            return self._cg_loop(operator, b, preconditioner, eta)
+            return self._cg_loop(operator, b, preconditioner, eta, deadline)
 
     def _cg_loop(self, operator: ImplicitSchurOperator, b: np.ndarray,
-                 preconditioner: np.ndarray, eta: float) -> tuple[np.ndarray | None, int, str]:
+                 preconditioner: np.ndarray, eta: float, deadline: float | None
+                 ) -> tuple[np.ndarray | None, int, str]:
         x = np.zeros_like(b)
         b_norm = _norm(b)
         self.relative_residual = 0.0
@@ -135,6 +138,8 @@ class ImplicitSchurPCGSolver:
             self.relative_residual = r_norm / b_norm
             if r_norm <= tolerance and iteration >= self.options.min_linear_iterations:
                 return x, iteration, f"converged: relative residual {r_norm / b_norm:.3g}"
+            if past(deadline):
+                return x, iteration, time_limit_message(iteration, self.relative_residual)
             z = self._precondition(preconditioner, r)
             rz_new = _dot(r, z)
             p *= rz_new / rz
