@@ -3,8 +3,8 @@
 numpy releases the GIL inside BLAS calls, `take`, einsum and ufunc loops, so Python
 threads running the same per-camera or per-chunk loop over disjoint ranges use several
 cores; what holds the GIL (scipy.sparse products, the loops' Python overhead) stays
-serial. On the 2-core machine the implicit Schur product of 10^6 observations went from
-25 to 15 ms in float32 and from 39 to 28 ms in float64 (docs/benchmarks.md).
+serial. On the 2-core machine a 5-iteration pcg solve of 10^6 observations became 1.50x
+faster in float64 and 1.38x in `mixed` (the `precision` block of docs/benchmarks.md).
 
 One pool per process, created on first use (and anew in a forked child: RQ's work horses
 fork); the caller's thread runs the first range itself.
