@@ -7,7 +7,7 @@ serial. On the 2-core machine a 5-iteration pcg solve of 10^6 observations becam
 faster in float64 and 1.38x in `mixed` (the `precision` block of docs/benchmarks.md).
 
 One pool per process, created on first use (and anew in a forked child: RQ's work horses
-fork); the caller's thread runs the first range itself.
+fork); the caller's thread takes parts too, and does not wait for a pool thread that is late.
 """
 
 from __future__ import annotations
@@ -72,16 +72,42 @@ def _shared_pool() -> ThreadPoolExecutor:
         return _pool
 
 
-def run_parts(fn: Callable[[int, P], T], parts: Sequence[P]) -> list[T]:
-    """[fn(i, parts[i]) for every i], run at once: the first in this thread, the others on
-    the process's pool. `fn` must only write what its part owns (i picks its buffers).
-    Not to be nested: a part must not call run_parts."""
-    if len(parts) <= 1:
+def run_parts(fn: Callable[[int, P], T], parts: Sequence[P], workers: int | None = None
+              ) -> list[T]:
+    """[fn(i, parts[i]) for every i], on up to `workers` threads (default: one per part):
+    this thread and pool threads, each taking the next part not yet taken. `fn` must only
+    write what its part owns (i picks its buffers). Not to be nested: a part must not call
+    run_parts.
+
+    Parts are claimed, not assigned: on a shared VM a pool thread often wakes late or is
+    descheduled, and with fixed assignments the caller would wait for it. Here the caller
+    goes on taking parts, a pool thread that has not started when none are left is
+    cancelled, and only parts already running are waited for; with more parts than
+    workers the others also take a late thread's share.
+    """
+    n = len(parts)
+    workers = min(n, n if workers is None else workers, available_cpus())
+    if workers <= 1:
         return [fn(i, part) for i, part in enumerate(parts)]
+    results: list = [None] * n
+    remaining = iter(range(n))
+    lock = threading.Lock()
+
+    def work() -> None:
+        while True:
+            with lock:
+                i = next(remaining, None)
+            if i is None:
+                return
+            results[i] = fn(i, parts[i])
+
     pool = _shared_pool()
-    futures = [pool.submit(fn, i, part) for i, part in enumerate(parts) if i > 0]
+    futures = [pool.submit(work) for _ in range(workers - 1)]
     try:
-        first = fn(0, parts[0])
-    finally:  # every part has finished writing before this returns or raises
-        wait(futures)
-    return [first] + [f.result() for f in futures]
+        work()
+    finally:  # every started part has finished writing before this returns or raises
+        wait([f for f in futures if not f.cancel()])
+    for f in futures:
+        if not f.cancelled():
+            f.result()
+    return results

@@ -50,18 +50,54 @@ def test_run_parts_runs_every_part_in_order_on_several_threads() -> None:
         assert len({name for _, name in seen}) == 2
 
 
-def test_run_parts_waits_for_every_part_before_raising() -> None:
-    finished = threading.Event()
+def test_run_parts_waits_for_every_started_part_before_raising() -> None:
+    started, finished = threading.Event(), threading.Event()
+    release = threading.Event()
 
     def part(i: int, _: None) -> None:
         if i == 0:
+            release.wait(5)  # part 1 is running on the pool thread by now
             raise ValueError("part 0 failed")
+        started.set()
+        release.set()
         finished.wait(0.2)
         finished.set()
 
     with pytest.raises(ValueError, match="part 0 failed"):
         run_parts(part, [None, None])
-    assert finished.is_set()
+    assert not started.is_set() or finished.is_set()
+
+
+@pytest.mark.skipif(available_cpus() < 2, reason="needs a pool thread")
+def test_run_parts_does_not_wait_for_a_pool_thread_that_is_late() -> None:
+    """When the pool thread cannot start (here: busy with another task), the caller takes
+    every part itself and returns; the late thread's claim is cancelled."""
+    from solver.parallel import _shared_pool
+
+    busy, release = threading.Event(), threading.Event()
+    blockers = [_shared_pool().submit(lambda: (busy.set(), release.wait(10)))
+                for _ in range(available_cpus() - 1)]
+    try:
+        assert busy.wait(5)
+        names = []
+
+        def part(i: int, value: int) -> int:
+            names.append(threading.current_thread().name)
+            return value * 2
+
+        assert run_parts(part, [1, 2, 3, 4], workers=2) == [2, 4, 6, 8]
+        assert set(names) == {threading.current_thread().name}
+    finally:
+        release.set()
+        for blocker in blockers:
+            blocker.result(10)
+
+
+def test_run_parts_shares_parts_among_fewer_workers() -> None:
+    seen: list[int] = []
+    assert run_parts(lambda i, v: seen.append(i) or v + i, [10] * 9, workers=2) == [
+        10 + i for i in range(9)]
+    assert sorted(seen) == list(range(9))
 
 
 @pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")

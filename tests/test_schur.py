@@ -478,3 +478,41 @@ def test_pcg_stops_at_the_deadline_with_its_iterate(ladybug, precision: str) -> 
     assert model > 0
     free = solver.solve(jac, residual, diagonal, 1e-12, deadline=time.perf_counter() + 3600)
     assert free.iterations > 10 and "time limit" not in free.message
+
+
+def test_camera_groups_bound_the_padding() -> None:
+    """Runs of sorted observation counts, each count within the waste of its run's first,
+    every camera in exactly one run, width the run's largest count."""
+    from solver.linear.schur import camera_groups
+
+    counts = np.sort(np.array([0, 0, 3, 100, 101, 104, 106, 200, 205, 1000]))
+    groups = camera_groups(counts, 0.05)
+    assert [(a, b) for a, b, _ in groups] == [(0, 2), (2, 3), (3, 6), (6, 7), (7, 9), (9, 10)]
+    for a, b, width in groups:
+        assert width == counts[b - 1] and width <= max(counts[a], 1) * 1.05
+    assert camera_groups(np.array([], dtype=np.intp), 0.05) == []
+
+
+def test_camera_major_products_pad_cameras_of_different_sizes(monkeypatch) -> None:
+    """Cameras of very different observation counts land in several padded groups, split
+    into parts over threads, and the products still match the BSR ones."""
+    from solver.linear import schur
+
+    monkeypatch.setattr(schur, "CAMERA_MAJOR_MIN_OBSERVATIONS", 0)
+    jac = random_jacobian(9, 300, seed=5)
+    keep = (jac.camera_index != 4) | (np.arange(len(jac.camera_index)) % 3 == 0)
+    jac = BAJacobian(jac.camera_blocks[keep], jac.point_blocks[keep], jac.camera_index[keep],
+                     jac.point_index[keep], 9, 300)
+    residual, diagonal = damping(jac)
+    structure = schur.SchurStructure(jac.camera_index, jac.point_index, 9, 300, pairs=False,
+                                     threads=2)
+    step = schur.SchurStep(structure, jac, residual, diagonal)
+    z = step.reduced_operator(step.camera_hessian()).z
+    assert isinstance(z, schur.CameraMajorZ) and len(z.groups) > 1
+    assert len(z.row_points) > structure.num_observations  # some padding
+    bsr = schur.BlockSparseZ(structure, np.float64)
+    bsr.load(step)
+    x = np.random.default_rng(6).standard_normal(9 * 9)
+    y = np.random.default_rng(7).standard_normal(3 * 300)
+    assert relative_error(z.point_sums(x), bsr.point_sums(x)) < 1e-12
+    assert relative_error(z.camera_sums(y), bsr.camera_sums(y)) < 1e-12

@@ -32,15 +32,25 @@ OBSERVATION_CHUNK = 1 << 13
 # BSR products (`BlockSparseZ`) and the `PairReducer` are used. Measured on 3e5
 # observations: camera-major is faster from ~50 per camera in float32, ~150 in float64.
 CAMERA_MAJOR_MIN_OBSERVATIONS = 100
+# Padding `CameraMajorZ` may add to a camera's observations to batch it with others.
+CAMERA_GROUP_WASTE = 0.05
+# How many pieces per thread `CameraMajorZ` cuts its products into (`run_parts`).
+PIECES_PER_THREAD = 4
 
 
-def summation_matrix(index: np.ndarray, n: int, dtype: np.dtype) -> sp.csr_matrix:
-    """R (n x len(index)) with R[index[k], k] = 1: R @ values sums rows of values by index."""
-    order = np.argsort(index, kind="stable").astype(np.int32)
+def summation_matrix(index: np.ndarray, n: int, dtype: np.dtype,
+                      columns: np.ndarray | None = None, width: int | None = None
+                      ) -> sp.csr_matrix:
+    """R (n x len(index)) with R[index[k], k] = 1: R @ values sums rows of values by index.
+
+    With `columns` (and `width`), item k is row columns[k] of a `width`-row values array.
+    """
+    order = np.argsort(index, kind="stable")
+    cols = order if columns is None else np.asarray(columns)[order]
     indptr = np.zeros(n + 1, dtype=np.int32)
     np.cumsum(np.bincount(index, minlength=n), out=indptr[1:])
-    return sp.csr_matrix((np.ones(len(index), dtype=dtype), order, indptr),
-                         shape=(n, len(index)))
+    return sp.csr_matrix((np.ones(len(index), dtype=dtype), cols.astype(np.int32), indptr),
+                         shape=(n, len(index) if width is None else width))
 
 
 class PairReducer:
@@ -616,41 +626,71 @@ class BlockSparseZ:
 
 
 class CameraMajorZ:
-    """Zt copied once per step, camera by camera, into contiguous 9 x 3n_c arrays Z_c:
-    column 3j + i of camera c's is row i of Zt for the camera's j-th observation.
+    """Zt copied once per step camera by camera into zero-padded groups: cameras sorted by
+    observation count are cut into groups whose counts differ by at most
+    `CAMERA_GROUP_WASTE`, and group g is one (cameras x 9 x 3W_g) array, W_g its largest
+    count; column 3j + i of a camera's 9 x 3W_g slice is row i of Zt for its j-th
+    observation, and the columns past its own count stay zero.
 
-    Per camera, the per-observation rows of Zp x are x_c^T Z_c (then summed by point) and
-    (Zc y)_c is Z_c y_c (y gathered per observation): BLAS gemv on contiguous memory,
-    memory-bound, so in float32 they take half the float64 time and the whole S x ~0.6x
-    (the point sums and gather are index-bound; BSR products: ~0.85x). 10^6 observations,
-    1000 cameras: S x 33 ms float32, 54 ms float64 (BSR: 65 and 79 ms).
+    Then each half of S x is one batched matmul per group and thread, memory-bound BLAS on
+    contiguous memory (in float32 half the float64 time): the per-observation rows of Zp x
+    are x_c^T Z_c, summed by point (a sparse product: index-bound, serial), and (Zc y)_c is
+    Z_c y_c with y gathered per observation. One call per group rather than one BLAS call
+    per camera keeps the threads from handing the GIL to each other a thousand times a
+    product: with per-camera calls a second thread made S x slower on a 2-core VM.
     """
 
     def __init__(self, structure: SchurStructure, dtype: np.dtype) -> None:
         st = self.structure = structure
-        n = st.num_observations
-        self.points = st.sorted_point[st.camera_major]
-        self._point_sum = summation_matrix(self.points, st.num_points, dtype)
-        self._flat = np.empty(n * POINT_SIZE * CAMERA_SIZE, dtype)
-        self._rows = np.empty((n, POINT_SIZE), dtype)
+        self.dtype = np.dtype(dtype)
+        counts = np.diff(st.camera_indptr).astype(np.intp)
+        self.camera_order = np.argsort(counts, kind="stable")
+        self.groups = camera_groups(counts[self.camera_order], CAMERA_GROUP_WASTE)
+        widths = np.repeat([w for _, _, w in self.groups],
+                           [b - a for a, b, _ in self.groups]).astype(np.intp)
+        first_row = np.r_[0, np.cumsum(widths)]       # padded rows, in camera_order
+        total = int(first_row[-1])
+        block = POINT_SIZE * CAMERA_SIZE
+        flat = np.zeros(total * block, dtype)
+        self._rows = np.zeros((total, POINT_SIZE), dtype)
         self._camera_out = np.empty((st.num_cameras, CAMERA_SIZE), dtype)
-        ptr = [int(p) for p in st.camera_indptr]
-        self._ranges = list(zip(ptr[:-1], ptr[1:], strict=True))
-        self._parts = st.camera_parts
-        self._gathered = [np.empty((max((b - a for a, b in self._ranges[lo:hi]), default=0),
-                                    POINT_SIZE * CAMERA_SIZE), dtype)
-                          for lo, hi in self._parts]
+        rows = self._rows.ravel()
+        self._z, self._row_groups, self._out_groups = [], [], []
+        for a, b, w in self.groups:
+            lo, hi = int(first_row[a]), int(first_row[b])
+            self._z.append(flat[block * lo:block * hi].reshape(b - a, CAMERA_SIZE, POINT_SIZE * w))
+            self._row_groups.append(rows[POINT_SIZE * lo:POINT_SIZE * hi].reshape(b - a, 1, -1))
+            self._out_groups.append(self._camera_out[a:b].reshape(b - a, CAMERA_SIZE, 1))
+        # The padded row of each camera-major observation, and each padded row's point.
+        rank = np.empty_like(self.camera_order)
+        rank[self.camera_order] = np.arange(len(rank))
+        self.points = st.sorted_point[st.camera_major]
         cameras = st.sorted_camera[st.camera_major]
+        padded = first_row[rank[cameras]] + (np.arange(len(cameras))
+                                              - st.camera_indptr[cameras])
+        self.row_points = np.zeros(total, np.intp)
+        self.row_points[padded] = self.points
+        self._point_sum = summation_matrix(self.points, st.num_points, dtype,
+                                           columns=padded, width=total)
+        # Pieces for `run_parts`: (group, first, end) camera slices and padded row ranges,
+        # several per thread so that a late thread's share is taken by the others.
+        pieces = PIECES_PER_THREAD * st.threads
+        self._pieces = [(g, max(lo, a) - a, min(hi, b) - a)
+                        for lo, hi in balanced_ranges(first_row, pieces)
+                        for g, (a, b, _) in enumerate(self.groups) if max(lo, a) < min(hi, b)]
+        self._row_pieces = balanced_ranges(np.arange(total + 1), pieces)
+        self._load_pieces = balanced_ranges(first_row, pieces)
+        self._camera_slices = [(self._z[g][j, :, :POINT_SIZE * (e - s)], s, e)
+                               for g, (a, b, _) in enumerate(self.groups)
+                               for j, (s, e) in enumerate(
+                                   (int(st.camera_indptr[c]), int(st.camera_indptr[c + 1]))
+                                   for c in self.camera_order[a:b])]
+        self._gathered = [np.empty((int(counts.max(initial=0)), block), dtype)
+                          for _ in self._load_pieces]
         # A camera seeing a point twice adds cross terms Zt_a^T Zt_b to its diagonal block of
         # S (within a camera the observations are in point order).
         self.distinct = not np.any((self.points[1:] == self.points[:-1])
                                    & (cameras[1:] == cameras[:-1]))
-        self._gram = np.empty((st.num_cameras, CAMERA_SIZE, CAMERA_SIZE), dtype)
-        rows = self._rows.ravel()
-        block = POINT_SIZE * CAMERA_SIZE
-        self._z = [self._flat[block * a:block * b].reshape(CAMERA_SIZE, POINT_SIZE * (b - a))
-                   for a, b in self._ranges]
-        self._row_views = [rows[POINT_SIZE * a:POINT_SIZE * b] for a, b in self._ranges]
 
     def load(self, step: SchurStep) -> None:
         zt = step.zt.reshape(len(self.points), -1)
@@ -658,53 +698,77 @@ class CameraMajorZ:
 
         def copy(i: int, part: tuple[int, int]) -> None:
             lo, hi = part
-            for (a, b), z in zip(self._ranges[lo:hi], self._z[lo:hi], strict=True):
+            for z, a, b in self._camera_slices[lo:hi]:
                 rows = np.take(zt, order[a:b], axis=0, out=self._gathered[i][:b - a],
                                mode="wrap")
                 np.copyto(z, rows.reshape(-1, CAMERA_SIZE).T)
 
-        run_parts(copy, self._parts)
+        run_parts(copy, self._load_pieces, self.structure.threads)
 
     def gram_blocks(self, dtype: np.dtype | None = None) -> np.ndarray | None:
         """Per camera sum of Zt_k^T Zt_k (num_cameras x 81; summed in `dtype` if given), or
         None where a camera sees a point more than once."""
         if not self.distinct:
             return None
-        gram = self._gram
-        if dtype is not None and np.dtype(dtype) != gram.dtype:
-            gram = np.empty(gram.shape, dtype)
+        dtype = self.dtype if dtype is None else np.dtype(dtype)
+        gram = np.empty((self.structure.num_cameras, CAMERA_SIZE, CAMERA_SIZE), dtype)
+        inner = self._z[0].dtype != dtype
 
-        def grams(_: int, part: tuple[int, int]) -> None:
-            lo, hi = part
-            for z, out in zip(self._z[lo:hi], gram[lo:hi], strict=True):
-                z = z.astype(gram.dtype, copy=False)
-                np.dot(z, z.T, out=out)
+        def grams(_: int, piece: tuple[int, int, int]) -> None:
+            g, j0, j1 = piece
+            a = self.groups[g][0]
+            out = gram[a + j0:a + j1]
+            if inner:  # per camera: a whole group's cast would be a large temporary
+                for z, o in zip(self._z[g][j0:j1], out, strict=True):
+                    z = z.astype(dtype)
+                    np.dot(z, z.T, out=o)
+            else:
+                z = self._z[g][j0:j1]
+                np.matmul(z, z.transpose(0, 2, 1), out=out)
 
-        run_parts(grams, self._parts)
-        return gram.reshape(len(gram), -1)
+        run_parts(grams, self._pieces, self.structure.threads)
+        result = np.empty_like(gram)
+        result[self.camera_order] = gram
+        return result.reshape(len(gram), -1)
 
     def point_sums(self, x: np.ndarray) -> np.ndarray:
-        xs = x.reshape(-1, CAMERA_SIZE)
+        xs = x.reshape(-1, CAMERA_SIZE)[self.camera_order]
 
-        def rows(_: int, part: tuple[int, int]) -> None:
-            lo, hi = part
-            for z, xc, out in zip(self._z[lo:hi], xs[lo:hi], self._row_views[lo:hi],
-                                  strict=True):
-                np.dot(xc, z, out=out)
+        def rows(_: int, piece: tuple[int, int, int]) -> None:
+            g, j0, j1 = piece
+            a = self.groups[g][0]
+            np.matmul(xs[a + j0:a + j1, None, :], self._z[g][j0:j1],
+                      out=self._row_groups[g][j0:j1])
 
-        run_parts(rows, self._parts)
+        run_parts(rows, self._pieces, self.structure.threads)
         return (self._point_sum @ self._rows).ravel()
 
     def camera_sums(self, y: np.ndarray) -> np.ndarray:
         y3 = y.reshape(-1, POINT_SIZE)
 
-        def sums(_: int, part: tuple[int, int]) -> None:
-            lo, hi = part
-            a, b = self._ranges[lo][0], self._ranges[hi - 1][1]
-            np.take(y3, self.points[a:b], axis=0, out=self._rows[a:b], mode="wrap")
-            for z, yc, out in zip(self._z[lo:hi], self._row_views[lo:hi],
-                                  self._camera_out[lo:hi], strict=True):
-                np.dot(z, yc, out=out)
+        def gather(_: int, part: tuple[int, int]) -> None:
+            a, b = part
+            np.take(y3, self.row_points[a:b], axis=0, out=self._rows[a:b], mode="wrap")
 
-        run_parts(sums, self._parts)
-        return self._camera_out.ravel().copy()
+        def sums(_: int, piece: tuple[int, int, int]) -> None:
+            g, j0, j1 = piece
+            np.matmul(self._z[g][j0:j1], self._row_groups[g][j0:j1].transpose(0, 2, 1),
+                      out=self._out_groups[g][j0:j1])
+
+        run_parts(gather, self._row_pieces, self.structure.threads)
+        run_parts(sums, self._pieces, self.structure.threads)
+        out = np.empty_like(self._camera_out)
+        out[self.camera_order] = self._camera_out
+        return out.ravel()
+
+
+def camera_groups(sorted_counts: np.ndarray, waste: float) -> list[tuple[int, int, int]]:
+    """(first, end, width) runs of ascending observation counts where every count is within
+    a factor 1 + waste of the run's first (its padding), width the run's largest."""
+    groups, i, n = [], 0, len(sorted_counts)
+    while i < n:
+        limit = int(max(sorted_counts[i], 1) * (1 + waste))
+        j = max(int(np.searchsorted(sorted_counts, limit, side="right")), i + 1)
+        groups.append((i, j, int(sorted_counts[j - 1])))
+        i = j
+    return groups
