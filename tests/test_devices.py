@@ -210,6 +210,26 @@ def test_unknown_device_is_refused_with_422(device_service):
 
 
 @needs_opencl
+def test_opencl_worker_also_runs_cpu_jobs_from_its_second_queue(device_service):
+    """With the CPU worker paused (SIGSTOP), a CPU job waits on the plain queue while the
+    OpenCL worker blocks on its device queue: it takes the job within
+    `ClaimingQueue.poll_s` and runs it."""
+    import signal
+
+    api, _, names = device_service
+    cpu = names["procs"][names["cpu"]]
+    cpu.send_signal(signal.SIGSTOP)
+    try:
+        job_id = accepted_id(submit_raw(api, DUBROVNIK.read_bytes(), linear_solver="pcg",
+                                        max_iterations=3))
+        job = wait_terminal(api, job_id, timeout=60)
+    finally:
+        cpu.send_signal(signal.SIGCONT)
+    assert job["status"] == "succeeded", job
+    assert names["store"].get_job(job_id)["worker"] == names["opencl"]
+
+
+@needs_opencl
 def test_queued_device_job_fails_when_its_last_worker_goes(device_service):
     """Runs last in this module: it kills the OpenCL worker while it runs one device job
     and another waits in the device queue; both end failed, naming the device."""

@@ -67,10 +67,11 @@ def new_job(stack, options: dict | None = None) -> str:
     return job_id
 
 
-def take(queues: list[Queue], name: str, stage: str) -> SimpleWorker:
+def take(queues: list[Queue], name: str, stage: str,
+         worker_class: type[SimpleWorker] = SimpleWorker) -> SimpleWorker:
     """An RQ worker called `name` takes the first run of `queues` up to `stage`, then stops
     doing anything (its RQ registration stays, as after a SIGKILL)."""
-    worker = SimpleWorker(queues, connection=queues[0].connection, name=name)
+    worker = worker_class(queues, connection=queues[0].connection, name=name)
     worker.register_birth()
     taken = worker.dequeue_job_and_maintain_ttl(timeout=None)
     assert taken is not None
@@ -232,6 +233,68 @@ def test_device_job_of_a_dead_worker_is_failed_or_queued_again(stack, capable):
         assert record["error"].endswith("the job cannot run")
         assert devices.job_ids == []
         assert devices.started_job_registry.get_job_ids(cleanup=False) == []
+
+
+# -- a worker on two queues (an OpenCL worker: device queue, then CPU queue) -----------------
+
+@pytest.mark.parametrize("device_job", (False, True))
+def test_two_queue_worker_killed_after_the_pop_leaves_a_run_the_watchdog_finds(stack,
+                                                                               device_job):
+    """`FaisceauWorker` pops from either queue into that queue's intermediate list (RQ's
+    own multi-queue pop, BLPOP, left the run nowhere): the watchdog puts it back."""
+    from worker.process import FaisceauWorker
+
+    store, queue, settings = stack
+    devices = device_queue(queue)
+    job_id = new_job(stack, {"device": "opencl"} if device_job else None)
+    source = devices if device_job else queue
+    beat_presence(store, "other-opencl-worker", [POCL])
+    take([devices, queue], f"dead-opencl-{uuid.uuid4().hex[:6]}", "popped", FaisceauWorker)
+    assert source.job_ids == []
+    assert source.intermediate_queue.get_job_ids() == [f"{job_id}-1"]
+    assert requeue_dequeued_jobs(store, queue, settings) == []  # not yet a heartbeat TTL
+    age_first_seen(source, f"{job_id}-1", 2 * settings.heartbeat_ttl_s)
+    assert requeue_dequeued_jobs(store, queue, settings) == [job_id]
+    assert_waiting_again(stack, job_id, source)
+
+
+def test_two_queue_worker_takes_the_device_queue_first_and_empties_the_lists(stack):
+    from worker.process import FaisceauWorker
+
+    store, queue, settings = stack
+    devices = device_queue(queue)
+    cpu_job = new_job(stack)
+    device_job = new_job(stack, {"device": "opencl"})
+    take([devices, queue], f"w-{uuid.uuid4().hex[:6]}", "started", FaisceauWorker)
+    assert devices.job_ids == [] and devices.intermediate_queue.get_job_ids() == []
+    assert devices.started_job_registry.get_job_ids(cleanup=False) == [f"{device_job}-1"]
+    assert queue.job_ids == [f"{cpu_job}-1"]
+    take([devices, queue], f"w-{uuid.uuid4().hex[:6]}", "started", FaisceauWorker)
+    assert queue.job_ids == [] and queue.intermediate_queue.get_job_ids() == []
+    assert queue.started_job_registry.get_job_ids(cleanup=False) == [f"{cpu_job}-1"]
+
+
+def test_two_queue_worker_waiting_on_the_device_queue_takes_a_later_cpu_run(stack):
+    """Blocked on its first queue, the worker still sees a run pushed to its second one
+    within `ClaimingQueue.poll_s`; with nothing to take it raises RQ's DequeueTimeout."""
+    import threading
+
+    from rq.exceptions import DequeueTimeout
+
+    from worker.queue import ClaimingQueue
+
+    store, queue, settings = stack
+    devices = device_queue(queue)
+    with pytest.raises(DequeueTimeout):
+        ClaimingQueue.dequeue_any([devices, queue], 1, connection=store.redis)
+    timer = threading.Timer(0.3, new_job, (stack,))
+    timer.start()
+    t0 = time.monotonic()
+    job, source = ClaimingQueue.dequeue_any([devices, queue], 10, connection=store.redis)
+    timer.join()
+    assert source.name == queue.name and job.id.endswith("-1")
+    assert time.monotonic() - t0 < 0.3 + ClaimingQueue.poll_s + 1
+    assert queue.intermediate_queue.get_job_ids() == [job.id]
 
 
 # -- end to end: a real service and a real `python -m worker` ---------------------------------

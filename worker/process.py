@@ -14,12 +14,12 @@ from typing import Any
 from redis import Redis
 from redis.exceptions import ConnectionError as RedisConnectionError
 from redis.exceptions import TimeoutError as RedisTimeoutError
-from rq import SimpleWorker
+from rq import Queue, SimpleWorker
 from rq.timeouts import TimerDeathPenalty
 
 from .devices import local_devices, worker_queues
 from .presence import Presence
-from .queue import rq_queue
+from .queue import ClaimingQueue, rq_queue
 from .settings import Settings
 from .store import JobStore
 from .watchdog import Watchdog
@@ -29,10 +29,21 @@ log = logging.getLogger(__name__)
 
 class FaisceauWorker(SimpleWorker):
     """SimpleWorker that can also run in a thread (embedded mode): timer-based time limits
-    and no signal handlers there."""
+    and no signal handlers there. On several queues it pops runs into their intermediate
+    lists (`ClaimingQueue`) and so takes them out again when it starts one."""
 
     in_thread = False
     command_poll_s = 1.0
+    queue_class = ClaimingQueue
+
+    def __init__(self, queues: list[Queue | str], *args: Any, **kwargs: Any) -> None:
+        super().__init__([ClaimingQueue(q.name, connection=q.connection)
+                          if isinstance(q, Queue) and not isinstance(q, ClaimingQueue) else q
+                          for q in queues], *args, **kwargs)
+
+    def prepare_job_execution(self, job: Any, remove_from_intermediate_queue: bool = False
+                              ) -> None:
+        super().prepare_job_execution(job, remove_from_intermediate_queue=True)
 
     def _install_signal_handlers(self) -> None:
         if not self.in_thread:

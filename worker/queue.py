@@ -9,7 +9,8 @@ bookkeeping is deleted in the same transaction (`forget_run`).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import time
+from collections.abc import Iterable, Sequence
 from contextlib import suppress
 from dataclasses import dataclass
 from datetime import datetime
@@ -18,7 +19,7 @@ from redis import Redis
 from redis.asyncio import Redis as AsyncRedis
 from redis.client import Pipeline
 from rq import Queue, SimpleWorker
-from rq.exceptions import InvalidJobOperation, NoSuchJobError
+from rq.exceptions import DequeueTimeout, InvalidJobOperation, NoSuchJobError
 from rq.executions import Execution
 from rq.job import Job
 from rq.utils import as_text, now, utcparse
@@ -33,6 +34,51 @@ HARD_TIMEOUT_GRACE_S = 60
 
 def rq_queue(connection: Redis, settings: Settings) -> Queue:
     return Queue(settings.queue, connection=connection)
+
+
+class ClaimingQueue(Queue):
+    """RQ's Queue whose `dequeue_any` moves a run into its queue's intermediate list
+    (LMOVE) for workers on several queues too, as RQ does only for one queue (BLMOVE):
+    RQ pops from several queues with BLPOP, and a worker killed between that pop and
+    RQ's started registry left the run nowhere, its job `queued` for ever.
+
+    Several queues are tried in order without blocking, then the worker blocks on the
+    first (an OpenCL worker's device queue) for at most `poll_s` and tries them all
+    again, until its dequeue timeout: a run on a later queue waits at most `poll_s`.
+    """
+
+    poll_s = 1
+
+    @classmethod
+    def dequeue_any(cls, queues: Iterable[Queue], timeout: int | None, connection: Redis,
+                    job_class: type[Job] | None = None, serializer: object = None,
+                    death_penalty_class: type | None = None) -> tuple[Job, Queue] | None:
+        queues = list(queues)
+        if len(queues) <= 1:
+            return super().dequeue_any(queues, timeout, connection, job_class=job_class,
+                                       serializer=serializer,
+                                       death_penalty_class=death_penalty_class)
+        keys = [queue.key for queue in queues]
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            result = next((found for found in (cls.lmove(connection, key, None)
+                                               for key in keys) if found), None)
+            if result is None:
+                if deadline is None:
+                    return None
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise DequeueTimeout(timeout, keys)
+                try:
+                    result = cls.lmove(connection, keys[0], max(1, min(cls.poll_s, int(left))))
+                except DequeueTimeout:
+                    continue
+            queue_key, rq_id = (as_text(v) for v in result)
+            fetched = cls._fetch_dequeued_job(connection, queue_key, rq_id,
+                                              job_class=job_class, serializer=serializer,
+                                              death_penalty_class=death_penalty_class)
+            if fetched is not None:
+                return fetched
 
 
 def job_of_run(rq_id: str) -> str:
@@ -94,9 +140,10 @@ class DequeuedRun:
     """An RQ run a worker took off `queue` and RQ has not finished.
 
     RQ 3.0 keeps such a run as executions in the queue's StartedJobRegistry (one per
-    start, each naming its worker), and, for a worker listening on one queue, in the
-    queue's intermediate list from the moment it pops the run (BLMOVE) until it has
-    started it. `executions` is empty for a run that is only in the intermediate list.
+    start, each naming its worker), and in the queue's intermediate list from the moment
+    a worker pops the run (BLMOVE, or `ClaimingQueue`'s LMOVE for a worker on several
+    queues) until it has started it. `executions` is empty for a run that is only in the
+    intermediate list.
     """
 
     queue: Queue
