@@ -204,6 +204,22 @@ def test_float32_cg_alone_misses_a_tight_forcing_tolerance(name):
     assert result.message.startswith("stopped after 0 refinements")
 
 
+@pytest.mark.parametrize("name", sorted(PROBLEMS))
+def test_mixed_refinement_stays_within_the_linear_iteration_cap(name):
+    """Where CG stops at max_linear_iterations (as the float64 pcg then does too), the
+    float64 check reports the defect but no correction solve runs past the cap."""
+    evaluator, jacobian, residual, diagonal, rhs = linearization(name)
+    options = SolverOptions(eta=1e-10, linear_solver="pcg", max_linear_iterations=6)
+    for solver in _mixed_solvers(evaluator, options):
+        result = solver.solve(jacobian, residual, diagonal, 1e-10)
+        assert result.success, result.message
+        assert result.iterations == 6, (type(solver).__name__, result.message)
+        assert result.message.startswith("stopped at 6 CG iterations (the cap)")
+        assert "(0 float32 corrections)" in result.message
+        defect = float64_defect(jacobian, residual, diagonal, result.step)
+        assert np.linalg.norm(defect) < np.linalg.norm(rhs)  # still a useful step
+
+
 def test_single_precision_copy_reuses_the_previous_copy():
     """The OpenCL mixed solver's host Jacobians: each step's float32 blocks are written into
     the previous step's arrays."""

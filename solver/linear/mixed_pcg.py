@@ -58,20 +58,23 @@ def normal_equations_defect(jacobian: BAJacobian, residual: np.ndarray, d2: np.n
     return -jacobian.rmatvec(residual + jd) - d2 * step, jd
 
 
-Correction = Callable[[np.ndarray, float], tuple[np.ndarray | None, int, str]]
+Correction = Callable[[np.ndarray, float, int], tuple[np.ndarray | None, int, str]]
 
 
 def refine_in_float64(jacobian: Jacobian, residual: np.ndarray, diagonal: np.ndarray,
                       step: np.ndarray, b_norm: float, eta: float, correct: Correction,
-                      max_refinements: int, iterations: int, deadline: float | None = None
-                      ) -> tuple[StepResult, float, int]:
+                      max_refinements: int, iterations: int, deadline: float | None = None,
+                      budget: int | None = None) -> tuple[StepResult, float, int]:
     """Iterative refinement of a float32 step in float64, shared by the CPU and OpenCL
     mixed solvers: (result, float64 relative residual, corrections made).
 
     Checks `step` (float64, updated in place) against the full normal equations and adds
-    `correct(-defect, inner_eta)` (a float32 solve of the same system: correction, CG
-    iterations, message; None on failure) until |defect| <= eta |b|, `max_refinements`
-    or the solve's `deadline`.
+    `correct(-defect, inner_eta, cap)` (a float32 solve of the same system in at most
+    `cap` CG iterations: correction, iterations, message; None on failure) until
+    |defect| <= eta |b|, `max_refinements`, the solve's `deadline`, or `budget` CG
+    iterations in all (`iterations` so far). The budget is the float64 pcg's iteration
+    cap: where CG stops at the cap, the float64 solve returns its capped iterate too, so
+    corrections, each a CG solve, would only multiply the work of the hardest steps.
     """
     r64 = np.asarray(residual, np.float64)
     d2 = np.square(np.asarray(diagonal, np.float64))
@@ -80,10 +83,13 @@ def refine_in_float64(jacobian: Jacobian, residual: np.ndarray, diagonal: np.nda
         defect, jd = normal_equations_defect(jacobian, r64, d2, step)
         defect_norm = float(np.linalg.norm(defect))
         relative = defect_norm / b_norm if b_norm > 0 else 0.0
-        if defect_norm <= eta * b_norm or refinements == max_refinements or past(deadline):
+        spent = budget is not None and iterations >= budget
+        if (defect_norm <= eta * b_norm or refinements == max_refinements or past(deadline)
+                or spent):
             break
         refinements += 1
-        correction, more, message = correct(-defect, min(0.5, eta * b_norm / defect_norm))
+        correction, more, message = correct(-defect, min(0.5, eta * b_norm / defect_norm),
+                                            max(budget - iterations, 1) if budget else 0)
         iterations += more
         if correction is None:
             return (StepResult(np.zeros_like(step), iterations=iterations, success=False,
@@ -91,6 +97,7 @@ def refine_in_float64(jacobian: Jacobian, residual: np.ndarray, diagonal: np.nda
         step += correction
     state = "converged" if defect_norm <= eta * b_norm else (
         "stopped at the solve's time limit" if past(deadline) else
+        f"stopped at {iterations} CG iterations (the cap)" if spent else
         f"stopped after {refinements} refinements")
     return StepResult(step, iterations=iterations, jacobian_step=jd, message=(
         f"{state}: float64 relative residual {relative:.3g} "
@@ -127,11 +134,11 @@ class MixedImplicitSchurPCGSolver(ImplicitSchurPCGSolver):
         with single_threaded_blas():
             d = step.back_substitute(camera_step, operator).astype(np.float64)
 
-        def correct(gradient: np.ndarray, inner_eta: float
+        def correct(gradient: np.ndarray, inner_eta: float, cap: int
                     ) -> tuple[np.ndarray | None, int, str]:
             reduced = _set_gradient(step, operator, gradient.astype(np.float32))
             correction, more, message = self._cg(operator, reduced, preconditioner, inner_eta,
-                                                 deadline)
+                                                 deadline, cap)
             if correction is not None:
                 with single_threaded_blas():
                     correction = step.back_substitute(correction, operator)
@@ -140,7 +147,7 @@ class MixedImplicitSchurPCGSolver(ImplicitSchurPCGSolver):
         t2 = time.perf_counter()
         result, self.relative_residual, refinements = refine_in_float64(
             jacobian, residual, diagonal, d, b_norm, eta, correct, self.max_refinements,
-            iterations, deadline)
+            iterations, deadline, self.max_iterations)
         self.timings = {"build_s": t1 - t0, "cg": t2 - t1,
                         "refine": time.perf_counter() - t2, "refinements": refinements}
         return result

@@ -92,9 +92,11 @@ class OpenCLSchurPCGSolver:
                               f"diagonal block of S is not positive definite{note}")
         return step
 
-    def _cg(self, step: DeviceSchurStep, eta: float, deadline: float | None = None
-            ) -> tuple[bool, int, str]:
-        """PCG on S x = b in the device buffers x, res, z, p, q: (ok, iterations, message)."""
+    def _cg(self, step: DeviceSchurStep, eta: float, deadline: float | None = None,
+            cap: int | None = None) -> tuple[bool, int, str]:
+        """PCG on S x = b in the device buffers x, res, z, p, q, in at most `cap` iterations
+        (default `max_iterations`): (ok, iterations, message)."""
+        cap = cap or self.max_iterations
         st = step.st
         n = CAMERA_SIZE * st.num_cameras
         st.zero("x", n)
@@ -109,7 +111,7 @@ class OpenCLSchurPCGSolver:
         st.copy("z", "p", n)
         st.dot("res", "z", n, 0)
         rz = st.read_scalars(1)[0]
-        for iteration in range(1, self.max_iterations + 1):
+        for iteration in range(1, cap + 1):
             step.apply("p", "q")
             st.sum_partials("xy", st.num_cameras, 1, 0)
             pq = st.read_scalars(1)[0]
@@ -125,8 +127,8 @@ class OpenCLSchurPCGSolver:
                 return True, iteration, time_limit_message(iteration, self.relative_residual)
             st.run("update_p", n, st.real(rz_new / rz), st.buffers["z"], st.buffers["p"])
             rz = rz_new
-        return True, self.max_iterations, (f"reached {self.max_iterations} iterations: "
-                                           f"relative residual {self.relative_residual:.3g}")
+        return True, cap, (f"reached {cap} iterations: relative residual "
+                           f"{self.relative_residual:.3g}")
 
 
 class MixedPrecisionPCGSolver(OpenCLSchurPCGSolver):
@@ -172,16 +174,16 @@ class MixedPrecisionPCGSolver(OpenCLSchurPCGSolver):
         b_norm = self.rhs_norm
         d = step.back_substitute("x").astype(np.float64)
 
-        def correct(gradient: np.ndarray, inner_eta: float
+        def correct(gradient: np.ndarray, inner_eta: float, cap: int
                     ) -> tuple[np.ndarray | None, int, str]:
             step.set_gradient(gradient)
-            ok, more, message = self._cg(step, inner_eta, deadline)
+            ok, more, message = self._cg(step, inner_eta, deadline, cap)
             return (step.back_substitute("x") if ok else None), more, message
 
         t2 = time.perf_counter()
         result, self.relative_residual, refinements = refine_in_float64(
             jacobian, residual, diagonal, d, b_norm, eta, correct, self.max_refinements,
-            iterations, deadline)
+            iterations, deadline, self.max_iterations)
         self.rhs_norm = b_norm
         self.timings = {"build_s": t1 - t0, "cg": t2 - t1,
                         "refine": time.perf_counter() - t2, "refinements": refinements}

@@ -104,17 +104,20 @@ class ImplicitSchurPCGSolver:
         return step, preconditioner, operator
 
     def _cg(self, operator: ImplicitSchurOperator, b: np.ndarray, preconditioner: np.ndarray,
-            eta: float, deadline: float | None = None) -> tuple[np.ndarray | None, int, str]:
-        """(camera step or None on failure, iterations, message) of PCG on S x = b.
+            eta: float, deadline: float | None = None, cap: int | None = None
+            ) -> tuple[np.ndarray | None, int, str]:
+        """(camera step or None on failure, iterations, message) of PCG on S x = b, in at
+        most `cap` iterations (default `max_iterations`).
 
         With one BLAS thread: the operator's per-camera gemv calls are too small to gain
         from a second one, which on a busy 2-core machine only spins.
         """
         with single_threaded_blas():
-            return self._cg_loop(operator, b, preconditioner, eta, deadline)
+            return self._cg_loop(operator, b, preconditioner, eta, deadline,
+                                 cap or self.max_iterations)
 
     def _cg_loop(self, operator: ImplicitSchurOperator, b: np.ndarray,
-                 preconditioner: np.ndarray, eta: float, deadline: float | None
+                 preconditioner: np.ndarray, eta: float, deadline: float | None, cap: int
                  ) -> tuple[np.ndarray | None, int, str]:
         x = np.zeros_like(b)
         b_norm = _norm(b)
@@ -126,7 +129,7 @@ class ImplicitSchurPCGSolver:
         z = self._precondition(preconditioner, r)
         p = z.copy()
         rz = _dot(r, z)
-        for iteration in range(1, self.max_iterations + 1):
+        for iteration in range(1, cap + 1):
             q = operator.matvec(p)
             pq = _dot(p, q)
             if not pq > 0 or not np.isfinite(pq):
@@ -145,8 +148,8 @@ class ImplicitSchurPCGSolver:
             p *= rz_new / rz
             p += z
             rz = rz_new
-        return x, self.max_iterations, (f"reached {self.max_iterations} iterations: relative "
-                                        f"residual {self.relative_residual:.3g}")
+        return x, cap, (f"reached {cap} iterations: relative residual "
+                        f"{self.relative_residual:.3g}")
 
     @staticmethod
     def _precondition(preconditioner: np.ndarray, r: np.ndarray) -> np.ndarray:
