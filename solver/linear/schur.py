@@ -106,8 +106,10 @@ class PairReducer:
         if key not in self._buffers:
             nu = self.units_per_chunk
             n = nu * self.unit
+            # Zeroed: a take into a buffer of another dtype casts the buffer's old contents
+            # too, and uninitialized bits warned "invalid value encountered in cast".
             self._buffers[key] = (
-                np.empty((n, q, CAMERA_SIZE), dtype), np.empty((n, q, CAMERA_SIZE), dtype),
+                np.zeros((n, q, CAMERA_SIZE), dtype), np.zeros((n, q, CAMERA_SIZE), dtype),
                 np.empty((nu, CAMERA_SIZE, CAMERA_SIZE), dtype), np.ones(nu, dtype),
                 np.arange(nu, dtype=np.int32))
         return self._buffers[key]
