@@ -22,7 +22,7 @@ from rq import Queue, SimpleWorker
 from rq.exceptions import DequeueTimeout, InvalidJobOperation, NoSuchJobError
 from rq.executions import Execution
 from rq.job import Job
-from rq.utils import as_text, now, utcparse
+from rq.utils import as_text, get_version, now, utcparse
 
 from .devices import job_queue
 from .settings import Settings
@@ -54,7 +54,7 @@ class ClaimingQueue(Queue):
                     job_class: type[Job] | None = None, serializer: object = None,
                     death_penalty_class: type | None = None) -> tuple[Job, Queue] | None:
         queues = list(queues)
-        if len(queues) <= 1:
+        if len(queues) <= 1 or get_version(connection) < (6, 2, 0):  # LMOVE: Redis 6.2
             return super().dequeue_any(queues, timeout, connection, job_class=job_class,
                                        serializer=serializer,
                                        death_penalty_class=death_penalty_class)
