@@ -90,11 +90,23 @@ def test_redis_restart_mid_job(outage_stack):
         assert job["attempts"] == 2
         raw = redis.Redis(port=store.port).xrange(f"{QUEUE}:job:{big}:events")
         assert any(b'"restart"' in fields[b"data"] for _, fields in raw)
+        # The second attempt resumes from the last checkpoint the persisted Redis kept
+        # (FAISCEAU_CHECKPOINT_S=0.2), or starts over when the outage came before one.
+        resumed = job["summary"].get("resumed_from_iteration", 0)
         events = api.get(f"/v1/jobs/{big}/events").json()["events"]
-        assert [e["iteration"] for e in events] == list(range(OPTIONS["max_iterations"] + 1))
+        assert [e["iteration"] for e in events] == list(
+            range(resumed, OPTIONS["max_iterations"] + 1))
+        assert job["summary"]["iterations"] == OPTIONS["max_iterations"]
 
         expected = solve(ladybug, SolverOptions(**OPTIONS)).final_cost
-        assert result_cost(api, big, ladybug) == pytest.approx(expected, rel=1e-9)
+        cost = result_cost(api, big, ladybug)
+        if resumed:  # its LM path differs (Jacobi scaling from the checkpoint), see
+            # tests/test_integration_recovery.py: it improves on the checkpoint and ends
+            # where the direct solve's same number of iterations does, to 1e-3
+            assert cost < events[0]["cost"]
+            assert cost == pytest.approx(expected, rel=1e-3)
+        else:
+            assert cost == pytest.approx(expected, rel=1e-9)
         direct_small = solve(dubrovnik).final_cost
         for job_id in [*small, late]:
             done = wait_terminal(api, job_id, timeout=60)

@@ -1,6 +1,7 @@
 """A worker SIGKILLed mid-job: the job is re-run by the other worker within a bounded
-time, never left `running`, a live stream says the attempt restarted, and the result is
-the direct solve's (running out of attempts is covered by the watchdog's unit tests)."""
+time, never left `running`, a live stream says the attempt restarted, the new attempt
+resumes from the dead one's last checkpoint, and the result is the direct solve's (running
+out of attempts is covered by the watchdog's unit tests)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import threading
 import time
 
 import pytest
+import redis
 from conftest import (
     LADYBUG,
     accepted_id,
@@ -23,6 +25,7 @@ from conftest import (
 )
 
 from solver import SolverOptions, read_bal, solve
+from worker.store import JobStore
 
 pytestmark = pytest.mark.integration
 
@@ -42,11 +45,11 @@ def follow(base_url: str, job_id: str, into: list[dict]) -> None:
             return
 
 
-def test_sigkilled_worker_job_is_rerun(api, workers, service_url):
+def test_sigkilled_worker_job_is_rerun(api, workers, service_url, redis_url):
     job_id = accepted_id(submit_raw(api, LADYBUG.read_bytes(), **OPTIONS))
-    wait_until(lambda: api.get(f"/v1/jobs/{job_id}/events",
-                               params={"after": 1, "wait": 5}).json()["events"],
-               60, 0.05, "the job to run two iterations")
+    store = JobStore(redis.Redis.from_url(redis_url), "faisceau-test")
+    wait_until(lambda: store.load_checkpoint(job_id), 60, 0.02,
+               "the job to store a checkpoint (FAISCEAU_CHECKPOINT_S=0.2)")
 
     def runner() -> str | None:
         for worker in api.get("/v1/info").json()["workers"]:
@@ -61,17 +64,25 @@ def test_sigkilled_worker_job_is_rerun(api, workers, service_url):
     wait_until(lambda: live, 10, 0.05, "the live stream to replay")
     workers.by_name(name).send_signal(signal.SIGKILL)
     killed_at = time.monotonic()
+    checkpoint = store.load_checkpoint(job_id)  # the dead attempt's last one
     assert api.get(f"/v1/jobs/{job_id}").json()["status"] == "running"
+    assert 0 < checkpoint.iteration < OPTIONS["max_iterations"]
 
     job = wait_terminal(api, job_id, timeout=90)
     assert time.monotonic() - killed_at < 90
     # max_attempts is 2 and the other worker is alive, so the job is re-run there
     assert job["status"] == "succeeded", job["error"]
     assert job["attempts"] == 2
+    summary = job["summary"]
+    assert summary["resumed_from_iteration"] == checkpoint.iteration
+    assert summary["initial_cost"] == pytest.approx(checkpoint.initial_cost, rel=1e-12)
+    assert summary["iterations"] == OPTIONS["max_iterations"]
     messages, code = ws_messages(service_url, job_id)
     iterations = [m["iteration"] for m in messages if m["type"] == "iteration"]
-    assert iterations == list(range(OPTIONS["max_iterations"] + 1))
+    # The resumed attempt's reports go on from the checkpoint.
+    assert iterations == list(range(checkpoint.iteration, OPTIONS["max_iterations"] + 1))
     assert code == 1000
+    assert not store.redis.exists(store.keys.checkpoint(job_id))  # gone with the job
 
     watcher.join(timeout=60)
     kinds = [m["type"] for m in live]
@@ -80,5 +91,13 @@ def test_sigkilled_worker_job_is_rerun(api, workers, service_url):
     assert live[kinds.index("restart")]["attempt"] == 2
     assert [m["iteration"] for m in after_restart if m["type"] == "iteration"] == iterations
     problem = read_bal(LADYBUG)
-    expected = solve(problem, SolverOptions(**OPTIONS)).final_cost
-    assert result_cost(api, job_id, problem) == pytest.approx(expected, rel=1e-9)
+    direct = solve(problem, SolverOptions(**OPTIONS))
+    assert summary["initial_cost"] == pytest.approx(direct.initial_cost, rel=1e-12)
+    # The resumed LM keeps the checkpoint's trust-region radius but computes its Jacobi
+    # scaling there, so its path differs from an uninterrupted solve's (an unresumed re-run
+    # agreed to 1e-9): it improves on the checkpoint's cost, and after the same 30
+    # iterations the costs agree to ~5e-6 when it resumes at iteration 3-4.
+    cost = result_cost(api, job_id, problem)
+    first = next(m for m in messages if m["type"] == "iteration")
+    assert cost < first["cost"]
+    assert cost == pytest.approx(direct.final_cost, rel=1e-4)

@@ -64,3 +64,70 @@ def test_unexpected_errors_fail_with_a_message(fake_stack, monkeypatch):
     assert run(fake_stack, job_id) == "failed"
     assert store.get_job(job_id)["error"] == (
         "internal error while solving: RuntimeError: disk on fire")
+
+
+def _resumable(fake_stack, iterations: int):
+    """A queued DUBROVNIK job at its second attempt (the first was lost): store, id, options."""
+    from conftest import fixed_iterations
+
+    store = fake_stack[0]
+    options = fixed_iterations(iterations)
+    job_id = submit_fake(fake_stack, DUBROVNIK.read_bytes(), **options)
+    store.update(job_id, attempts=1)  # an earlier attempt was lost
+    return store, job_id, options
+
+
+def test_a_later_attempt_resumes_from_the_checkpoint(fake_stack):
+    from worker.store import Checkpoint
+
+    store, job_id, options = _resumable(fake_stack, 6)
+    problem = read_bal(DUBROVNIK)
+    first = solve(problem, SolverOptions(**{**options, "max_iterations": 3}))
+    store.save_checkpoint(job_id, Checkpoint(3, first.initial_cost, first.cameras,
+                                             first.points, 1e3))
+    assert run(fake_stack, job_id) == "succeeded"
+    record = store.get_job(job_id)
+    summary = record["summary"]
+    assert summary["resumed_from_iteration"] == 3 and summary["iterations"] == 6
+    assert summary["initial_cost"] == pytest.approx(first.initial_cost, rel=1e-12)
+    events = store.events(job_id)
+    assert [e["iteration"] for e in events] == [3, 4, 5, 6]
+    assert events[0]["cost"] == pytest.approx(first.final_cost, rel=1e-12)
+    assert events[0]["trust_region_radius"] == pytest.approx(1e3)  # the checkpoint's
+    assert summary["final_cost"] <= first.final_cost
+    assert not store.redis.exists(store.keys.checkpoint(job_id))
+
+
+def test_a_checkpoint_of_another_shape_is_ignored(fake_stack):
+    import numpy as np
+
+    from worker.store import Checkpoint
+
+    store, job_id, _ = _resumable(fake_stack, 4)
+    store.save_checkpoint(job_id, Checkpoint(2, 1.0, np.zeros((2, 9)), np.zeros((5, 3)),
+                                             1e4))
+    assert run(fake_stack, job_id) == "succeeded"
+    summary = store.get_job(job_id)["summary"]
+    assert "resumed_from_iteration" not in summary and summary["iterations"] == 4
+    assert [e["iteration"] for e in store.events(job_id)] == list(range(5))
+
+
+def test_running_jobs_store_checkpoints_every_checkpoint_s(fake_stack, monkeypatch):
+    store, queue, settings = fake_stack
+    job_id = submit_fake(fake_stack, DUBROVNIK.read_bytes(), max_iterations=5,
+                         function_tolerance=0, gradient_tolerance=0, parameter_tolerance=0)
+    saved = []
+    monkeypatch.setattr(store, "save_checkpoint",
+                        lambda jid, checkpoint: saved.append((jid, checkpoint)))
+    quick = settings.model_copy(update={"checkpoint_s": 1e-9})
+    assert JobRun(store, quick, job_id, "unit-worker").run() == "succeeded"
+    assert [c.iteration for _, c in saved] == [1, 2, 3, 4, 5]
+    assert {jid for jid, _ in saved} == {job_id}
+    initial = store.get_job(job_id)["summary"]["initial_cost"]
+    assert all(c.initial_cost == initial for _, c in saved)
+    assert saved[-1][1].cameras.shape == (3, 9) and saved[-1][1].points.shape == (7, 3)
+    off = settings.model_copy(update={"checkpoint_s": 0})
+    saved.clear()
+    job_id = submit_fake(fake_stack, DUBROVNIK.read_bytes(), max_iterations=3)
+    assert JobRun(store, off, job_id, "unit-worker").run() == "succeeded"
+    assert saved == []

@@ -15,14 +15,16 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import replace
 from typing import Any
 
+import numpy as np
 from redis import Redis
 from redis.exceptions import ConnectionError as RedisConnectionError
 from redis.exceptions import TimeoutError as RedisTimeoutError
 
 from .settings import Settings, get_settings
-from .store import JobStore
+from .store import Checkpoint, JobStore
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +60,12 @@ class JobRun:
         self.iterations = 0
         self.last_report_s = 0.0
         self.points_wanted = False
+        # Iterations done by earlier attempts (a resumed run's reports continue from
+        # there), the job's initial cost, and when the last checkpoint was stored.
+        self.offset = 0
+        self.initial_cost: float | None = None
+        self.radius = 0.0
+        self.last_checkpoint_s = 0.0
 
     def run(self) -> str:
         attempt = self.store.claim(self.job_id, self.worker, self.settings.heartbeat_ttl_s)
@@ -92,25 +100,51 @@ class JobRun:
         options = SolverOptions(**(record.get("options") or {}))
         problem = read_bal(self.store.input_bytes(self.job_id),
                            max_decompressed_bytes=self.settings.max_decompressed_bytes)
+        problem, options = self._resume(problem, options)
         options = within_budget(options, self.settings.job_timeout_s - self._elapsed())
         options = within_thread_cap(options, self.settings.max_threads_per_job)
         self.points_wanted = self.store.points_wanted(self.job_id)
-        summary = solve(problem, options, self._on_iteration,
-                        snapshot_every=self.settings.snapshot_every,
+        self.last_checkpoint_s = self._elapsed()
+        every = self.settings.snapshot_every or (1 if self.settings.checkpoint_s > 0 else 0)
+        summary = solve(problem, options, self._on_iteration, snapshot_every=every,
                         snapshot_callback=self._on_snapshot)
         fields: dict[str, Any] = {"summary": summary.record()}
+        if self.offset:
+            fields["summary"].update(resumed_from_iteration=self.offset,
+                                     iterations=self.offset + summary.iterations,
+                                     initial_cost=self.initial_cost)
         if summary.status == "cancelled":
             return "cancelled", fields
         if summary.status == "failure":
             return "failed", {**fields, "error": f"the solver failed: {summary.message}"}
         return "succeeded", {**fields, "cameras": summary.cameras, "points": summary.points}
 
+    def _resume(self, problem: Any, options: Any) -> tuple[Any, Any]:
+        """From the last checkpoint of an earlier attempt, if there is one that fits: the
+        problem starting at its cameras and points, and the iterations left."""
+        checkpoint = self.store.load_checkpoint(self.job_id) if self.attempt > 1 else None
+        if (checkpoint is None or checkpoint.cameras.shape != problem.cameras.shape
+                or checkpoint.points.shape != problem.points.shape):
+            return problem, options
+        self.offset, self.initial_cost = checkpoint.iteration, checkpoint.initial_cost
+        log.info("job %s: attempt %d resumes from iteration %d", self.job_id, self.attempt,
+                 self.offset)
+        left = max(options.max_iterations - self.offset, 1)
+        return (replace(problem, cameras=checkpoint.cameras, points=checkpoint.points),
+                options.model_copy(update={"max_iterations": left,
+                                           "initial_trust_region_radius": checkpoint.radius}))
+
     def _on_iteration(self, report: Any) -> bool:
-        """Publish one IterationReport; False stops the solve (cancel requested)."""
-        self.iterations = max(self.iterations, report.iteration)
+        """Publish one IterationReport (numbered from the job's first attempt); False stops
+        the solve (cancel requested)."""
+        event = report.model_dump(mode="json")
+        event["iteration"] += self.offset
+        if self.initial_cost is None:
+            self.initial_cost = report.cost
+        self.radius = report.trust_region_radius
+        self.iterations = max(self.iterations, event["iteration"])
         with self.store.redis.pipeline() as pipe:
-            self.store.append_event(self.job_id, report.model_dump(mode="json"),
-                                    self.settings.events_maxlen, pipe=pipe)
+            self.store.append_event(self.job_id, event, self.settings.events_maxlen, pipe=pipe)
             pipe.exists(self.store.keys.cancel(self.job_id))
             pipe.exists(self.store.keys.points_wanted(self.job_id))
             cancelled, wanted = pipe.execute()[-2:]
@@ -121,10 +155,19 @@ class JobRun:
         return not cancelled
 
     def _on_snapshot(self, iteration: int, cameras: Any, points: Any) -> None:
-        """Store the points only while a websocket client asked for them: a snapshot is
-        the whole point array, too much to write every iteration for nobody."""
-        if self.points_wanted:
+        """Store the points only while a websocket client asked for them (a snapshot is
+        the whole point array, too much to write every iteration for nobody), and a
+        checkpoint every `checkpoint_s`."""
+        every, iteration = self.settings.snapshot_every, iteration + self.offset
+        if self.points_wanted and every and iteration % every == 0:
             self.store.save_snapshot(self.job_id, iteration, points)
+        due = self.settings.checkpoint_s > 0 and (
+            self._elapsed() - self.last_checkpoint_s >= self.settings.checkpoint_s)
+        if due and iteration > self.offset and self.initial_cost is not None:
+            self.store.save_checkpoint(self.job_id, Checkpoint(
+                iteration, self.initial_cost, np.asarray(cameras), np.asarray(points),
+                self.radius))
+            self.last_checkpoint_s = self._elapsed()
 
     def _elapsed(self) -> float:
         return time.monotonic() - self.started

@@ -26,6 +26,10 @@ class Keys:
     def snapshot(self, job_id: str) -> str:
         return f"{self.prefix}:job:{job_id}:snapshot"
 
+    def checkpoint(self, job_id: str) -> str:
+        """The last checkpoint of a running job: where a later attempt resumes."""
+        return f"{self.prefix}:job:{job_id}:checkpoint"
+
     def points_wanted(self, job_id: str) -> str:
         """Set (with a short TTL) while a websocket client wants the live points."""
         return f"{self.prefix}:job:{job_id}:points-wanted"
@@ -42,8 +46,8 @@ class Keys:
     def per_job(self, job_id: str) -> list[str]:
         """Every key that belongs to one job."""
         return [self.job(job_id), self.input(job_id), self.events(job_id), self.result(job_id),
-                self.snapshot(job_id), self.points_wanted(job_id), self.cancel(job_id),
-                self.heartbeat(job_id)]
+                self.snapshot(job_id), self.checkpoint(job_id), self.points_wanted(job_id),
+                self.cancel(job_id), self.heartbeat(job_id)]
 
     @property
     def jobs(self) -> str:

@@ -46,6 +46,9 @@ class Settings(BaseSettings):
     snapshot_every: int = Field(
         1, ge=0, description="While a websocket client asks for live points (`points_every` "
         "> 0), store them every N iterations (0 = never); nobody watching, nothing is stored.")
+    checkpoint_s: float = Field(
+        30.0, ge=0, description="A running job stores its current cameras and points this "
+        "often (seconds; 0 = never); a run after a lost worker resumes from the last one.")
     api_keys: Annotated[tuple[str, ...], NoDecode] = Field(
         (), description="Comma-separated API keys (plain, or `sha256:<hex>` of a key); held "
         "only as SHA-256 digests. Empty: no authentication (for a service on 127.0.0.1).")

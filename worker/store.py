@@ -13,6 +13,7 @@ import json
 import time
 import uuid
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
 
@@ -28,6 +29,19 @@ STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
 JSON_FIELDS = ("problem", "options", "progress", "summary")
 INT_FIELDS = ("attempts", "input_bytes")
 DURATION_BUCKETS = (0.1, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 300.0, 1800.0)
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """A running job's solution at `iteration` (numbered from the job's first attempt),
+    with the cost the job started from and the LM trust-region radius there, so a later
+    attempt resumes where this one was and reports as one."""
+
+    iteration: int
+    initial_cost: float
+    cameras: np.ndarray
+    points: np.ndarray
+    radius: float
 
 
 def utc_now() -> str:
@@ -212,7 +226,7 @@ class JobStore:
             if cameras is not None and points is not None:
                 pipe.hset(self.keys.result(job_id), mapping=_encode_result(cameras, points))
             pipe.delete(self.keys.heartbeat(job_id), self.keys.snapshot(job_id),
-                        self.keys.points_wanted(job_id))
+                        self.keys.checkpoint(job_id), self.keys.points_wanted(job_id))
             if before.get("owner"):
                 pipe.zrem(self.keys.owner_active(before["owner"]), job_id)
             if ttl_s:
@@ -280,6 +294,22 @@ class JobStore:
             return None
         points = np.frombuffer(raw[b"points"], np.float64).reshape(-1, 3).copy()
         return int(raw[b"iteration"]), points
+
+    def save_checkpoint(self, job_id: str, checkpoint: Checkpoint) -> None:
+        self.redis.hset(self.keys.checkpoint(job_id), mapping={
+            "iteration": checkpoint.iteration, "initial_cost": repr(checkpoint.initial_cost),
+            "radius": repr(checkpoint.radius),
+            "cameras": np.ascontiguousarray(checkpoint.cameras, np.float64).tobytes(),
+            "points": np.ascontiguousarray(checkpoint.points, np.float64).tobytes()})
+
+    def load_checkpoint(self, job_id: str) -> Checkpoint | None:
+        raw = self.redis.hgetall(self.keys.checkpoint(job_id))
+        if not raw:
+            return None
+        return Checkpoint(int(raw[b"iteration"]), float(raw[b"initial_cost"]),
+                          np.frombuffer(raw[b"cameras"], np.float64).reshape(-1, 9).copy(),
+                          np.frombuffer(raw[b"points"], np.float64).reshape(-1, 3).copy(),
+                          float(raw[b"radius"]))
 
     # -- results ------------------------------------------------------------------------
 
