@@ -105,8 +105,10 @@ class JobRun:
         options = within_thread_cap(options, self.settings.max_threads_per_job)
         self.points_wanted = self.store.points_wanted(self.job_id)
         self.last_checkpoint_s = self._elapsed()
-        every = self.settings.snapshot_every or (1 if self.settings.checkpoint_s > 0 else 0)
-        summary = solve(problem, options, self._on_iteration, snapshot_every=every,
+        # Every iteration's solution reaches `_on_snapshot`, which applies snapshot_every
+        # on the job's iteration numbers (a resumed run's do not start at 0).
+        wanted = self.settings.snapshot_every > 0 or self.settings.checkpoint_s > 0
+        summary = solve(problem, options, self._on_iteration, snapshot_every=int(wanted),
                         snapshot_callback=self._on_snapshot)
         fields: dict[str, Any] = {"summary": summary.record()}
         if self.offset:

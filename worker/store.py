@@ -299,27 +299,20 @@ class JobStore:
         self.redis.hset(self.keys.checkpoint(job_id), mapping={
             "iteration": checkpoint.iteration, "initial_cost": repr(checkpoint.initial_cost),
             "radius": repr(checkpoint.radius),
-            "cameras": np.ascontiguousarray(checkpoint.cameras, np.float64).tobytes(),
-            "points": np.ascontiguousarray(checkpoint.points, np.float64).tobytes()})
+            **_encode_result(checkpoint.cameras, checkpoint.points)})
 
     def load_checkpoint(self, job_id: str) -> Checkpoint | None:
         raw = self.redis.hgetall(self.keys.checkpoint(job_id))
         if not raw:
             return None
         return Checkpoint(int(raw[b"iteration"]), float(raw[b"initial_cost"]),
-                          np.frombuffer(raw[b"cameras"], np.float64).reshape(-1, 9).copy(),
-                          np.frombuffer(raw[b"points"], np.float64).reshape(-1, 3).copy(),
-                          float(raw[b"radius"]))
+                          *_decode_result(raw), float(raw[b"radius"]))
 
     # -- results ------------------------------------------------------------------------
 
     def load_result(self, job_id: str) -> tuple[np.ndarray, np.ndarray] | None:
         raw = self.redis.hgetall(self.keys.result(job_id))
-        if not raw:
-            return None
-        cameras = np.frombuffer(raw[b"cameras"], np.float64).reshape(-1, 9).copy()
-        points = np.frombuffer(raw[b"points"], np.float64).reshape(-1, 3).copy()
-        return cameras, points
+        return _decode_result(raw) if raw else None
 
     # -- cancel flag and heartbeats ------------------------------------------------------
 
@@ -385,3 +378,9 @@ def decode_record(raw: dict[bytes, bytes]) -> dict[str, Any]:
 def _encode_result(cameras: np.ndarray, points: np.ndarray) -> dict[str, bytes]:
     return {"cameras": np.ascontiguousarray(cameras, dtype=np.float64).tobytes(),
             "points": np.ascontiguousarray(points, dtype=np.float64).tobytes()}
+
+
+def _decode_result(raw: dict[bytes, bytes]) -> tuple[np.ndarray, np.ndarray]:
+    """(cameras n x 9, points m x 3) of a hash written with `_encode_result`."""
+    return (np.frombuffer(raw[b"cameras"], np.float64).reshape(-1, 9).copy(),
+            np.frombuffer(raw[b"points"], np.float64).reshape(-1, 3).copy())

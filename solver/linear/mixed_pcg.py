@@ -63,8 +63,8 @@ Correction = Callable[[np.ndarray, float, int], tuple[np.ndarray | None, int, st
 
 def refine_in_float64(jacobian: Jacobian, residual: np.ndarray, diagonal: np.ndarray,
                       step: np.ndarray, b_norm: float, eta: float, correct: Correction,
-                      max_refinements: int, iterations: int, deadline: float | None = None,
-                      budget: int | None = None) -> tuple[StepResult, float, int]:
+                      max_refinements: int, iterations: int, budget: int,
+                      deadline: float | None = None) -> tuple[StepResult, float, int]:
     """Iterative refinement of a float32 step in float64, shared by the CPU and OpenCL
     mixed solvers: (result, float64 relative residual, corrections made).
 
@@ -83,13 +83,13 @@ def refine_in_float64(jacobian: Jacobian, residual: np.ndarray, diagonal: np.nda
         defect, jd = normal_equations_defect(jacobian, r64, d2, step)
         defect_norm = float(np.linalg.norm(defect))
         relative = defect_norm / b_norm if b_norm > 0 else 0.0
-        spent = budget is not None and iterations >= budget
+        spent = iterations >= budget
         if (defect_norm <= eta * b_norm or refinements == max_refinements or past(deadline)
                 or spent):
             break
         refinements += 1
         correction, more, message = correct(-defect, min(0.5, eta * b_norm / defect_norm),
-                                            max(budget - iterations, 1) if budget else 0)
+                                            budget - iterations)
         iterations += more
         if correction is None:
             return (StepResult(np.zeros_like(step), iterations=iterations, success=False,
@@ -147,7 +147,7 @@ class MixedImplicitSchurPCGSolver(ImplicitSchurPCGSolver):
         t2 = time.perf_counter()
         result, self.relative_residual, refinements = refine_in_float64(
             jacobian, residual, diagonal, d, b_norm, eta, correct, self.max_refinements,
-            iterations, deadline, self.max_iterations)
+            iterations, self.max_iterations, deadline)
         self.timings = {"build_s": t1 - t0, "cg": t2 - t1,
                         "refine": time.perf_counter() - t2, "refinements": refinements}
         return result

@@ -183,7 +183,7 @@ class MixedPrecisionPCGSolver(OpenCLSchurPCGSolver):
         t2 = time.perf_counter()
         result, self.relative_residual, refinements = refine_in_float64(
             jacobian, residual, diagonal, d, b_norm, eta, correct, self.max_refinements,
-            iterations, deadline, self.max_iterations)
+            iterations, self.max_iterations, deadline)
         self.rhs_norm = b_norm
         self.timings = {"build_s": t1 - t0, "cg": t2 - t1,
                         "refine": time.perf_counter() - t2, "refinements": refinements}

@@ -677,11 +677,10 @@ class CameraMajorZ:
         # Pieces for `run_parts`: (group, first, end) camera slices and padded row ranges,
         # several per thread so that a late thread's share is taken by the others.
         pieces = PIECES_PER_THREAD * st.threads
-        self._pieces = [(g, max(lo, a) - a, min(hi, b) - a)
-                        for lo, hi in balanced_ranges(first_row, pieces)
+        self._load_pieces = balanced_ranges(first_row, pieces)   # cameras, in camera_order
+        self._pieces = [(g, max(lo, a) - a, min(hi, b) - a) for lo, hi in self._load_pieces
                         for g, (a, b, _) in enumerate(self.groups) if max(lo, a) < min(hi, b)]
         self._row_pieces = balanced_ranges(np.arange(total + 1), pieces)
-        self._load_pieces = balanced_ranges(first_row, pieces)
         self._camera_slices = [(self._z[g][j, :, :POINT_SIZE * (e - s)], s, e)
                                for g, (a, b, _) in enumerate(self.groups)
                                for j, (s, e) in enumerate(
