@@ -24,12 +24,29 @@ from solver.evaluator import BundleAdjustmentEvaluator
 from solver.jacobian import BAJacobian
 from solver.linear.base import StepResult
 from solver.linear.cholmod import CholmodSchurSolver
-from solver.linear.mixed_pcg import _set_gradient, normal_equations_defect, single_precision_copy
+from solver.linear.mixed_pcg import _set_gradient, normal_equations_defect
 from solver.linear.schur import BLOCK, SchurStep
 from solver.synthetic import make_synthetic
 
 LADYBUG = Path(__file__).parent.parent / "tests/data/ladybug-problem-49-7776-pre.txt.bz2"
 MAX_REFINEMENTS = 6
+
+
+def single_precision_copy(jacobian: BAJacobian, into: BAJacobian | None = None) -> BAJacobian:
+    """The same Jacobian with float32 copies of its blocks (structure shared).
+
+    With `into` (an earlier copy of a Jacobian of the same problem) the blocks are written
+    into its arrays, and it is returned: no fresh 100 MB allocation (and page faults) per
+    step on a 10^6-observation problem.
+    """
+    if into is None or into.grouping is not jacobian.grouping:
+        return BAJacobian(jacobian.camera_blocks.astype(np.float32),
+                          jacobian.point_blocks.astype(np.float32), jacobian.camera_index,
+                          jacobian.point_index, jacobian.num_cameras, jacobian.num_points,
+                          jacobian.grouping)
+    np.copyto(into.camera_blocks, jacobian.camera_blocks)
+    np.copyto(into.point_blocks, jacobian.point_blocks)
+    return into
 
 
 def relative_defect(jacobian: BAJacobian, residual: np.ndarray, diagonal: np.ndarray,

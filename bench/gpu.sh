@@ -11,8 +11,11 @@
 # precisions), C* from a longer float64 pcg run on the GPU, a Ceres row when pycolmap is
 # importable, and numpy rows only on the FAISCEAU_BENCH_CPU_PROBLEMS. Environment knobs:
 # FAISCEAU_BENCH_DEVICE (an OpenCL spec; default the first GPU), FAISCEAU_BENCH_PROBLEMS
-# (device_bench tokens, default "1000x200000 200x40000 ladybug trafalgar": the target problem
-# first, so a spent budget skips the small ones), FAISCEAU_BENCH_CPU_PROBLEMS (default
+# (device_bench tokens, default "3000x600000 1000x200000 200x40000 ladybug trafalgar": the
+# largest problem of the synthetic scaling series, the target's, first, so a spent budget
+# skips the small ones), FAISCEAU_BENCH_REFERENCES (known C* values as device_bench
+# --reference NAME=COST, skipping those problems' reference runs; default 3000x600000's, the
+# converged cholmod cost of docs/benchmarks.md's scaling block), FAISCEAU_BENCH_CPU_PROBLEMS (default
 # "ladybug trafalgar"), FAISCEAU_BENCH_MAX_ITERATIONS (default 50), FAISCEAU_BENCH_BUDGET_S
 # (default 270, shared by the problems; cases not started in time are listed as skipped),
 # OUT (where device_gpu.jsonl and the logs are written; default a temporary directory).
@@ -53,7 +56,11 @@ BUDGET=${FAISCEAU_BENCH_BUDGET_S:-270}
 CPU_PROBLEMS=" ${FAISCEAU_BENCH_CPU_PROBLEMS:-ladybug trafalgar} "
 START=$SECONDS
 warm=""
-for problem in ${FAISCEAU_BENCH_PROBLEMS:-1000x200000 200x40000 ladybug trafalgar}; do
+references=()
+for ref in ${FAISCEAU_BENCH_REFERENCES:-3000x600000=6.7118359e+05}; do
+  references+=(--reference "$ref")
+done
+for problem in ${FAISCEAU_BENCH_PROBLEMS:-3000x600000 1000x200000 200x40000 ladybug trafalgar}; do
   left=$((BUDGET - (SECONDS - START)))
   if [ "$left" -lt 20 ]; then echo "gpu.sh: time budget spent, skipping $problem" >&2; continue; fi
   if [[ $problem =~ ^[0-9]+x[0-9]+$ ]]; then which=(--problems --synthetic "$problem")
@@ -61,7 +68,7 @@ for problem in ${FAISCEAU_BENCH_PROBLEMS:-1000x200000 200x40000 ladybug trafalga
   cpu=(--no-cpu); [[ $CPU_PROBLEMS == *" $problem "* ]] && cpu=()
   # --budget-s stops starting cases in time; timeout (whole process group) is the backstop.
   timeout --kill-after=10 "$((left + 30))" "$PY" -m bench.device_bench "${which[@]}" \
-    --device "$DEVICE" --reference-device "$DEVICE" "${cpu[@]}" $warm \
+    --device "$DEVICE" --reference-device "$DEVICE" "${references[@]}" "${cpu[@]}" $warm \
     --max-iterations "${FAISCEAU_BENCH_MAX_ITERATIONS:-50}" --time-limit 60 \
     --reference-time-limit 90 --budget-s "$left" --append "$ROWS" > "$OUT/$problem.log" 2>&1 \
     || echo "gpu.sh: $problem stopped early (exit $?; see $OUT/$problem.log)" >&2

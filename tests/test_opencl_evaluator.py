@@ -98,26 +98,12 @@ def test_device_jacobian_products_match_bajacobian(dtype, tol, loss, sigma):
 
 
 @needs_opencl
-@pytest.mark.skipif(not FP64, reason="no OpenCL device with cl_khr_fp64")
-def test_single_precision_copy_is_made_on_the_device_and_reused():
-    evaluator = device_evaluator("float64", "huber", 2.5)
-    _, _, jacobian = evaluator.linearize(evaluator.x0())
-    single = jacobian.single_precision()
-    assert single.dtype == np.float32 and single.shape == jacobian.shape
-    assert np.array_equal(single.camera_blocks, jacobian.camera_blocks.astype(np.float32))
-    assert np.array_equal(single.point_blocks, jacobian.point_blocks.astype(np.float32))
-    jacobian.scale_columns(np.full(jacobian.shape[1], 2.0))
-    assert jacobian.single_precision() is single
-    assert np.array_equal(single.camera_blocks, jacobian.camera_blocks.astype(np.float32))
-
-
-@needs_opencl
 @pytest.mark.parametrize(("dtype", "tol"), PRECISIONS)
 @pytest.mark.parametrize("loss", ["trivial", "huber"])
 def test_linearization_residual_stays_on_the_device(dtype, tol, loss):
     """linearize attaches its residual's device copy (the corrected one with a robust loss)
     to the Jacobian: J^T r from it equals J^T r uploaded, also after a cost evaluation at
-    another point, and the float32 companion carries a float32 copy."""
+    another point."""
     evaluator = device_evaluator(dtype, loss, 2.5)
     x0 = evaluator.x0()
     _, residual, jacobian = evaluator.linearize(x0)
@@ -127,10 +113,6 @@ def test_linearization_residual_stays_on_the_device(dtype, tol, loss):
     uploaded = jacobian.rmatvec(residual.copy())
     evaluator.cost(x0 * 1.01)
     assert rel(jacobian.rmatvec(residual), uploaded) <= tol
-    if dtype == "float64":
-        single = jacobian.single_precision()
-        assert single.residual_buffer(residual) is not None
-        assert rel(single.rmatvec(residual), single.rmatvec(residual.copy())) <= 1e-6
     _, again, _ = evaluator.linearize(x0)
     assert jacobian.residual_buffer(residual) is None
     assert jacobian.residual_buffer(again) is not None
@@ -312,18 +294,16 @@ def block_transfer_spy(monkeypatch):
     def no_download(self):
         raise AssertionError("a Jacobian block was downloaded")
 
-    def write(self, name, array, original=DeviceSchurStructure.write):
-        assert name not in ("jc", "jp"), "Jacobian blocks were uploaded to the Schur step"
-        assert name != "r", "the residual was uploaded again to the Schur step"
-        original(self, name, array)
+    def upload(self, name, array):
+        raise AssertionError(f"{name} was uploaded to the Schur step")
 
-    def prepare_spy(self, jacobian, *args, original=OpenCLSchurPCGSolver._prepare):
+    def prepare_spy(self, structure, jacobian, *args, original=OpenCLSchurPCGSolver._prepare):
         seen.append(type(jacobian).__name__)
-        return original(self, jacobian, *args)
+        return original(self, structure, jacobian, *args)
 
     monkeypatch.setattr(DeviceJacobian, "camera_blocks", property(no_download))
     monkeypatch.setattr(DeviceJacobian, "point_blocks", property(no_download))
-    monkeypatch.setattr(DeviceSchurStructure, "write", write)
+    monkeypatch.setattr(DeviceSchurStructure, "_upload_jacobian", upload)
     monkeypatch.setattr(OpenCLSchurPCGSolver, "_prepare", prepare_spy)
     return seen
 

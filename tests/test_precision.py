@@ -14,7 +14,7 @@ from pydantic import ValidationError
 
 from solver import SolverError, SolverOptions, read_bal, solve
 from solver.evaluator import BundleAdjustmentEvaluator
-from solver.linear.mixed_pcg import MixedImplicitSchurPCGSolver, single_precision_copy
+from solver.linear.mixed_pcg import MixedImplicitSchurPCGSolver
 from solver.linear.schur import SchurStep, SchurStructure
 from solver.precision import EPS32, EPS_FACTOR, float32_tolerances, phases, working_dtype
 
@@ -218,21 +218,6 @@ def test_mixed_refinement_stays_within_the_linear_iteration_cap(name):
         assert "(0 float32 corrections)" in result.message
         defect = float64_defect(jacobian, residual, diagonal, result.step)
         assert np.linalg.norm(defect) < np.linalg.norm(rhs)  # still a useful step
-
-
-def test_single_precision_copy_reuses_the_previous_copy():
-    """The OpenCL mixed solver's host Jacobians: each step's float32 blocks are written into
-    the previous step's arrays."""
-    _, jacobian, _, _, _ = linearization("trafalgar")
-    first = single_precision_copy(jacobian)
-    camera_blocks = first.camera_blocks
-    jacobian.scale_columns(np.full(jacobian.shape[1], 2.0))
-    again = single_precision_copy(jacobian, first)
-    assert again is first and again.camera_blocks is camera_blocks
-    assert np.array_equal(again.camera_blocks, jacobian.camera_blocks.astype(np.float32))
-    assert np.array_equal(again.point_blocks, jacobian.point_blocks.astype(np.float32))
-    other = linearization("trafalgar")[1]  # another evaluator: not the same observations
-    assert single_precision_copy(other, first) is not first
 
 
 def test_mixed_step_streams_float32_from_the_float64_jacobian():

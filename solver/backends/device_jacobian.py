@@ -3,9 +3,9 @@
 The camera kernels (`camera_kernels.DeviceCamera`) write the 2 x 9 / 2 x 3 blocks into
 device buffers in the `BAJacobian` layout (row-major nobs x 2 x 9, nobs x 2 x 3); here
 they stay. The LM driver's products (J x, J^T r), the column norms, the Jacobi column
-scaling, the robust-loss correction and the float32 copy of mixed precision are kernels
-on those buffers, so only vectors cross to the host; the Schur/PCG step
-(`opencl_schur.DeviceSchurStep`) reads the buffers directly. Sums over a camera's or a
+scaling and the robust-loss correction are kernels on those buffers, so only vectors
+cross to the host; the Schur/PCG step (`opencl_schur.DeviceSchurStep`) reads the buffers
+directly (in `mixed`, float64 blocks into a float32 step). Sums over a camera's or a
 point's observations are segmented reductions over orderings computed once on the host
 (`ObservationLayout`): no float atomics, results independent of scheduling.
 """
@@ -134,12 +134,6 @@ __kernel void correct_blocks(
     correct_block(jp + 6 * (long)k, r0, r1, f, a, 3);
 }
 
-/* dst = (float) src, elementwise (the float32 copy of mixed precision). */
-__kernel void to_single(const int n, __global const real *src, __global float *dst)
-{
-    int i = get_global_id(0);
-    if (i < n) dst[i] = (float)src[i];
-}
 """
 
 
@@ -245,7 +239,7 @@ class DeviceJacobian:
         # Own kernel objects: their arguments are per instance, so Jacobians never share them.
         self.kernels = {name: cl.Kernel(program, name) for name in (
             "jacobian_matvec", "camera_reduce", "point_reduce", "scale_blocks",
-            "correct_blocks", "to_single")}
+            "correct_blocks")}
         self.jc = layout.allocate(18 * nobs, self.dtype)
         self.jp = layout.allocate(6 * nobs, self.dtype)
         self.rows = layout.allocate(2 * nobs, self.dtype)
@@ -255,11 +249,9 @@ class DeviceJacobian:
                                          self.ctx.device))
         self.local = min(LOCAL_SIZE, limit)
         self.group = 1 << (self.local.bit_length() - 1)
-        self._single: DeviceJacobian | None = None
         self._coefficients: tuple[Any, Any] | None = None
         # (host residual, device buffer holding it): see `attach_residual`.
         self._residual: tuple[np.ndarray, Any] | None = None
-        self._single_residual: Any = None
 
     # -- transfers --------------------------------------------------------------------------
 
@@ -378,24 +370,3 @@ class DeviceJacobian:
             self._write(alpha_buffer, alpha_sq, n, "alpha_sq")
         self._per_observation("correct_blocks", residual, factor_buffer,
                               None if alpha_sq is None else alpha_buffer, self.jc, self.jp)
-
-    def single_precision(self) -> DeviceJacobian:
-        """A float32 copy of the blocks made on the device (one companion, reused), with a
-        float32 copy of the attached residual attached to it."""
-        if self.dtype == np.float32:
-            return self
-        if self._single is None:
-            self._single = DeviceJacobian(self.layout, np.dtype(np.float32))
-        nobs = self.layout.num_observations
-        copies = [(self.jc, self._single.jc, 18 * nobs), (self.jp, self._single.jp, 6 * nobs)]
-        self._single._residual = None
-        if self._residual is not None:
-            if self._single_residual is None:
-                self._single_residual = self.layout.allocate(2 * nobs, np.float32)
-            copies.append((self._residual[1], self._single_residual, 2 * nobs))
-            self._single._residual = (self._residual[0], self._single_residual)
-        for src, dst, n in copies:
-            if n:
-                self.kernels["to_single"](self.queue, (round_up(n, self.local),),
-                                          (self.local,), np.int32(n), src, dst)
-        return self._single

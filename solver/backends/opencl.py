@@ -113,14 +113,22 @@ def select_device(spec: str) -> Any:
     raise SolverError(f"no OpenCL device matches {spec!r}; available: {available}")
 
 
-def program_preamble(dtype: np.dtype, fp64: bool) -> str:
-    """The typedefs prepended to every kernel source: `real`, the type of the buffers, and
+def _c_type(dtype: np.dtype) -> str:
+    return "double" if np.dtype(dtype) == np.float64 else "float"
+
+
+def program_preamble(dtype: np.dtype, fp64: bool, jacobian_dtype: np.dtype | None = None
+                     ) -> str:
+    """The typedefs prepended to every kernel source: `real`, the type of the buffers;
     `acc_real`, the type per-step accumulations and small factorizations compute in
-    (double wherever the device has it, so a float32 step loses no cond(V_p) digits there)."""
-    real = "double" if np.dtype(dtype) == np.float64 else "float"
+    (double wherever the device has it, so a float32 step loses no cond(V_p) digits there);
+    `jac_real`, the type of the Jacobian blocks and residual a step reads (`real` unless
+    given: a `mixed` step reads the float64 Jacobian into float32 buffers)."""
+    real = _c_type(dtype)
     acc = "double" if fp64 else real
+    jac = real if jacobian_dtype is None else _c_type(jacobian_dtype)
     pragma = "#pragma OPENCL EXTENSION cl_khr_fp64 : enable\n" if fp64 else ""
-    return f"{pragma}typedef {real} real;\ntypedef {acc} acc_real;\n"
+    return f"{pragma}typedef {real} real;\ntypedef {acc} acc_real;\ntypedef {jac} jac_real;\n"
 
 
 @dataclass
@@ -137,16 +145,19 @@ class DeviceContext:
     def name(self) -> str:
         return self.device.name.strip()
 
-    def program(self, source: str, dtype: np.dtype) -> Any:
-        """`source` built for `dtype` (float32 or float64) once per context."""
+    def program(self, source: str, dtype: np.dtype, jacobian_dtype: np.dtype | None = None
+                ) -> Any:
+        """`source` built for `dtype` (float32 or float64; `jacobian_dtype` that of
+        `jac_real`, `dtype` by default) once per context."""
         dtype = np.dtype(dtype)
-        if dtype == np.float64 and not self.fp64:
+        jacobian_dtype = dtype if jacobian_dtype is None else np.dtype(jacobian_dtype)
+        if np.float64 in (dtype, jacobian_dtype) and not self.fp64:
             raise SolverError(f"OpenCL device {self.name!r} has no cl_khr_fp64: use "
                               "precision=float32")
-        key = (source, dtype.name)
+        key = (source, dtype.name, jacobian_dtype.name)
         with _LOCK:
             if key not in self.programs:
-                header = program_preamble(dtype, self.fp64)
+                header = program_preamble(dtype, self.fp64, jacobian_dtype)
                 cl = _cl()
                 try:
                     self.programs[key] = cl.Program(self.context, header + source).build()

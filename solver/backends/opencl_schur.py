@@ -45,10 +45,14 @@ class DeviceSchurStructure:
 
     def __init__(self, ctx: DeviceContext, camera_index: np.ndarray, point_index: np.ndarray,
                  num_cameras: int, num_points: int, dtype: np.dtype,
-                 point_major_zt: bool | None = None) -> None:
+                 point_major_zt: bool | None = None,
+                 jacobian_dtype: np.dtype | None = None) -> None:
         cl = _cl()
         self.ctx, self.queue = ctx, ctx.queue
         self.dtype = np.dtype(dtype)
+        # The type of the Jacobian blocks and residual steps read (float64 for `mixed`'s
+        # float32 structure: the kernels round them as they read, no float32 copy of J).
+        self.jacobian_dtype = self.dtype if jacobian_dtype is None else np.dtype(jacobian_dtype)
         # Accumulations (dot products, their partial sums) are acc_real, as in the kernels.
         self.acc_dtype = np.dtype(np.float64 if ctx.fp64 else self.dtype)
         self.point_major_zt = (POINT_MAJOR_ZT[self.dtype] if point_major_zt is None
@@ -61,7 +65,7 @@ class DeviceSchurStructure:
                                ("point", point_index, num_points)):
             if nobs and (index.min() < 0 or index.max() >= n):
                 raise ValueError(f"{name} index out of range [0, {n})")
-        self.program = ctx.program(SCHUR_PCG_SOURCE, self.dtype)
+        self.program = ctx.program(SCHUR_PCG_SOURCE, self.dtype, self.jacobian_dtype)
         # Own kernel objects: their arguments are per instance, so solves never share them.
         self.kernels = {name: cl.Kernel(self.program, name) for name in (
             "eliminate_points", "form_zt", "camera_system", "reduced_rhs", "invert_blocks",
@@ -79,8 +83,6 @@ class DeviceSchurStructure:
         # Positions: Zt is stored in camera order (camera_pos[k] = where k is there).
         camera_pos = np.empty(nobs, np.int32)
         camera_pos[camera_obs] = np.arange(nobs, dtype=np.int32)
-        point_pos = np.empty(nobs, np.int32)
-        point_pos[point_obs] = np.arange(nobs, dtype=np.int32)
         self.camera_obs, self.point_order = camera_obs, point_obs
         mf = cl.mem_flags
 
@@ -90,17 +92,19 @@ class DeviceSchurStructure:
 
         self.index = {
             "point_ptr": upload(point_ptr), "point_obs": upload(point_obs),
-            "camera_ptr": upload(camera_ptr), "camera_obs": upload(camera_obs),
+            "camera_ptr": upload(camera_ptr),
             "run_ptr": upload(run_ptr), "camera_run_ptr": upload(camera_run_ptr),
             # The other index of each position of the camera / point ordering.
             "camera_point": upload(point_index[camera_obs].astype(np.int32)),
             "point_camera": upload(camera_index[point_obs].astype(np.int32)),
-            "point_pos": upload(point_pos), "zt_slot": upload(camera_pos[point_obs]),
+            "pos_point": upload(point_index[point_obs].astype(np.int32)),
+            "zt_slot": upload(camera_pos[point_obs]),
         }
         item = self.dtype.itemsize
         nc, npt = CAMERA_SIZE * self.num_cameras, POINT_SIZE * self.num_points
-        sizes = {"r": nobs * 2, "dc2": nc, "dp2": npt,
+        sizes = {"dc2": nc, "dp2": npt,
                  "linv": 9 * self.num_points, "sgp": npt, "zt": nobs * 27,
+                 "jcc": nobs * 18, "rc": nobs * 2,
                  "u": 81 * self.num_cameras, "s": 81 * self.num_cameras,
                  "m": 81 * self.num_cameras, "b": nc, "w": npt, "dp": npt,
                  "x": nc, "res": nc, "z": nc, "p": nc, "q": nc, "gc": nc, "gp": npt}
@@ -130,30 +134,39 @@ class DeviceSchurStructure:
 
     def blocks(self, jacobian: BAJacobian | DeviceJacobian) -> tuple[object, object]:
         """The (jc, jp) device buffers of `jacobian`: its own when it is a DeviceJacobian of
-        this context and type, else the blocks uploaded into this structure's buffers."""
-        if (isinstance(jacobian, DeviceJacobian) and jacobian.ctx is self.ctx
-                and jacobian.dtype == self.dtype):
+        this context and `jacobian_dtype`, else the blocks uploaded into this structure's
+        buffers."""
+        if self._own(jacobian):
             return jacobian.jc, jacobian.jp
-        cl, item, nobs = _cl(), self.dtype.itemsize, self.num_observations
-        for name, width in (("jc", 18), ("jp", 6)):
-            if name not in self.buffers:   # allocated only for host Jacobians
-                self.buffers[name] = cl.Buffer(self.ctx.context, cl.mem_flags.READ_WRITE,
-                                               max(1, nobs * width) * item)
-        self.write("jc", jacobian.camera_blocks)
-        self.write("jp", jacobian.point_blocks)
         self.block_uploads += 1
-        return self.buffers["jc"], self.buffers["jp"]
+        return (self._upload_jacobian("jc", jacobian.camera_blocks),
+                self._upload_jacobian("jp", jacobian.point_blocks))
 
     def residual(self, jacobian: BAJacobian | DeviceJacobian, residual: np.ndarray) -> object:
         """The device buffer holding `residual`: the one `jacobian`'s evaluation left on
-        this device in this type when it is that array, else this structure's, uploaded."""
-        if (isinstance(jacobian, DeviceJacobian) and jacobian.ctx is self.ctx
-                and jacobian.dtype == self.dtype):
+        this device in `jacobian_dtype` when it is that array, else this structure's,
+        uploaded."""
+        if self._own(jacobian):
             buffer = jacobian.residual_buffer(residual)
             if buffer is not None:
                 return buffer
-        self.write("r", residual)
-        return self.buffers["r"]
+        return self._upload_jacobian("r", residual)
+
+    def _own(self, jacobian: BAJacobian | DeviceJacobian) -> bool:
+        return (isinstance(jacobian, DeviceJacobian) and jacobian.ctx is self.ctx
+                and jacobian.dtype == self.jacobian_dtype)
+
+    def _upload_jacobian(self, name: str, array: np.ndarray) -> object:
+        """`array` written, in `jacobian_dtype`, into buffer `name` (allocated on first
+        use: only host Jacobians need them)."""
+        host = np.ascontiguousarray(array, dtype=self.jacobian_dtype)
+        cl = _cl()
+        if name not in self.buffers:
+            self.buffers[name] = cl.Buffer(self.ctx.context, cl.mem_flags.READ_WRITE,
+                                           max(1, host.nbytes))
+        if host.size:
+            cl.enqueue_copy(self.queue, self.buffers[name], host)
+        return self.buffers[name]
 
     # -- launching ------------------------------------------------------------------------
 
@@ -258,12 +271,12 @@ class DeviceSchurStep:
         if not self.points_ok:
             return
         ztp = b["ztp"] if st.point_major_zt else None
-        st.run("form_zt", st.num_observations, ix["camera_obs"], ix["camera_point"],
-               ix["point_pos"], jc, jp, b["linv"], b["zt"], ztp)
-        st.run_per_camera("camera_system", ix["camera_run_ptr"], ix["run_ptr"],
-                          ix["camera_obs"], jc, b["zt"], b["dc2"], b["u"], b["s"])
-        st.run_per_camera("reduced_rhs", ix["camera_ptr"], ix["camera_obs"],
-                          ix["camera_point"], jc, r, b["zt"], b["sgp"], b["b"])
+        st.run("form_zt", st.num_observations, ix["point_obs"], ix["pos_point"],
+               ix["zt_slot"], jc, jp, r, b["linv"], b["zt"], ztp, b["jcc"], b["rc"])
+        st.run_per_camera("camera_system", ix["camera_run_ptr"], ix["run_ptr"], b["jcc"],
+                          b["zt"], b["dc2"], b["u"], b["s"])
+        st.run_per_camera("reduced_rhs", ix["camera_ptr"], ix["camera_point"], b["jcc"],
+                          b["rc"], b["zt"], b["sgp"], b["b"])
 
     def set_gradient(self, gradient: np.ndarray) -> None:
         """Make the system's right-hand side -gradient instead of -J^T r (the matrix is

@@ -14,7 +14,9 @@ Layout (row-major):
 jc = nobs x 2 x 9, jp = nobs x 2 x 3, r = nobs x 2 in observation order; linv = points x 3 x 3
 (L_p^-1 with V_p + D_p^2 = L_p L_p^T); zt = nobs x 3 x 9 (Zt_k = L_p^-1 Jp_k^T Jc_k) in the
 camera ordering, so the camera-side kernels stream it, and optionally ztp, the same in the
-point ordering, for point_product; u and m = cameras x 9 x 9. Sums over a point's or a
+point ordering, for point_product; jcc and rc = Jc and r copied into the camera ordering by
+form_zt (which runs in point order, so only its camera-major writes scatter), for the
+per-camera sums; u and m = cameras x 9 x 9. Sums over a point's or a
 camera's observations are segmented reductions over precomputed orderings
 (point_ptr/point_obs, camera_ptr/camera_obs, the latter sorted by point within each
 camera), so no kernel needs float atomics and results do not depend on scheduling.
@@ -27,7 +29,7 @@ SCHUR_PCG_SOURCE = r"""
 /* Per point: V = sum Jp^T Jp + D^2, its inverse Cholesky factor, L^-1 g_p. */
 __kernel void eliminate_points(
     const int num_points, __global const int *point_ptr, __global const int *point_obs,
-    __global const real *jp, __global const real *r, __global const real *dp2,
+    __global const jac_real *jp, __global const jac_real *r, __global const real *dp2,
     __global real *linv, __global real *sgp, __global int *bad)
 {
     int p = get_global_id(0);
@@ -36,10 +38,10 @@ __kernel void eliminate_points(
     acc_real g[3] = {0, 0, 0};
     for (int t = point_ptr[p]; t < point_ptr[p + 1]; ++t) {
         long k = point_obs[t];
-        __global const real *jk = jp + 6 * k;
-        acc_real a[6];
-        for (int i = 0; i < 6; ++i) a[i] = jk[i];
-        acc_real r0 = r[2 * k], r1 = r[2 * k + 1];
+        __global const jac_real *jk = jp + 6 * k;
+        acc_real a[6];   /* the blocks rounded to real first: the step of real blocks */
+        for (int i = 0; i < 6; ++i) a[i] = (real)jk[i];
+        acc_real r0 = (real)r[2 * k], r1 = (real)r[2 * k + 1];
         v[0] += a[0] * a[0] + a[3] * a[3];
         v[1] += a[1] * a[0] + a[4] * a[3];
         v[2] += a[1] * a[1] + a[4] * a[4];
@@ -75,27 +77,37 @@ __kernel void eliminate_points(
         atomic_inc(bad);
 }
 
-/* Per position t of the camera ordering, k = camera_obs[t]: Zt_k = L_p^-1 Jp_k^T Jc_k
-   (3 x 9) into zt at t (camera-major) and, when ztp is given, into ztp at k's position
-   in the point ordering (point-major), so each product streams its own copy. */
+/* Per position t of the point ordering, k = point_obs[t]: Zt_k = L_p^-1 Jp_k^T Jc_k
+   (3 x 9) into zt at k's position zt_slot[t] in the camera ordering (camera-major, so the
+   camera-side kernels stream it) and, when ztp is given, into ztp at t (point-major, for
+   point_product); Jc_k and r_k are copied to jcc and rc at zt_slot[t] too, for
+   camera_system and reduced_rhs. In point order the reads of Jc, Jp, r and L^-1 and the
+   ztp writes are sequential (BAL files are point-major): only the camera-major writes
+   scatter. */
 __kernel void form_zt(
-    const int num_obs, __global const int *camera_obs, __global const int *camera_point,
-    __global const int *point_pos, __global const real *jc, __global const real *jp,
-    __global const real *linv, __global real *zt, __global real *ztp)
+    const int num_obs, __global const int *point_obs, __global const int *pos_point,
+    __global const int *zt_slot, __global const jac_real *jc, __global const jac_real *jp,
+    __global const jac_real *r, __global const real *linv, __global real *zt,
+    __global real *ztp, __global real *jcc, __global real *rc)
 {
     int t = get_global_id(0);
     if (t >= num_obs) return;
-    long k = camera_obs[t];
-    __global const real *l = linv + 9 * (long)camera_point[t];
-    __global const real *a = jp + 6 * (long)k;
-    __global const real *c = jc + 18 * (long)k;
+    long k = point_obs[t];
+    __global const real *l = linv + 9 * (long)pos_point[t];
+    real a[6], c[2 * CS];   /* the blocks rounded to real */
+    for (int i = 0; i < 6; ++i) a[i] = jp[6 * k + i];
+    for (int j = 0; j < 2 * CS; ++j) c[j] = jc[18 * k + j];
     real b[6];   /* B = L^-1 Jp^T, 3 x 2 */
     for (int i = 0; i < 3; ++i) {
         b[2 * i] = l[3 * i] * a[0] + l[3 * i + 1] * a[1] + l[3 * i + 2] * a[2];
         b[2 * i + 1] = l[3 * i] * a[3] + l[3 * i + 1] * a[4] + l[3 * i + 2] * a[5];
     }
-    __global real *z = zt + 27 * (long)t;
-    __global real *zp = ztp ? ztp + 27 * (long)point_pos[k] : z;
+    long slot = zt_slot[t];
+    __global real *z = zt + 27 * slot;
+    __global real *zp = ztp ? ztp + 27 * (long)t : z;
+    for (int j = 0; j < 2 * CS; ++j) jcc[18 * slot + j] = c[j];
+    rc[2 * slot] = r[2 * k];
+    rc[2 * slot + 1] = r[2 * k + 1];
     for (int i = 0; i < 3; ++i)
         for (int j = 0; j < CS; ++j) {
             real v = b[2 * i] * c[j] + b[2 * i + 1] * c[CS + j];
@@ -146,10 +158,11 @@ void group_sum_acc(__local real *scratch, acc_real *v, const int width)
    S_cc = U + D_c^2 - sum over points p of (sum_k Zt_k)^T (sum_k Zt_k), k over the
    observations of c and p (a run: one observation, or several when a camera sees a
    point twice). Items share out the camera's runs; the 45 + 45 lower-triangle sums are
-   accumulated and reduced in acc_real (S cancels U against the point terms). */
+   accumulated and reduced in acc_real (S cancels U against the point terms). jcc is Jc in
+   the camera ordering (form_zt's copy). */
 __kernel void camera_system(
     __global const int *camera_run_ptr, __global const int *run_ptr,
-    __global const int *camera_obs, __global const real *jc, __global const real *zt,
+    __global const real *jcc, __global const real *zt,
     __global const real *dc2, __global real *u, __global real *s, __local real *scratch)
 {
     int c = get_group_id(0), lid = get_local_id(0), size = get_local_size(0);
@@ -159,8 +172,7 @@ __kernel void camera_system(
         real zs[27];
         for (int e = 0; e < 27; ++e) zs[e] = 0;
         for (int t = run_ptr[q]; t < run_ptr[q + 1]; ++t) {
-            long k = camera_obs[t];
-            __global const real *a = jc + 18 * k;
+            __global const real *a = jcc + 18 * (long)t;
             __global const real *z = zt + 27 * (long)t;
             for (int e = 0; e < 27; ++e) zs[e] += z[e];
             int e = 0;
@@ -190,21 +202,19 @@ __kernel void camera_system(
 }
 
 /* One work-group per camera: b_c = sum_k Zt_k^T L_p^-1 g_p - Jc_k^T r_k, the terms in real,
-   their sum (which cancels) in acc_real. */
+   their sum (which cancels) in acc_real; Jc and r in the camera ordering (jcc, rc). */
 __kernel void reduced_rhs(
-    __global const int *camera_ptr, __global const int *camera_obs,
-    __global const int *camera_point, __global const real *jc, __global const real *r,
-    __global const real *zt, __global const real *sgp, __global real *b,
-    __local real *scratch)
+    __global const int *camera_ptr, __global const int *camera_point,
+    __global const real *jcc, __global const real *rc, __global const real *zt,
+    __global const real *sgp, __global real *b, __local real *scratch)
 {
     int c = get_group_id(0), lid = get_local_id(0), size = get_local_size(0);
     acc_real acc[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
     for (int t = camera_ptr[c] + lid; t < camera_ptr[c + 1]; t += size) {
-        long k = camera_obs[t];
         __global const real *z = zt + 27 * (long)t;
         __global const real *g = sgp + 3 * (long)camera_point[t];
-        __global const real *a = jc + 18 * k;
-        real r0 = r[2 * k], r1 = r[2 * k + 1];
+        __global const real *a = jcc + 18 * (long)t;
+        real r0 = rc[2 * (long)t], r1 = rc[2 * (long)t + 1];
         for (int i = 0; i < CS; ++i)
             acc[i] += z[i] * g[0] + z[CS + i] * g[1] + z[2 * CS + i] * g[2]
                     - (a[i] * r0 + a[CS + i] * r1);

@@ -28,24 +28,6 @@ from .pcg import ImplicitSchurPCGSolver
 from .schur import CAMERA_SIZE, POINT_SIZE, ImplicitSchurOperator, SchurStep
 
 
-def single_precision_copy(jacobian: BAJacobian, into: BAJacobian | None = None) -> BAJacobian:
-    """The same Jacobian with float32 copies of its blocks (structure shared), for the
-    OpenCL mixed solver's host Jacobians.
-
-    With `into` (an earlier copy of a Jacobian of the same problem) the blocks are written
-    into its arrays, and it is returned: no fresh 100 MB allocation (and page faults) per
-    step on a 10^6-observation problem.
-    """
-    if into is None or into.grouping is not jacobian.grouping:
-        return BAJacobian(jacobian.camera_blocks.astype(np.float32),
-                          jacobian.point_blocks.astype(np.float32), jacobian.camera_index,
-                          jacobian.point_index, jacobian.num_cameras, jacobian.num_points,
-                          jacobian.grouping)
-    np.copyto(into.camera_blocks, jacobian.camera_blocks)
-    np.copyto(into.point_blocks, jacobian.point_blocks)
-    return into
-
-
 def normal_equations_defect(jacobian: BAJacobian, residual: np.ndarray, d2: np.ndarray,
                             step: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(-J^T r - (J^T J + D^2) step, J step), in the Jacobian's precision (float64 here).

@@ -25,7 +25,7 @@ from ..backends.opencl_schur import DeviceSchurStep, DeviceSchurStructure
 from ..jacobian import CAMERA_SIZE, BAJacobian
 from ..options import SolverOptions
 from .base import StepResult, past, time_limit_message
-from .mixed_pcg import refine_in_float64, single_precision_copy
+from .mixed_pcg import refine_in_float64
 
 
 class OpenCLSchurPCGSolver:
@@ -39,7 +39,7 @@ class OpenCLSchurPCGSolver:
         self.context = get_context(options.device)
         self.device_name = self.context.name
         self._args = (camera_index, point_index, num_cameras, num_points)
-        self._structures: dict[np.dtype, DeviceSchurStructure] = {}
+        self._structures: dict[tuple[np.dtype, np.dtype], DeviceSchurStructure] = {}
         self.max_iterations = max(options.max_linear_iterations, options.min_linear_iterations)
         self.timings: dict[str, float] = {}
         self.relative_residual = self.rhs_norm = float("nan")
@@ -50,12 +50,15 @@ class OpenCLSchurPCGSolver:
         """The arithmetic type the device structure is first built for."""
         return np.dtype(self.options.precision)
 
-    def structure(self, dtype: np.dtype) -> DeviceSchurStructure:
-        """The device structure for `dtype`, built (and its kernels compiled) once."""
-        dtype = np.dtype(dtype)
-        if dtype not in self._structures:
-            self._structures[dtype] = DeviceSchurStructure(self.context, *self._args, dtype)
-        return self._structures[dtype]
+    def structure(self, dtype: np.dtype, jacobian_dtype: np.dtype | None = None
+                  ) -> DeviceSchurStructure:
+        """The device structure for `dtype` steps of `jacobian_dtype` Jacobians (`dtype`
+        by default), built (and its kernels compiled) once."""
+        key = (np.dtype(dtype), np.dtype(dtype if jacobian_dtype is None else jacobian_dtype))
+        if key not in self._structures:
+            self._structures[key] = DeviceSchurStructure(self.context, *self._args, key[0],
+                                                         jacobian_dtype=key[1])
+        return self._structures[key]
 
     def solve(self, jacobian: BAJacobian | DeviceJacobian, residual: np.ndarray,
               diagonal: np.ndarray, eta: float | None = None,
@@ -65,7 +68,8 @@ class OpenCLSchurPCGSolver:
         eta = self.options.eta if eta is None else eta
         t0 = time.perf_counter()
         zero = np.zeros(jacobian.shape[1], jacobian.dtype)
-        step = self._prepare(jacobian, residual, diagonal, zero)
+        step = self._prepare(self.structure(jacobian.dtype), jacobian, residual, diagonal,
+                             zero)
         if isinstance(step, StepResult):
             return step
         t1 = time.perf_counter()
@@ -79,11 +83,12 @@ class OpenCLSchurPCGSolver:
                         "back_substitute": time.perf_counter() - t2}
         return StepResult(full, iterations=iterations, message=message)
 
-    def _prepare(self, jacobian: BAJacobian | DeviceJacobian, residual: np.ndarray,
-                 diagonal: np.ndarray, zero: np.ndarray, note: str = ""
+    def _prepare(self, structure: DeviceSchurStructure, jacobian: BAJacobian | DeviceJacobian,
+                 residual: np.ndarray, diagonal: np.ndarray, zero: np.ndarray, note: str = ""
                  ) -> DeviceSchurStep | StepResult:
-        """The step's device system with its preconditioner, or the failed result."""
-        step = DeviceSchurStep(self.structure(jacobian.dtype), jacobian, residual, diagonal)
+        """The step's device system (on `structure`) with its preconditioner, or the failed
+        result."""
+        step = DeviceSchurStep(structure, jacobian, residual, diagonal)
         if not step.points_ok:
             return StepResult(zero, success=False, message=f"{step.num_bad_points} point "
                               f"blocks of J^T J + D^2 are not positive definite{note}")
@@ -134,9 +139,10 @@ class OpenCLSchurPCGSolver:
 class MixedPrecisionPCGSolver(OpenCLSchurPCGSolver):
     """float32 Schur/PCG on the device for a float64 Jacobian, refined in float64.
 
-    The Jacobian, Schur products and CG run in float32 (a `DeviceJacobian` is converted
-    by a kernel, with its residual; a host `BAJacobian` copied on the host into the same
-    arrays every step); the step is then checked in
+    The Jacobian, Schur products and CG run in float32: the step's kernels read the float64
+    blocks and residual (a `DeviceJacobian`'s own buffers, or a host `BAJacobian`
+    uploaded) and round them as they read, so no float32 copy of J is made; the step is
+    then checked in
     float64 against the full normal equations, (J^T J + D^2) d = -J^T r (by the
     Jacobian's own products: kernels for a DeviceJacobian), and
     corrected by float32 solves of the same system with the float64 residual as
@@ -147,11 +153,16 @@ class MixedPrecisionPCGSolver(OpenCLSchurPCGSolver):
     """
 
     max_refinements = 4
-    _single_host: BAJacobian | None = None
 
     @property
     def device_dtype(self) -> np.dtype:
         return np.dtype(np.float32)
+
+    def structure(self, dtype: np.dtype, jacobian_dtype: np.dtype | None = None
+                  ) -> DeviceSchurStructure:
+        """As the float64 solver's, for float64 Jacobians by default."""
+        return super().structure(dtype, np.float64 if jacobian_dtype is None
+                                 else jacobian_dtype)
 
     def solve(self, jacobian: BAJacobian | DeviceJacobian, residual: np.ndarray,
               diagonal: np.ndarray, eta: float | None = None,
@@ -160,11 +171,8 @@ class MixedPrecisionPCGSolver(OpenCLSchurPCGSolver):
         eta = self.options.eta if eta is None else eta
         t0 = time.perf_counter()
         zero = np.zeros(jacobian.shape[1], np.float64)
-        if isinstance(jacobian, DeviceJacobian):
-            single = jacobian.single_precision()
-        else:   # the float32 host copy's arrays are reused from step to step
-            single = self._single_host = single_precision_copy(jacobian, into=self._single_host)
-        step = self._prepare(single, residual, diagonal, zero, " (float32)")
+        structure = self.structure(np.float32, jacobian.dtype)
+        step = self._prepare(structure, jacobian, residual, diagonal, zero, " (float32)")
         if isinstance(step, StepResult):
             return step
         t1 = time.perf_counter()
