@@ -59,7 +59,9 @@ __kernel void camera_reduce(
 {
     int c = get_group_id(0), lid = get_local_id(0), size = get_local_size(0);
     real s[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
-    for (int t = camera_ptr[c] + lid; t < camera_ptr[c + 1]; t += size) {
+    int lo, hi, stride;
+    item_range(camera_ptr[c], camera_ptr[c + 1], lid, size, &lo, &hi, &stride);
+    for (int t = lo; t < hi; t += stride) {
         long k = camera_obs[t];
         for (int j = 0; j < 9; ++j) s[j] += column_term(jc + 18 * k, r, k, j, 9);
     }

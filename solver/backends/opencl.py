@@ -131,6 +131,29 @@ def program_preamble(dtype: np.dtype, fp64: bool, jacobian_dtype: np.dtype | Non
     return f"{pragma}typedef {real} real;\ntypedef {acc} acc_real;\ntypedef {jac} jac_real;\n"
 
 
+# Prepended after the typedefs: how a work-group's items share out a range [first, end) of
+# a camera's observations (or runs). On CPU devices (CONTIGUOUS_ITEMS) each item takes one
+# contiguous chunk: the thread that runs the group's items one after the other then walks
+# memory in order (PoCL: float32 camera_product 8.1 -> 4.8 ms at 10^6 observations). On
+# GPUs item lid takes every size-th, so neighbouring items read neighbouring observations
+# (coalesced). Either way the loop is `for (t = lo; t < hi; t += stride)`.
+ITEM_RANGE_SOURCE = r"""
+void item_range(int first, int end, int lid, int size, int *lo, int *hi, int *stride)
+{
+#ifdef CONTIGUOUS_ITEMS
+    int chunk = (end - first + size - 1) / size;
+    *lo = min(first + lid * chunk, end);
+    *hi = min(*lo + chunk, end);
+    *stride = 1;
+#else
+    *lo = first + lid;
+    *hi = end;
+    *stride = size;
+#endif
+}
+"""
+
+
 @dataclass
 class DeviceContext:
     """One device's context and in-order queue, and the programs built on it."""
@@ -157,7 +180,9 @@ class DeviceContext:
         key = (source, dtype.name, jacobian_dtype.name)
         with _LOCK:
             if key not in self.programs:
-                header = program_preamble(dtype, self.fp64, jacobian_dtype)
+                cpu = bool(self.device.type & _cl().device_type.CPU)
+                header = (program_preamble(dtype, self.fp64, jacobian_dtype)
+                          + ("#define CONTIGUOUS_ITEMS\n" if cpu else "") + ITEM_RANGE_SOURCE)
                 cl = _cl()
                 try:
                     self.programs[key] = cl.Program(self.context, header + source).build()

@@ -168,7 +168,9 @@ __kernel void camera_system(
     int c = get_group_id(0), lid = get_local_id(0), size = get_local_size(0);
     acc_real acc[90];
     for (int e = 0; e < 90; ++e) acc[e] = 0;
-    for (int q = camera_run_ptr[c] + lid; q < camera_run_ptr[c + 1]; q += size) {
+    int lo, hi, stride;
+    item_range(camera_run_ptr[c], camera_run_ptr[c + 1], lid, size, &lo, &hi, &stride);
+    for (int q = lo; q < hi; q += stride) {
         real zs[27];
         for (int e = 0; e < 27; ++e) zs[e] = 0;
         for (int t = run_ptr[q]; t < run_ptr[q + 1]; ++t) {
@@ -210,7 +212,9 @@ __kernel void reduced_rhs(
 {
     int c = get_group_id(0), lid = get_local_id(0), size = get_local_size(0);
     acc_real acc[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
-    for (int t = camera_ptr[c] + lid; t < camera_ptr[c + 1]; t += size) {
+    int lo, hi, stride;
+    item_range(camera_ptr[c], camera_ptr[c + 1], lid, size, &lo, &hi, &stride);
+    for (int t = lo; t < hi; t += stride) {
         __global const real *z = zt + 27 * (long)t;
         __global const real *g = sgp + 3 * (long)camera_point[t];
         __global const real *a = jcc + 18 * (long)t;
@@ -247,7 +251,9 @@ __kernel void reduced_rhs_gradient(
 {
     int c = get_group_id(0), lid = get_local_id(0), size = get_local_size(0);
     acc_real acc[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
-    for (int t = camera_ptr[c] + lid; t < camera_ptr[c + 1]; t += size) {
+    int lo, hi, stride;
+    item_range(camera_ptr[c], camera_ptr[c + 1], lid, size, &lo, &hi, &stride);
+    for (int t = lo; t < hi; t += stride) {
         __global const real *z = zt + 27 * (long)t;
         __global const real *g = sgp + 3 * (long)camera_point[t];
         for (int i = 0; i < CS; ++i)
@@ -332,7 +338,9 @@ __kernel void camera_product(
 {
     int c = get_group_id(0), lid = get_local_id(0), size = get_local_size(0);
     real acc[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
-    for (int t = camera_ptr[c] + lid; t < camera_ptr[c + 1]; t += size) {
+    int lo, hi, stride;
+    item_range(camera_ptr[c], camera_ptr[c + 1], lid, size, &lo, &hi, &stride);
+    for (int t = lo; t < hi; t += stride) {
         __global const real *z = zt + 27 * (long)t;
         __global const real *wp = w + 3 * (long)camera_point[t];
         real w0 = wp[0], w1 = wp[1], w2 = wp[2];
