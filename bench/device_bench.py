@@ -373,11 +373,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     command = "python -m bench.device_bench " + shlex.join(argv)
     rows = read_rows(args.print_file) if args.print_file else run_all(args, command)
-    print(render(rows))
-    if args.json:
-        args.json.write_text(json.dumps(rows, indent=1))
-    if args.write:
-        markdown.write_block(args.write, BLOCK, block(rows, command))
+    markdown.publish(render(rows), rows, args.json, args.write, BLOCK,
+                     lambda: block(rows, command))
     return 0
 
 

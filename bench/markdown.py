@@ -3,8 +3,10 @@ blocks (`<!-- NAME:start -->` … `<!-- NAME:end -->`) replaced without touching
 
 from __future__ import annotations
 
+import json
 import os
 import platform
+from collections.abc import Callable
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -27,6 +29,17 @@ def replace_block(text: str, name: str, content: str) -> str:
 def write_block(path: Path, name: str, content: str) -> None:
     """Replace (or append) the block NAME of the markdown file at `path`."""
     path.write_text(replace_block(path.read_text(), name, content))
+
+def publish(rendered: str, rows: list, json_path: Path | None, markdown_path: Path | None,
+            name: str, block: Callable[[], str]) -> None:
+    """A benchmark's ending: print its tables, write its rows as JSON to `json_path` and
+    its block NAME (`block()`) into the markdown file at `markdown_path`, when given."""
+    print(rendered)
+    if json_path:
+        json_path.write_text(json.dumps(rows, indent=1))
+    if markdown_path:
+        write_block(markdown_path, name, block())
+
 
 def machine_info() -> str:
     """nproc, CPU model and library versions, as a markdown bullet list."""

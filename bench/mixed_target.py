@@ -35,8 +35,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--synthetic", default="3000x600000",
                         help="the synthetic problem, CAMERASxPOINTS")
-    parser.add_argument("--c-star", type=float, required=True,
-                        help="C* of the problem (e.g. a converged cholmod run's final cost)")
+    parser.add_argument("--c-star", type=float,
+                        help="C* of the problem (e.g. a converged cholmod run's final cost); "
+                        "needed unless --print")
     parser.add_argument("--devices", nargs="+", default=["cpu"],
                         help="cpu (numpy) and/or OpenCL device option values")
     parser.add_argument("--rounds", type=int, default=5)
@@ -47,7 +48,10 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--print", dest="print_file", type=Path,
                         help="only render the rows of this JSON file")
     parser.add_argument("--write", type=Path, help="replace the mixed-target block")
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    if args.c_star is None and args.print_file is None:
+        parser.error("--c-star is needed to run rounds")
+    return args
 
 
 def run_rounds(args: argparse.Namespace) -> list[dict[str, Any]]:
@@ -128,11 +132,8 @@ def main(argv: list[str] | None = None) -> int:
     command = "python -m bench.mixed_target " + shlex.join(argv)
     rows = (json.loads(args.print_file.read_text()) if args.print_file
             else run_rounds(args))
-    print(render(rows))
-    if args.json:
-        args.json.write_text(json.dumps(rows, indent=1))
-    if args.write:
-        markdown.write_block(args.write, BLOCK, block(rows, command))
+    markdown.publish(render(rows), rows, args.json, args.write, BLOCK,
+                     lambda: block(rows, command))
     return 0
 
 
