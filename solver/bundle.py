@@ -56,6 +56,7 @@ def solve(
     *,
     snapshot_every: int = 0,
     snapshot_callback: SnapshotCallback | None = None,
+    resume_from: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> SolveSummary:
     """Refine the cameras and points of `problem` by Levenberg-Marquardt.
 
@@ -65,10 +66,16 @@ def solve(
     A solve is one LM run per precision phase (`solver.precision.phases`: two for
     float32-then-float64); iterations are numbered consecutively across phases and the
     summary's `phases` records each one.
+
+    `resume_from` (cameras, points of the problem's shapes, e.g. a checkpoint of an
+    interrupted solve) starts the first phase there, with the Jacobi scaling of the
+    problem's own start, so the run goes on as the interrupted one would have (given the
+    same trust-region radius in `options`).
     """
     start = time.perf_counter()
     options = options or SolverOptions()
-    run = _PhasedRun(problem, options, callback, snapshot_every, snapshot_callback, start)
+    run = _PhasedRun(problem, options, callback, snapshot_every, snapshot_callback, start,
+                     resume_from)
     for index, phase in enumerate(phases(options)):
         if index > 0 and not run.should_continue():
             break
@@ -85,8 +92,10 @@ class _PhasedRun:
 
     def __init__(self, problem: BALProblem, options: SolverOptions,
                  callback: IterationCallback | None, snapshot_every: int,
-                 snapshot_callback: SnapshotCallback | None, start: float) -> None:
+                 snapshot_callback: SnapshotCallback | None, start: float,
+                 resume_from: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         self.problem = problem
+        self.resume_from = resume_from
         self.options = options
         self.callback = callback
         self.snapshot_every = snapshot_every
@@ -122,6 +131,13 @@ class _PhasedRun:
         tracked = _SnapshotEvaluator(evaluator)
         step_solver = make_phase_step_solver(phase, evaluator)
         x0 = evaluator.x0() if self.x is None else self.x.astype(evaluator.dtype)
+        scale_at = None
+        if not self.results and self.resume_from is not None:
+            scale_at, x0 = x0, np.concatenate(
+                [np.ravel(a) for a in self.resume_from]).astype(evaluator.dtype)
+            if x0.shape != scale_at.shape:
+                raise ValueError("resume_from does not match the problem's cameras and "
+                                 "points")
         if not self.results:
             self.preprocessing = time.perf_counter() - self.start
 
@@ -138,7 +154,7 @@ class _PhasedRun:
             return self.callback(report) if self.callback else None
 
         result = minimize(tracked, x0, step_solver, options, on_iteration,
-                          start_time=self.start)
+                          start_time=self.start, scale_at=scale_at)
         self.x, self.evaluator, self.step_solver = result.x, evaluator, step_solver
         self.results.append(result)
         self.records.append({

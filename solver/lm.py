@@ -107,12 +107,17 @@ class _Candidate:
     backtracks: int = 0
 
 
+def jacobi_scale(column_norms_sq: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    """Ceres' Jacobi column scaling, 1 / (1 + |J_j|), fixed at the first linearization."""
+    return (1.0 / (1.0 + np.sqrt(column_norms_sq))).astype(dtype)
+
+
 class _Minimizer:
     """State of one solve; `run` is the TrustRegionMinimizer::Minimize loop."""
 
     def __init__(self, evaluator: Evaluator, x0: np.ndarray, step_solver: StepSolver,
                  options: SolverOptions, callback: IterationCallback | None,
-                 start_time: float) -> None:
+                 start_time: float, scale_at: np.ndarray | None = None) -> None:
         self.evaluator = evaluator
         self.step_solver = step_solver
         self.options = options
@@ -125,6 +130,9 @@ class _Minimizer:
         self.x_norm = _norm(self.x)
         self.strategy = _LMStrategy(options)
         self.scale: np.ndarray | None = None
+        if scale_at is not None and options.jacobi_scaling:
+            _, _, jacobian = evaluator.linearize(np.asarray(scale_at, dtype=self.dtype))
+            self.scale = jacobi_scale(jacobian.column_norms_sq(), self.dtype)
         self.iteration = 0
         self.successful = 0
         self.invalid_streak = 0
@@ -141,7 +149,7 @@ class _Minimizer:
         col_sq = jacobian.column_norms_sq()
         if self.options.jacobi_scaling:
             if self.scale is None:
-                self.scale = (1.0 / (1.0 + np.sqrt(col_sq))).astype(self.dtype)
+                self.scale = jacobi_scale(col_sq, self.dtype)
             jacobian.scale_columns(self.scale)
             col_sq = col_sq * (self.scale * self.scale)
         lm_sq = np.clip(col_sq, self.options.min_lm_diagonal, self.options.max_lm_diagonal)
@@ -387,12 +395,15 @@ def minimize(
     options: SolverOptions,
     callback: IterationCallback | None = None,
     start_time: float | None = None,
+    scale_at: np.ndarray | None = None,
 ) -> MinimizerResult:
     """Minimize 0.5*|r(x)|^2 by Levenberg-Marquardt from x0 (copied, cast to evaluator.dtype).
 
     `callback` receives one IterationReport per iteration, iteration 0 being the initial
     state; returning False stops with status `cancelled`. `start_time` (a
     `time.perf_counter()` value) is where wall times count from, the call's start by default.
+    `scale_at`: the point whose Jacobian fixes the Jacobi scaling (x0 by default), so that
+    a run resumed from a checkpoint scales as the interrupted one did.
     """
     start = time.perf_counter() if start_time is None else start_time
-    return _Minimizer(evaluator, x0, step_solver, options, callback, start).run()
+    return _Minimizer(evaluator, x0, step_solver, options, callback, start, scale_at).run()

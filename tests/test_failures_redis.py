@@ -100,13 +100,9 @@ def test_redis_restart_mid_job(outage_stack):
 
         expected = solve(ladybug, SolverOptions(**OPTIONS)).final_cost
         cost = result_cost(api, big, ladybug)
-        if resumed:  # its LM path differs (Jacobi scaling from the checkpoint), see
-            # tests/test_integration_recovery.py: it improves on the checkpoint and ends
-            # where the direct solve's same number of iterations does, to 1e-3
+        if resumed:  # it improves on the checkpoint and retraces the direct solve
             assert cost < events[0]["cost"]
-            assert cost == pytest.approx(expected, rel=1e-3)
-        else:
-            assert cost == pytest.approx(expected, rel=1e-9)
+        assert cost == pytest.approx(expected, rel=1e-9)
         direct_small = solve(dubrovnik).final_cost
         for job_id in [*small, late]:
             done = wait_terminal(api, job_id, timeout=60)

@@ -93,11 +93,9 @@ def test_sigkilled_worker_job_is_rerun(api, workers, service_url, redis_url):
     problem = read_bal(LADYBUG)
     direct = solve(problem, SolverOptions(**OPTIONS))
     assert summary["initial_cost"] == pytest.approx(direct.initial_cost, rel=1e-12)
-    # The resumed LM keeps the checkpoint's trust-region radius but computes its Jacobi
-    # scaling there, so its path differs from an uninterrupted solve's (an unresumed re-run
-    # agreed to 1e-9): it improves on the checkpoint's cost, and after the same 30
-    # iterations the costs agree to ~5e-6 when it resumes at iteration 3-4.
+    # The resumed LM keeps the checkpoint's trust-region radius and the Jacobi scaling of
+    # the problem's start (solve's resume_from), so it retraces the uninterrupted solve.
     cost = result_cost(api, job_id, problem)
     first = next(m for m in messages if m["type"] == "iteration")
     assert cost < first["cost"]
-    assert cost == pytest.approx(direct.final_cost, rel=1e-4)
+    assert cost == pytest.approx(direct.final_cost, rel=1e-9)

@@ -128,3 +128,30 @@ def test_max_wall_time_stops_a_long_cg_inside_the_step(precision: str) -> None:
     assert summary.status == "max_wall_time"
     assert summary.wall_time_s < 10.0
     assert summary.final_cost < summary.initial_cost
+
+
+@pytest.mark.parametrize("linear_solver", ["dense_schur", "pcg"])
+def test_a_solve_resumed_from_an_iterate_goes_on_as_the_uninterrupted_one(real_problems,
+                                                                           linear_solver):
+    """resume_from keeps the Jacobi scaling of the problem's start: with the iterate's
+    trust-region radius the resumed run retraces the uninterrupted one. Restarting the
+    problem at that iterate (scaling recomputed there) changes pcg's inexact steps; an
+    exact step with diag(J^T J) damping does not depend on column scaling."""
+    from dataclasses import replace
+
+    problem = real_problems[LADYBUG.name]
+    options = solver.SolverOptions(linear_solver=linear_solver, max_iterations=8)
+    reports, snapshots = [], {}
+    direct = solver.solve(problem, options, reports.append, snapshot_every=1,
+                          snapshot_callback=lambda i, c, p: snapshots.__setitem__(i, (c, p)))
+    rest = options.model_copy(update={
+        "max_iterations": 4, "initial_trust_region_radius": reports[4].trust_region_radius})
+    resumed = solver.solve(problem, rest, resume_from=snapshots[4])
+    assert resumed.initial_cost == pytest.approx(reports[4].cost, rel=1e-12)
+    assert resumed.final_cost == pytest.approx(direct.final_cost, rel=1e-10)
+    restarted = solver.solve(replace(problem, cameras=snapshots[4][0],
+                                     points=snapshots[4][1]), rest)
+    if linear_solver == "pcg":
+        assert abs(restarted.final_cost / direct.final_cost - 1) > 1e-8
+    with pytest.raises(ValueError, match="resume_from does not match"):
+        solver.solve(problem, rest, resume_from=(snapshots[4][0][:2], snapshots[4][1]))

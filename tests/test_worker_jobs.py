@@ -121,7 +121,11 @@ def test_running_jobs_store_checkpoints_every_checkpoint_s(fake_stack, monkeypat
                         lambda jid, checkpoint: saved.append((jid, checkpoint)))
     quick = settings.model_copy(update={"checkpoint_s": 1e-9})
     assert JobRun(store, quick, job_id, "unit-worker").run() == "succeeded"
-    assert [c.iteration for _, c in saved] == [1, 2, 3, 4, 5]
+    # One per accepted iteration here, each with the radius of that iteration's report.
+    accepted = {e["iteration"]: e["trust_region_radius"] for e in store.events(job_id)
+                if e["step_accepted"] and e["iteration"] > 0}
+    assert len(accepted) >= 3
+    assert {c.iteration: c.radius for _, c in saved} == accepted
     assert {jid for jid, _ in saved} == {job_id}
     initial = store.get_job(job_id)["summary"]["initial_cost"]
     assert all(c.initial_cost == initial for _, c in saved)

@@ -15,7 +15,6 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -64,8 +63,10 @@ class JobRun:
         # there), the job's initial cost, and when the last checkpoint was stored.
         self.offset = 0
         self.initial_cost: float | None = None
-        self.radius = 0.0
         self.last_checkpoint_s = 0.0
+        # A due checkpoint's (iteration, cameras, points), stored with the radius of that
+        # iteration's report, which `solve` hands over just after the snapshot.
+        self.pending_checkpoint: tuple[int, Any, Any] | None = None
 
     def run(self) -> str:
         attempt = self.store.claim(self.job_id, self.worker, self.settings.heartbeat_ttl_s)
@@ -100,7 +101,7 @@ class JobRun:
         options = SolverOptions(**(record.get("options") or {}))
         problem = read_bal(self.store.input_bytes(self.job_id),
                            max_decompressed_bytes=self.settings.max_decompressed_bytes)
-        problem, options = self._resume(problem, options)
+        options, resume_from = self._resume(problem, options)
         options = within_budget(options, self.settings.job_timeout_s - self._elapsed())
         options = within_thread_cap(options, self.settings.max_threads_per_job)
         self.points_wanted = self.store.points_wanted(self.job_id)
@@ -109,7 +110,7 @@ class JobRun:
         # on the job's iteration numbers (a resumed run's do not start at 0).
         wanted = self.settings.snapshot_every > 0 or self.settings.checkpoint_s > 0
         summary = solve(problem, options, self._on_iteration, snapshot_every=int(wanted),
-                        snapshot_callback=self._on_snapshot)
+                        snapshot_callback=self._on_snapshot, resume_from=resume_from)
         fields: dict[str, Any] = {"summary": summary.record()}
         if self.offset:
             fields["summary"].update(resumed_from_iteration=self.offset,
@@ -121,20 +122,22 @@ class JobRun:
             return "failed", {**fields, "error": f"the solver failed: {summary.message}"}
         return "succeeded", {**fields, "cameras": summary.cameras, "points": summary.points}
 
-    def _resume(self, problem: Any, options: Any) -> tuple[Any, Any]:
+    def _resume(self, problem: Any, options: Any) -> tuple[Any, tuple | None]:
         """From the last checkpoint of an earlier attempt, if there is one that fits: the
-        problem starting at its cameras and points, and the iterations left."""
+        options with the iterations left and the checkpoint's trust-region radius, and its
+        cameras and points to resume from (`solve`'s `resume_from`: the Jacobi scaling
+        stays the problem's start's, so the run goes on as the interrupted one)."""
         checkpoint = self.store.load_checkpoint(self.job_id) if self.attempt > 1 else None
         if (checkpoint is None or checkpoint.cameras.shape != problem.cameras.shape
                 or checkpoint.points.shape != problem.points.shape):
-            return problem, options
+            return options, None
         self.offset, self.initial_cost = checkpoint.iteration, checkpoint.initial_cost
         log.info("job %s: attempt %d resumes from iteration %d", self.job_id, self.attempt,
                  self.offset)
         left = max(options.max_iterations - self.offset, 1)
-        return (replace(problem, cameras=checkpoint.cameras, points=checkpoint.points),
-                options.model_copy(update={"max_iterations": left,
-                                           "initial_trust_region_radius": checkpoint.radius}))
+        return (options.model_copy(update={"max_iterations": left,
+                                           "initial_trust_region_radius": checkpoint.radius}),
+                (checkpoint.cameras, checkpoint.points))
 
     def _on_iteration(self, report: Any) -> bool:
         """Publish one IterationReport (numbered from the job's first attempt); False stops
@@ -143,7 +146,15 @@ class JobRun:
         event["iteration"] += self.offset
         if self.initial_cost is None:
             self.initial_cost = report.cost
-        self.radius = report.trust_region_radius
+        # Only at accepted steps: the LM's shrink factor is reset there, so the radius is
+        # all of its state a resumed run needs.
+        if (self.pending_checkpoint and self.pending_checkpoint[0] == event["iteration"]
+                and report.step_accepted):
+            iteration, cameras, points = self.pending_checkpoint
+            self.store.save_checkpoint(self.job_id, Checkpoint(
+                iteration, self.initial_cost, cameras, points, report.trust_region_radius))
+            self.last_checkpoint_s = self._elapsed()
+        self.pending_checkpoint = None
         self.iterations = max(self.iterations, event["iteration"])
         with self.store.redis.pipeline() as pipe:
             self.store.append_event(self.job_id, event, self.settings.events_maxlen, pipe=pipe)
@@ -158,18 +169,16 @@ class JobRun:
 
     def _on_snapshot(self, iteration: int, cameras: Any, points: Any) -> None:
         """Store the points only while a websocket client asked for them (a snapshot is
-        the whole point array, too much to write every iteration for nobody), and a
-        checkpoint every `checkpoint_s`."""
+        the whole point array, too much to write every iteration for nobody); every
+        `checkpoint_s`, keep the solution for a checkpoint, which `_on_iteration` stores
+        with the radius of the same iteration's report (`solve` calls it next)."""
         every, iteration = self.settings.snapshot_every, iteration + self.offset
         if self.points_wanted and every and iteration % every == 0:
             self.store.save_snapshot(self.job_id, iteration, points)
         due = self.settings.checkpoint_s > 0 and (
             self._elapsed() - self.last_checkpoint_s >= self.settings.checkpoint_s)
         if due and iteration > self.offset and self.initial_cost is not None:
-            self.store.save_checkpoint(self.job_id, Checkpoint(
-                iteration, self.initial_cost, np.asarray(cameras), np.asarray(points),
-                self.radius))
-            self.last_checkpoint_s = self._elapsed()
+            self.pending_checkpoint = (iteration, np.asarray(cameras), np.asarray(points))
 
     def _elapsed(self) -> float:
         return time.monotonic() - self.started
