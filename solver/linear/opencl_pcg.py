@@ -43,12 +43,17 @@ class OpenCLSchurPCGSolver:
         self.max_iterations = max(options.max_linear_iterations, options.min_linear_iterations)
         self.timings: dict[str, float] = {}
         self.relative_residual = self.rhs_norm = float("nan")
-        self.structure(np.dtype(self.device_dtype))
+        self.structure(self.device_dtype, self.jacobian_dtype)
 
     @property
     def device_dtype(self) -> np.dtype:
         """The arithmetic type the device structure is first built for."""
         return np.dtype(self.options.precision)
+
+    @property
+    def jacobian_dtype(self) -> np.dtype:
+        """The type of the Jacobians its steps are given (the evaluator's)."""
+        return self.device_dtype
 
     def structure(self, dtype: np.dtype, jacobian_dtype: np.dtype | None = None
                   ) -> DeviceSchurStructure:
@@ -158,11 +163,9 @@ class MixedPrecisionPCGSolver(OpenCLSchurPCGSolver):
     def device_dtype(self) -> np.dtype:
         return np.dtype(np.float32)
 
-    def structure(self, dtype: np.dtype, jacobian_dtype: np.dtype | None = None
-                  ) -> DeviceSchurStructure:
-        """As the float64 solver's, for float64 Jacobians by default."""
-        return super().structure(dtype, np.float64 if jacobian_dtype is None
-                                 else jacobian_dtype)
+    @property
+    def jacobian_dtype(self) -> np.dtype:
+        return np.dtype(np.float64)
 
     def solve(self, jacobian: BAJacobian | DeviceJacobian, residual: np.ndarray,
               diagonal: np.ndarray, eta: float | None = None,
