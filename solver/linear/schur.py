@@ -22,6 +22,14 @@ import scipy.sparse as sp
 
 from ..jacobian import CAMERA_SIZE, POINT_SIZE, BAJacobian
 from ..parallel import balanced_ranges, run_parts
+from .block_products import (
+    LOWER,
+    lower_grams,
+    lower_times_transposed,
+    outer_sum,
+    times_vector,
+    transposed_times_vector,
+)
 
 BLOCK = CAMERA_SIZE * CAMERA_SIZE
 DEFAULT_CHUNK = 1 << 13
@@ -275,16 +283,21 @@ class SchurStructure:
 
     @staticmethod
     def _scratch(width: int, dtype: np.dtype) -> dict[str, object]:
-        """One thread's chunk-sized input buffers (see `workspace`)."""
+        """One thread's chunk-sized buffers (see `workspace`): the gathered inputs and the
+        per-observation products in `dtype`, the elimination's float64 terms."""
         wide = None if dtype == np.float64 else {
             "jp": np.empty((width, 2, POINT_SIZE)),
-            "jp_t": np.empty((width, POINT_SIZE, 2)),
             "r": np.empty((width, 2)),
         }
         return {"jc": np.empty((width, 2, CAMERA_SIZE), dtype),
                 "jp": np.empty((width, 2, POINT_SIZE), dtype),
                 "r": np.empty((width, 2), dtype),
-                "jp_t": np.empty((width, POINT_SIZE, 2), dtype),
+                "a": np.empty((width, POINT_SIZE, 2), dtype),
+                "zt": np.empty((width, POINT_SIZE, CAMERA_SIZE), dtype),
+                "terms": np.empty((width, CAMERA_SIZE), dtype),
+                "grams": np.empty((width, len(LOWER))),
+                "g": np.empty((width, POINT_SIZE)),
+                "y": np.empty((width, 2)),
                 "wide": wide}
 
     def workspace(self, dtype: np.dtype) -> dict[str, object]:
@@ -376,14 +389,16 @@ class SchurStep:
 
         def eliminate(i: int, part: tuple[int, int]) -> tuple[int, np.ndarray]:
             """Chunks part[0]..part[1]-1 with thread i's buffers: (bad points, its rhs)."""
-            scratch, rhs, bad = ws["scratch"][i], np.zeros((st.num_cameras, CAMERA_SIZE)), 0
+            scratch, narrow = ws["scratch"][i], st.workspace(dtype)["scratch"][i]
+            rhs, bad = np.zeros((st.num_cameras, CAMERA_SIZE)), 0
             # Chunks of whole points, small enough to stay in cache: V, L^-1, Zt, rhs in
             # one pass.
             with np.errstate(invalid="ignore", divide="ignore"):
                 for (s, e, p0, p1), sums in chunks[part[0]:part[1]]:
                     jc, jp, r = self._chunk_inputs(jacobian, r2, s, e, scratch)
                     bad += self._eliminate_chunk(jc, jp, r, point_d2[p0:p1], sums,
-                                                 slice(s, e), slice(p0, p1), rhs, scratch)
+                                                 slice(s, e), slice(p0, p1), rhs, scratch,
+                                                 narrow)
             return bad, rhs
 
         parts = run_parts(eliminate, st.chunk_parts)
@@ -412,51 +427,57 @@ class SchurStep:
 
     def _eliminate_chunk(self, jc: np.ndarray, jp: np.ndarray, r: np.ndarray,
                          point_d2: np.ndarray, sums: tuple, obs: slice, points: slice,
-                         rhs: np.ndarray, scratch: dict) -> int:
+                         rhs: np.ndarray, scratch: dict, narrow: dict) -> int:
         """Fill L^-1, scaled g_p and Zt of the chunk's points, add its part of the reduced
         right-hand side -g_c + W V^-1 g_p (float64 `rhs`); return how many of its V_p are
-        not SPD. `scratch`: the calling thread's buffers.
+        not SPD. `scratch`, `narrow`: the calling thread's buffers in the Jacobian's and the
+        step's dtype. Products of the per-observation blocks are `block_products`' (no
+        stacked matmul: see there).
 
         V_p, L_p^-1, g_p, L_p^-1 g_p and the right-hand side are computed in float64 for any
         step dtype, as mixed-precision solvers do: they cost little next to the CG
         iterations, while in float32 they lose cond(V_p) digits and b cancels (on Ladybug,
         float32 arithmetic is 1e-4 off for L^-1 and 1e-5 for b). Only what CG streams is
         rounded to the step's dtype: L^-1, L^-1 g_p and Zt, the last formed from the
-        rounded L^-1 as the OpenCL kernels do.
+        rounded L^-1 and blocks, as the OpenCL kernels do.
         """
         point_sum, camera_sum, local = sums
         n = len(jp)
-        # Contiguous operands keep numpy's batched matmul on its fast path.
-        jp_t = scratch["jp_t"][:n]
-        np.copyto(jp_t, jp.transpose(0, 2, 1))
         wide = scratch["wide"]
         if wide is None:
-            jp_w, jp_t_w, r_w = jp, jp_t, r
-        else:  # float64 copies: a mixed-dtype einsum would cast inside, 3x slower
-            jp_w, jp_t_w, r_w = (wide[k][:n] for k in ("jp", "jp_t", "r"))
-            for copy, narrow in ((jp_w, jp), (jp_t_w, jp_t), (r_w, r)):
-                np.copyto(copy, narrow)
-        v = point_sum @ np.matmul(jp_t_w, jp_w).reshape(-1, 9)
+            jp_w, r_w = jp, r
+        else:  # float64 copies: mixed-dtype products would cast inside, 3x slower
+            jp_w, r_w = wide["jp"][:n], wide["r"][:n]
+            np.copyto(jp_w, jp)
+            np.copyto(r_w, r)
+        v = np.zeros((len(point_d2), POINT_SIZE * POINT_SIZE))
+        v[:, LOWER] = point_sum @ lower_grams(jp_w, scratch["grams"][:n])
         v[:, ::4] += point_d2
         linv, ok = batched_cholesky_inverse(v)
         self.point_inverse[points] = linv
-        # Batched matrix-vector products: einsum beats matmul with a unit dimension ~2x.
-        g_p = point_sum @ np.einsum("kij,kj->ki", jp_t_w, r_w)
+        g_p = point_sum @ transposed_times_vector(jp_w, r_w, scratch["g"][:n])
         sgp = np.einsum("kij,kj->ki", linv, g_p)
         self.scaled_gp[points] = sgp
-        # Zt_k = L_p^-1 Jp_k^T Jc_k, in the step's dtype (float64 blocks of a float32 step
-        # rounded first, so it is the float32 input's Zt).
-        np.matmul(np.matmul(self.point_inverse[points][local],
-                            jp_t.astype(self.dtype, copy=False)),
-                  jc.astype(self.dtype, copy=False), out=self.zt[obs])
+        # Zt_k = (L_p^-1 Jp_k^T) Jc_k in the step's dtype, from the rounded L^-1 and blocks.
+        dtype = self.dtype
+        lower = self.point_inverse[points].reshape(-1, POINT_SIZE * POINT_SIZE)[local]
+        jp_s, jc_s = jp, jc
+        if jp.dtype != dtype:
+            jp_s, jc_s = narrow["jp"][:n], narrow["jc"][:n]
+            np.copyto(jp_s, jp)
+            np.copyto(jc_s, jc)
+        a = lower_times_transposed(lower, jp_s, narrow["a"][:n])
+        outer_sum(a, jc_s, self.zt[obs], narrow["zt"][:n])
         # Per observation Zt_k^T (L_p^-1 g_p) - Jc_k^T r_k = Jc_k^T (Jp_k u_p - r_k) with
         # u_p = V_p^-1 g_p: 2-vectors instead of 3x9 blocks, then summed by camera. y_k,
         # where the terms cancel, is float64; its product with Jc_k is formed in the
         # Jacobian's dtype (as the kernels form their terms) and summed in float64.
         u = np.einsum("kji,kj->ki", linv, sgp)
-        y = np.einsum("kij,kj->ki", jp_w, u[local])
+        y = times_vector(jp_w, u[local], scratch["y"][:n])
         y -= r_w
-        rhs += camera_sum @ np.einsum("ki,kij->kj", y.astype(jc.dtype, copy=False), jc)
+        terms = transposed_times_vector(jc, y.astype(jc.dtype, copy=False),
+                                        scratch["terms"][:n])
+        rhs += camera_sum @ terms
         return int((~ok).sum())
 
     def camera_hessian(self) -> np.ndarray:
@@ -538,7 +559,7 @@ class SchurStep:
         else:
             sums = operator.point_sums(camera_step).reshape(-1, POINT_SIZE)
         y = sums + self.scaled_gp
-        point_step = -np.matmul(self.point_inverse.transpose(0, 2, 1), y[:, :, None])[:, :, 0]
+        point_step = -np.einsum("kji,kj->ki", self.point_inverse, y)   # -L^-T y
         return np.concatenate([camera_step.ravel(), point_step.ravel()]).astype(
             self.dtype, copy=False)
 
