@@ -206,6 +206,7 @@ def compare_kernels(jacobian, residual, diagonal, tolerance, reference_dtype=Non
                    else np.arange(structure.num_observations))
     hessian = host.camera_hessian()
     diagonal_blocks = host.schur_blocks(hessian)[structure.diagonal_block]
+    operator = host.reduced_operator(hessian)
     x = np.random.default_rng(1).standard_normal(9 * jacobian.num_cameras)
     errors = {
         "point_inverse": rel(device.point_inverse_host(), host.point_inverse),
@@ -217,11 +218,11 @@ def compare_kernels(jacobian, residual, diagonal, tolerance, reference_dtype=Non
         "schur_diagonal": rel(device.schur_diagonal_host(), diagonal_blocks),
         "rhs": rel(device.rhs_host(), host.rhs),
         "schur_product": rel(device.apply_host(x.astype(jacobian.dtype)),
-                             host.reduced_operator(hessian).matvec(x.astype(host.dtype))),
+                             operator.matvec(x.astype(host.dtype))),
     }
     assert device.invert_preconditioner()
     errors["preconditioner"] = rel(device.preconditioner_host(),
-                                   block_jacobi_inverse(diagonal_blocks))
+                                   block_jacobi_inverse(operator.diagonal_blocks()))
     device.st.write("x", x)
     errors["back_substitution"] = rel(device.back_substitute("x"),
                                       host.back_substitute(x.astype(host.dtype)))
