@@ -12,20 +12,21 @@ from .bal import BALProblem
 from .evaluator import BundleAdjustmentEvaluator
 from .lm import minimize
 from .options import SolverOptions
-from .precision import Phase, make_phase_step_solver, phases
+from .precision import Phase, jacobian_block_dtype, make_phase_step_solver, phases
 from .report import CONVERGED_STATUSES, IterationReport, SolveSummary
 
 IterationCallback = Callable[[IterationReport], bool | None]
 SnapshotCallback = Callable[[int, np.ndarray, np.ndarray], None]
 
 
-def make_evaluator(problem: BALProblem, options: SolverOptions) -> BundleAdjustmentEvaluator:
+def make_evaluator(problem: BALProblem, options: SolverOptions,
+                   block_dtype: np.dtype | None = None) -> BundleAdjustmentEvaluator:
     """The evaluator for `options.device`: numpy on the CPU, the camera kernels (Jacobian
-    kept on the device) on OpenCL."""
+    kept on the device, its blocks in `block_dtype` if given) on OpenCL."""
     if options.device == "cpu":
         return BundleAdjustmentEvaluator(problem, options)
     from .backends.opencl_evaluator import OpenCLEvaluator
-    return OpenCLEvaluator(problem, options)
+    return OpenCLEvaluator(problem, options, block_dtype)
 
 
 class _SnapshotEvaluator:
@@ -127,7 +128,8 @@ class _PhasedRun:
             options = options.model_copy(update={
                 "max_iterations": self.options.max_iterations - offset,
                 "initial_trust_region_radius": self.radius})
-        evaluator = make_evaluator(self.problem, options)
+        evaluator = make_evaluator(self.problem, options,
+                                   jacobian_block_dtype(phase, self.problem.num_cameras))
         tracked = _SnapshotEvaluator(evaluator)
         step_solver = make_phase_step_solver(phase, evaluator)
         x0 = evaluator.x0() if self.x is None else self.x.astype(evaluator.dtype)

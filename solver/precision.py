@@ -4,8 +4,10 @@
 - `mixed`: residuals, costs, rho and the parameter update in float64; for `pcg` the
   Jacobian blocks, Schur products and CG in float32 with the step refined in float64 to
   the float64 forcing tolerance (`linear.mixed_pcg` on the CPU, `linear.opencl_pcg.
-  MixedPrecisionPCGSolver` on OpenCL). The direct solvers (`cholmod`, `dense_schur`) run
-  their float64 path under `mixed` (see docs/precision.md for the measurement).
+  MixedPrecisionPCGSolver` on OpenCL; OpenCL evaluations store the blocks in float32,
+  numpy ones keep float64 blocks that the step rounds as it reads). The direct solvers
+  (`cholmod`, `dense_schur`) run their float64 path under `mixed` (see docs/precision.md
+  for the measurement).
 - `float32-then-float64` (Angla et al. 2020, section 4.7): a float32 phase stopped by
   tolerances scaled to float32's machine epsilon, then a float64 phase from its solution
   with the user's tolerances.
@@ -67,12 +69,29 @@ def phases(options: SolverOptions) -> list[Phase]:
     return [Phase(options.precision, options)]
 
 
+def mixed_pcg(phase: Phase, num_cameras: int) -> bool:
+    """Whether the phase's steps are the mixed-precision pcg."""
+    from .linear.registry import resolve_name
+
+    return phase.mixed and resolve_name(phase.options, num_cameras) == "pcg"
+
+
+def jacobian_block_dtype(phase: Phase, num_cameras: int) -> np.dtype | None:
+    """The Jacobian blocks' type of the phase's evaluations when it is not the evaluator's:
+    float32 for the mixed pcg on OpenCL (its step reads them rounded anyway; J x, J^T r and
+    the float64 check then read half the bytes). The numpy mixed pcg keeps float64 blocks:
+    numpy's products of float32 blocks with float64 vectors cast inside and run slower."""
+    if mixed_pcg(phase, num_cameras) and phase.options.device != "cpu":
+        return np.dtype(np.float32)
+    return None
+
+
 def make_phase_step_solver(phase: Phase, structure):
     """The step solver of a phase: the registry's, or its mixed-precision pcg."""
-    from .linear.registry import make_step_solver, resolve_name
+    from .linear.registry import make_step_solver
 
     options = phase.options
-    if not phase.mixed or resolve_name(options, structure.num_cameras) != "pcg":
+    if not mixed_pcg(phase, structure.num_cameras):
         return make_step_solver(options, structure)
     if options.device != "cpu":
         from .linear.opencl_pcg import MixedPrecisionPCGSolver as solver_class

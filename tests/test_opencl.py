@@ -294,9 +294,13 @@ def test_float32_kernels_without_fp64_accumulate_in_float():
     from solver.backends.opencl import DeviceContext, get_context, program_preamble
     ctx = get_context("opencl")
     no_fp64 = DeviceContext(ctx.device, ctx.context, ctx.queue, fp64=False)
-    assert program_preamble(np.float32, False) == ("typedef float real;\ntypedef float "
-                                                   "acc_real;\ntypedef float jac_real;\n")
+    assert program_preamble(np.float32, False) == (
+        "typedef float real;\ntypedef float acc_real;\ntypedef float jac_real;\n"
+        "typedef float res_real;\n")
     assert "typedef double jac_real;" in program_preamble(np.float32, True, np.float64)
+    assert "typedef double res_real;" in program_preamble(np.float32, True, np.float64)
+    mixed = program_preamble(np.float32, True, np.float32, np.float64)
+    assert "typedef float jac_real;" in mixed and "typedef double res_real;" in mixed
     assert "typedef double acc_real;" in program_preamble(np.float32, True)
     compare_kernels(*random_linearization("float32"), 1e-5, ctx=no_fp64)
 

@@ -267,7 +267,7 @@ def test_mixed_step_from_a_device_jacobian_matches_the_host_one(eta):
                                      evaluator.options)
     on_device = solver.solve(jacobian, residual, diagonal, eta)
     b_norm = solver.rhs_norm
-    assert solver.structure(np.float32).block_uploads == 0
+    assert solver.structure(np.float32, np.float64, np.float64).block_uploads == 0
     assert on_device.success and on_device.message.startswith("converged: float64")
     host = jacobian.to_host()
     d = on_device.step
@@ -278,6 +278,43 @@ def test_mixed_step_from_a_device_jacobian_matches_the_host_one(eta):
         from_host = solver.solve(host, residual, diagonal, eta)
         assert on_device.iterations == from_host.iterations
         assert rel(d, from_host.step) <= 1e-10
+
+
+@needs_opencl
+@pytest.mark.skipif(not FP64, reason="no OpenCL device with cl_khr_fp64")
+def test_mixed_solves_evaluate_float32_blocks_that_the_step_reads_in_place():
+    """Under `mixed` the OpenCL evaluator stores the blocks in float32 beside the float64
+    residual (`precision.jacobian_block_dtype`): they are the float64 blocks rounded, the
+    mixed step reads them and the attached float64 residual without an upload, and it
+    meets the float64 forcing rule for the Jacobian of those blocks."""
+    from solver.bundle import make_evaluator
+    from solver.linear.opencl_pcg import MixedPrecisionPCGSolver
+    from solver.precision import jacobian_block_dtype, phases
+    problem = read_bal(LADYBUG)
+    (phase,) = phases(SolverOptions(linear_solver="pcg", precision="mixed", device="opencl",
+                                    loss="cauchy:0.5"))
+    assert jacobian_block_dtype(phase, problem.num_cameras) == np.float32
+    assert jacobian_block_dtype(phases(SolverOptions(precision="mixed"))[0],
+                                problem.num_cameras) is None   # numpy: float64 blocks
+    evaluator = make_evaluator(problem, phase.options, np.float32)
+    _, residual, jacobian = evaluator.linearize(evaluator.x0())
+    assert (jacobian.dtype, jacobian.block_dtype, residual.dtype) == (
+        np.float64, np.float32, np.float64)
+    wide = make_evaluator(problem, phase.options)
+    _, wide_residual, wide_jacobian = wide.linearize(wide.x0())
+    assert np.array_equal(residual, wide_residual)
+    assert rel(jacobian.camera_blocks, wide_jacobian.camera_blocks) <= 1e-7
+    diagonal = damping(jacobian)
+    solver = MixedPrecisionPCGSolver(evaluator.camera_index, evaluator.point_index,
+                                     evaluator.num_cameras, evaluator.num_points,
+                                     phase.options)
+    result = solver.solve(jacobian, residual, diagonal, 1e-6)
+    assert solver.structure(np.float32, np.float32, np.float64).block_uploads == 0
+    assert result.success and result.message.startswith("converged: float64")
+    host = jacobian.to_host()
+    d = result.step
+    defect = host.rmatvec(host.matvec(d) + residual) + diagonal**2 * d
+    assert np.linalg.norm(defect) <= 1.01 * 1e-6 * solver.rhs_norm
 
 
 # -- solves ------------------------------------------------------------------------------------
@@ -294,7 +331,7 @@ def block_transfer_spy(monkeypatch):
     def no_download(self):
         raise AssertionError("a Jacobian block was downloaded")
 
-    def upload(self, name, array):
+    def upload(self, name, array, dtype=None):
         raise AssertionError(f"{name} was uploaded to the Schur step")
 
     def prepare_spy(self, structure, jacobian, *args, original=OpenCLSchurPCGSolver._prepare):

@@ -51,7 +51,7 @@ static void rodrigues(const real *w, real c1, real c2, real *m)
 static void observe(int k, __global const int *obs_camera, __global const int *obs_point,
                     __global const real *obs, __global const real *cameras,
                     __global const real *points, __global const real *weight,
-                    __global real *res, __global real *jc, __global real *jp)
+                    __global real *res, __global jac_real *jc, __global jac_real *jp)
 {
     __global const real *c = cameras + 9 * (long)obs_camera[k];
     __global const real *x = points + 3 * (long)obs_point[k];
@@ -76,15 +76,15 @@ static void observe(int k, __global const int *obs_camera, __global const int *o
     if (!jc) return;
     real jl[9];
     rodrigues(w, cb, ce, jl);
-    __global real *ju = jc + 18 * (long)k;
-    __global real *pu = jp + 6 * (long)k;
+    __global jac_real *ju = jc + 18 * (long)k;
+    __global jac_real *pu = jp + 6 * (long)k;
     real p[2] = {px * wk, py * wk};
     real g = 2 * f * (k1 + 2 * k2 * r2);
     real d00 = (g * px * px + f * lf) * wk, d01 = g * px * py * wk;
     real d11 = (g * py * py + f * lf) * wk;
     real dd[4] = {d00, d01, d01, d11};
     for (int i = 0; i < 2; ++i) {
-        __global real *row = ju + 9 * i;
+        __global jac_real *row = ju + 9 * i;
         row[6] = lf * p[i];
         row[7] = f * r2 * p[i];
         row[8] = f * r2 * r2 * p[i];
@@ -116,7 +116,7 @@ __kernel void camera_residuals(
 __kernel void camera_jacobian(
     const int num_obs, __global const int *obs_camera, __global const int *obs_point,
     __global const real *obs, __global const real *cameras, __global const real *points,
-    __global const real *weight, __global real *res, __global real *jc, __global real *jp)
+    __global const real *weight, __global real *res, __global jac_real *jc, __global jac_real *jp)
 {
     int k = get_global_id(0);
     if (k < num_obs)
@@ -136,10 +136,11 @@ class DeviceCamera:
 
     def __init__(self, ctx: DeviceContext, camera_index: np.ndarray, point_index: np.ndarray,
                  observations: np.ndarray, dtype: np.dtype, *, num_cameras: int | None = None,
-                 num_points: int | None = None, weights: np.ndarray | None = None) -> None:
+                 num_points: int | None = None, weights: np.ndarray | None = None,
+                 block_dtype: np.dtype | None = None) -> None:
         cl = _cl()
         self.queue, self.dtype = ctx.queue, np.dtype(dtype)
-        program = ctx.program(CAMERA_SOURCE, self.dtype)   # first: the fp64 check
+        program = ctx.program(CAMERA_SOURCE, self.dtype, block_dtype)   # first: fp64 check
         self.layout = layout = ObservationLayout(ctx, camera_index, point_index, num_cameras,
                                                  num_points)
         self.num_observations = nobs = layout.num_observations
@@ -154,7 +155,7 @@ class DeviceCamera:
         self.points = layout.allocate(POINT_SIZE * self.num_points, self.dtype)
         self.residual = layout.allocate(2 * nobs, self.dtype)
         self.trial_residual = layout.allocate(2 * nobs, self.dtype)
-        self.jacobian = DeviceJacobian(layout, self.dtype)
+        self.jacobian = DeviceJacobian(layout, self.dtype, block_dtype)
         limit = min(ctx.device.max_work_group_size, self.kernels["camera_jacobian"]
                     .get_work_group_info(cl.kernel_work_group_info.WORK_GROUP_SIZE, ctx.device))
         self.local = min(LOCAL_SIZE, limit)

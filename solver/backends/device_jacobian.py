@@ -5,7 +5,8 @@ device buffers in the `BAJacobian` layout (row-major nobs x 2 x 9, nobs x 2 x 3)
 they stay. The LM driver's products (J x, J^T r), the column norms, the Jacobi column
 scaling and the robust-loss correction are kernels on those buffers, so only vectors
 cross to the host; the Schur/PCG step (`opencl_schur.DeviceSchurStep`) reads the buffers
-directly (in `mixed`, float64 blocks into a float32 step). Sums over a camera's or a
+directly. Under `mixed` the blocks are stored in float32 (`block_dtype`) beside the
+float64 residual and vectors. Sums over a camera's or a
 point's observations are segmented reductions over orderings computed once on the host
 (`ObservationLayout`): no float atomics, results independent of scheduling.
 """
@@ -25,7 +26,7 @@ JACOBIAN_SOURCE = r"""
 /* Per observation: y_k = Jc_k x_c(k) + Jp_k x_p(k); x holds the points from offset on. */
 __kernel void jacobian_matvec(
     const int num_obs, __global const int *obs_camera, __global const int *obs_point,
-    __global const real *jc, __global const real *jp, __global const real *x,
+    __global const jac_real *jc, __global const jac_real *jp, __global const real *x,
     const int offset, __global real *y)
 {
     int k = get_global_id(0);
@@ -33,8 +34,8 @@ __kernel void jacobian_matvec(
     __global const real *xc = x + 9 * (long)obs_camera[k];
     __global const real *xp = x + offset + 3 * (long)obs_point[k];
     for (int i = 0; i < 2; ++i) {
-        __global const real *a = jc + 18 * (long)k + 9 * i;
-        __global const real *b = jp + 6 * (long)k + 3 * i;
+        __global const jac_real *a = jc + 18 * (long)k + 9 * i;
+        __global const jac_real *b = jp + 6 * (long)k + 3 * i;
         real acc = 0;
         for (int j = 0; j < 9; ++j) acc += a[j] * xc[j];
         for (int j = 0; j < 3; ++j) acc += b[j] * xp[j];
@@ -43,18 +44,19 @@ __kernel void jacobian_matvec(
 }
 
 /* Column j of observation k's 2 x w block a: a_j . r_k, or |a_j|^2 when r is null. */
-static real column_term(__global const real *a, __global const real *r, long k, int j,
+static real column_term(__global const jac_real *a, __global const real *r, long k, int j,
                         int w)
 {
-    if (r) return a[j] * r[2 * k] + a[w + j] * r[2 * k + 1];
-    return a[j] * a[j] + a[w + j] * a[w + j];
+    real a0 = a[j], a1 = a[w + j];
+    if (r) return a0 * r[2 * k] + a1 * r[2 * k + 1];
+    return a0 * a0 + a1 * a1;
 }
 
 /* One work-group per camera: out_c = sum Jc_k^T r_k (or the column norms squared) over
    its observations, tree-reduced in local memory. */
 __kernel void camera_reduce(
     __global const int *camera_ptr, __global const int *camera_obs,
-    __global const real *jc, __global const real *r, __global real *out,
+    __global const jac_real *jc, __global const real *r, __global real *out,
     __local real *scratch)
 {
     int c = get_group_id(0), lid = get_local_id(0), size = get_local_size(0);
@@ -79,7 +81,7 @@ __kernel void camera_reduce(
    from offset on. */
 __kernel void point_reduce(
     const int num_points, __global const int *point_ptr, __global const int *point_obs,
-    __global const real *jp, __global const real *r, const int offset, __global real *out)
+    __global const jac_real *jp, __global const real *r, const int offset, __global real *out)
 {
     int p = get_global_id(0);
     if (p >= num_points) return;
@@ -94,7 +96,7 @@ __kernel void point_reduce(
 /* Per observation: J_k <- J_k diag(s) (Jacobi scaling; s holds the points from offset). */
 __kernel void scale_blocks(
     const int num_obs, __global const int *obs_camera, __global const int *obs_point,
-    __global const real *s, const int offset, __global real *jc, __global real *jp)
+    __global const real *s, const int offset, __global jac_real *jc, __global jac_real *jp)
 {
     int k = get_global_id(0);
     if (k >= num_obs) return;
@@ -108,7 +110,7 @@ __kernel void scale_blocks(
 
 /* Ceres' Corrector on observation k's 2 x w block a:
    a <- factor (a - alpha_sq r r^T a), with the uncorrected residual r. */
-static void correct_block(__global real *a, const real r0, const real r1,
+static void correct_block(__global jac_real *a, const real r0, const real r1,
                           const real factor, const real alpha_sq, const int w)
 {
     for (int j = 0; j < w; ++j) {
@@ -126,7 +128,7 @@ static void correct_block(__global real *a, const real r0, const real r1,
 /* Per observation: the robust-loss correction of its blocks (alpha_sq may be null). */
 __kernel void correct_blocks(
     const int num_obs, __global const real *r, __global const real *factor,
-    __global const real *alpha_sq, __global real *jc, __global real *jp)
+    __global const real *alpha_sq, __global jac_real *jc, __global jac_real *jp)
 {
     int k = get_global_id(0);
     if (k >= num_obs) return;
@@ -228,22 +230,27 @@ class DeviceJacobian:
     downloaded on each access (for host consumers: no solve path reads them).
     """
 
-    def __init__(self, layout: ObservationLayout, dtype: np.dtype) -> None:
+    def __init__(self, layout: ObservationLayout, dtype: np.dtype,
+                 block_dtype: np.dtype | None = None) -> None:
         cl = _cl()
         self.layout, self.ctx, self.queue = layout, layout.ctx, layout.queue
+        # `dtype`: the vectors' (x, J x, J^T r) and the residual's; `block_dtype`: the
+        # stored blocks' (float32 under `mixed`: half the bytes every kernel here and the
+        # Schur step read), `dtype` by default. Products accumulate in `dtype`.
         self.dtype = np.dtype(dtype)
+        self.block_dtype = self.dtype if block_dtype is None else np.dtype(block_dtype)
         self.camera_index, self.point_index = layout.camera_index, layout.point_index
         self.num_cameras, self.num_points = layout.num_cameras, layout.num_points
         self.num_camera_params = layout.num_camera_params
         nobs = layout.num_observations
         self.shape = (2 * nobs, layout.num_parameters)
-        program = self.ctx.program(JACOBIAN_SOURCE, self.dtype)
+        program = self.ctx.program(JACOBIAN_SOURCE, self.dtype, self.block_dtype)
         # Own kernel objects: their arguments are per instance, so Jacobians never share them.
         self.kernels = {name: cl.Kernel(program, name) for name in (
             "jacobian_matvec", "camera_reduce", "point_reduce", "scale_blocks",
             "correct_blocks")}
-        self.jc = layout.allocate(18 * nobs, self.dtype)
-        self.jp = layout.allocate(6 * nobs, self.dtype)
+        self.jc = layout.allocate(18 * nobs, self.block_dtype)
+        self.jp = layout.allocate(6 * nobs, self.block_dtype)
         self.rows = layout.allocate(2 * nobs, self.dtype)
         self.columns = layout.allocate(self.shape[1], self.dtype)
         limit = min(self.ctx.device.max_work_group_size, self.kernels["camera_reduce"]
@@ -276,12 +283,14 @@ class DeviceJacobian:
     @property
     def camera_blocks(self) -> np.ndarray:
         """d r_k / d camera (nobs x 2 x 9), downloaded: writes do not reach the device."""
-        return self._read(self.jc, (self.layout.num_observations, 2, CAMERA_SIZE))
+        return self.layout.read(self.jc, (self.layout.num_observations, 2, CAMERA_SIZE),
+                                self.block_dtype)
 
     @property
     def point_blocks(self) -> np.ndarray:
         """d r_k / d point (nobs x 2 x 3), downloaded: writes do not reach the device."""
-        return self._read(self.jp, (self.layout.num_observations, 2, POINT_SIZE))
+        return self.layout.read(self.jp, (self.layout.num_observations, 2, POINT_SIZE),
+                                self.block_dtype)
 
     def to_host(self) -> BAJacobian:
         """A host BAJacobian with copies of the blocks."""
@@ -291,8 +300,8 @@ class DeviceJacobian:
     def write_blocks(self, camera_blocks: np.ndarray, point_blocks: np.ndarray) -> None:
         """Upload host blocks (tests; the camera kernels write them in a solve)."""
         n = self.layout.num_observations
-        self._write(self.jc, camera_blocks, 18 * n, "camera_blocks")
-        self._write(self.jp, point_blocks, 6 * n, "point_blocks")
+        self.layout.write(self.jc, camera_blocks, self.block_dtype, 18 * n, "camera_blocks")
+        self.layout.write(self.jp, point_blocks, self.block_dtype, 6 * n, "point_blocks")
 
     # -- the Jacobian protocol --------------------------------------------------------------
 

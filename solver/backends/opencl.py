@@ -117,18 +117,21 @@ def _c_type(dtype: np.dtype) -> str:
     return "double" if np.dtype(dtype) == np.float64 else "float"
 
 
-def program_preamble(dtype: np.dtype, fp64: bool, jacobian_dtype: np.dtype | None = None
-                     ) -> str:
+def program_preamble(dtype: np.dtype, fp64: bool, jacobian_dtype: np.dtype | None = None,
+                     residual_dtype: np.dtype | None = None) -> str:
     """The typedefs prepended to every kernel source: `real`, the type of the buffers;
     `acc_real`, the type per-step accumulations and small factorizations compute in
     (double wherever the device has it, so a float32 step loses no cond(V_p) digits there);
-    `jac_real`, the type of the Jacobian blocks and residual a step reads (`real` unless
-    given: a `mixed` step reads the float64 Jacobian into float32 buffers)."""
+    `jac_real`, the type of the Jacobian blocks (`real` unless given); `res_real`, that of
+    the residual a step reads (`jac_real` unless given: `mixed` on OpenCL keeps float32
+    blocks beside the float64 residual)."""
     real = _c_type(dtype)
     acc = "double" if fp64 else real
     jac = real if jacobian_dtype is None else _c_type(jacobian_dtype)
+    res = jac if residual_dtype is None else _c_type(residual_dtype)
     pragma = "#pragma OPENCL EXTENSION cl_khr_fp64 : enable\n" if fp64 else ""
-    return f"{pragma}typedef {real} real;\ntypedef {acc} acc_real;\ntypedef {jac} jac_real;\n"
+    return (f"{pragma}typedef {real} real;\ntypedef {acc} acc_real;\n"
+            f"typedef {jac} jac_real;\ntypedef {res} res_real;\n")
 
 
 # Prepended after the typedefs: how a work-group's items share out a range [first, end) of
@@ -162,26 +165,29 @@ class DeviceContext:
     context: Any
     queue: Any
     fp64: bool
-    programs: dict[tuple[str, str], Any] = field(default_factory=dict)
+    programs: dict[tuple[str, ...], Any] = field(default_factory=dict)
 
     @property
     def name(self) -> str:
         return self.device.name.strip()
 
-    def program(self, source: str, dtype: np.dtype, jacobian_dtype: np.dtype | None = None
-                ) -> Any:
+    def program(self, source: str, dtype: np.dtype, jacobian_dtype: np.dtype | None = None,
+                residual_dtype: np.dtype | None = None) -> Any:
         """`source` built for `dtype` (float32 or float64; `jacobian_dtype` that of
-        `jac_real`, `dtype` by default) once per context."""
+        `jac_real`, `dtype` by default, `residual_dtype` that of `res_real`,
+        `jacobian_dtype` by default) once per context."""
         dtype = np.dtype(dtype)
         jacobian_dtype = dtype if jacobian_dtype is None else np.dtype(jacobian_dtype)
-        if np.float64 in (dtype, jacobian_dtype) and not self.fp64:
+        residual_dtype = (jacobian_dtype if residual_dtype is None
+                          else np.dtype(residual_dtype))
+        if np.float64 in (dtype, jacobian_dtype, residual_dtype) and not self.fp64:
             raise SolverError(f"OpenCL device {self.name!r} has no cl_khr_fp64: use "
                               "precision=float32")
-        key = (source, dtype.name, jacobian_dtype.name)
+        key = (source, dtype.name, jacobian_dtype.name, residual_dtype.name)
         with _LOCK:
             if key not in self.programs:
                 cpu = bool(self.device.type & _cl().device_type.CPU)
-                header = (program_preamble(dtype, self.fp64, jacobian_dtype)
+                header = (program_preamble(dtype, self.fp64, jacobian_dtype, residual_dtype)
                           + ("#define CONTIGUOUS_ITEMS\n" if cpu else "") + ITEM_RANGE_SOURCE)
                 cl = _cl()
                 try:

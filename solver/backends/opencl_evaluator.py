@@ -36,14 +36,18 @@ if TYPE_CHECKING:
 class OpenCLEvaluator(BundleAdjustmentEvaluator):
     """Cost and linearization of a BAL problem by OpenCL kernels on `options.device`."""
 
-    def __init__(self, problem: BALProblem, options: SolverOptions | None = None) -> None:
+    def __init__(self, problem: BALProblem, options: SolverOptions | None = None,
+                 block_dtype: np.dtype | None = None) -> None:
+        """`block_dtype`: the Jacobian blocks' type (`DeviceJacobian`), the evaluator's by
+        default."""
         super().__init__(problem, options)
         # The host block buffers of the parent are never used here.
         del self._camera_blocks, self._point_blocks
         self.context = get_context(self.options.device)
         self.device = DeviceCamera(
             self.context, self.camera_index, self.point_index, self.observations, self.dtype,
-            num_cameras=self.num_cameras, num_points=self.num_points, weights=self.inv_sigma)
+            num_cameras=self.num_cameras, num_points=self.num_points, weights=self.inv_sigma,
+            block_dtype=block_dtype)
 
     def _raw_residuals(self, x: np.ndarray, out: np.ndarray) -> np.ndarray:
         """The unweighted residuals (nobs x 2) by the device kernel (`out` is not used)."""

@@ -46,13 +46,18 @@ class DeviceSchurStructure:
     def __init__(self, ctx: DeviceContext, camera_index: np.ndarray, point_index: np.ndarray,
                  num_cameras: int, num_points: int, dtype: np.dtype,
                  point_major_zt: bool | None = None,
-                 jacobian_dtype: np.dtype | None = None) -> None:
+                 jacobian_dtype: np.dtype | None = None,
+                 residual_dtype: np.dtype | None = None) -> None:
         cl = _cl()
         self.ctx, self.queue = ctx, ctx.queue
         self.dtype = np.dtype(dtype)
-        # The type of the Jacobian blocks and residual steps read (float64 for `mixed`'s
-        # float32 structure: the kernels round them as they read, no float32 copy of J).
+        # The types of the Jacobian blocks and of the residual steps read (`mixed`'s float32
+        # structure: float32 blocks of an OpenCL evaluation, float64 ones of a host
+        # Jacobian; the residual float64; the kernels round what they read, so no float32
+        # copy is made).
         self.jacobian_dtype = self.dtype if jacobian_dtype is None else np.dtype(jacobian_dtype)
+        self.residual_dtype = (self.jacobian_dtype if residual_dtype is None
+                               else np.dtype(residual_dtype))
         # Accumulations (dot products, their partial sums) are acc_real, as in the kernels.
         self.acc_dtype = np.dtype(np.float64 if ctx.fp64 else self.dtype)
         self.point_major_zt = (POINT_MAJOR_ZT[self.dtype] if point_major_zt is None
@@ -65,7 +70,8 @@ class DeviceSchurStructure:
                                ("point", point_index, num_points)):
             if nobs and (index.min() < 0 or index.max() >= n):
                 raise ValueError(f"{name} index out of range [0, {n})")
-        self.program = ctx.program(SCHUR_PCG_SOURCE, self.dtype, self.jacobian_dtype)
+        self.program = ctx.program(SCHUR_PCG_SOURCE, self.dtype, self.jacobian_dtype,
+                                   self.residual_dtype)
         # Own kernel objects: their arguments are per instance, so solves never share them.
         self.kernels = {name: cl.Kernel(self.program, name) for name in (
             "eliminate_points", "form_zt", "camera_system", "reduced_rhs", "invert_blocks",
@@ -146,20 +152,21 @@ class DeviceSchurStructure:
         """The device buffer holding `residual`: the one `jacobian`'s evaluation left on
         this device in `jacobian_dtype` when it is that array, else this structure's,
         uploaded."""
-        if self._own(jacobian):
+        if self._own(jacobian) and jacobian.dtype == self.residual_dtype:
             buffer = jacobian.residual_buffer(residual)
             if buffer is not None:
                 return buffer
-        return self._upload_jacobian("r", residual)
+        return self._upload_jacobian("r", residual, self.residual_dtype)
 
     def _own(self, jacobian: BAJacobian | DeviceJacobian) -> bool:
         return (isinstance(jacobian, DeviceJacobian) and jacobian.ctx is self.ctx
-                and jacobian.dtype == self.jacobian_dtype)
+                and jacobian.block_dtype == self.jacobian_dtype)
 
-    def _upload_jacobian(self, name: str, array: np.ndarray) -> object:
-        """`array` written, in `jacobian_dtype`, into buffer `name` (allocated on first
-        use: only host Jacobians need them)."""
-        host = np.ascontiguousarray(array, dtype=self.jacobian_dtype)
+    def _upload_jacobian(self, name: str, array: np.ndarray,
+                         dtype: np.dtype | None = None) -> object:
+        """`array` written, in `dtype` (`jacobian_dtype` by default), into buffer `name`
+        (allocated on first use: only host Jacobians need them)."""
+        host = np.ascontiguousarray(array, dtype=dtype or self.jacobian_dtype)
         cl = _cl()
         if name not in self.buffers:
             self.buffers[name] = cl.Buffer(self.ctx.context, cl.mem_flags.READ_WRITE,

@@ -29,7 +29,7 @@ SCHUR_PCG_SOURCE = r"""
 /* Per point: V = sum Jp^T Jp + D^2, its inverse Cholesky factor, L^-1 g_p. */
 __kernel void eliminate_points(
     const int num_points, __global const int *point_ptr, __global const int *point_obs,
-    __global const jac_real *jp, __global const jac_real *r, __global const real *dp2,
+    __global const jac_real *jp, __global const res_real *r, __global const real *dp2,
     __global real *linv, __global real *sgp, __global int *bad)
 {
     int p = get_global_id(0);
@@ -87,7 +87,7 @@ __kernel void eliminate_points(
 __kernel void form_zt(
     const int num_obs, __global const int *point_obs, __global const int *pos_point,
     __global const int *zt_slot, __global const jac_real *jc, __global const jac_real *jp,
-    __global const jac_real *r, __global const real *linv, __global real *zt,
+    __global const res_real *r, __global const real *linv, __global real *zt,
     __global real *ztp, __global real *jcc, __global real *rc)
 {
     int t = get_global_id(0);

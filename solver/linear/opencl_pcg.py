@@ -39,11 +39,11 @@ class OpenCLSchurPCGSolver:
         self.context = get_context(options.device)
         self.device_name = self.context.name
         self._args = (camera_index, point_index, num_cameras, num_points)
-        self._structures: dict[tuple[np.dtype, np.dtype], DeviceSchurStructure] = {}
+        self._structures: dict[tuple[np.dtype, ...], DeviceSchurStructure] = {}
         self.max_iterations = max(options.max_linear_iterations, options.min_linear_iterations)
         self.timings: dict[str, float] = {}
         self.relative_residual = self.rhs_norm = float("nan")
-        self.structure(self.device_dtype, self.jacobian_dtype)
+        self.structure(self.device_dtype, self.jacobian_dtype, self.residual_dtype)
 
     @property
     def device_dtype(self) -> np.dtype:
@@ -52,17 +52,26 @@ class OpenCLSchurPCGSolver:
 
     @property
     def jacobian_dtype(self) -> np.dtype:
-        """The type of the Jacobians its steps are given (the evaluator's)."""
+        """The type of the Jacobian blocks its steps are given (the evaluator's)."""
         return self.device_dtype
 
-    def structure(self, dtype: np.dtype, jacobian_dtype: np.dtype | None = None
-                  ) -> DeviceSchurStructure:
-        """The device structure for `dtype` steps of `jacobian_dtype` Jacobians (`dtype`
-        by default), built (and its kernels compiled) once."""
-        key = (np.dtype(dtype), np.dtype(dtype if jacobian_dtype is None else jacobian_dtype))
+    @property
+    def residual_dtype(self) -> np.dtype:
+        """The type of the residuals its steps are given (the evaluator's)."""
+        return self.jacobian_dtype
+
+    def structure(self, dtype: np.dtype, jacobian_dtype: np.dtype | None = None,
+                  residual_dtype: np.dtype | None = None) -> DeviceSchurStructure:
+        """The device structure for `dtype` steps of Jacobians with `jacobian_dtype` blocks
+        (`dtype` by default) and `residual_dtype` residuals (`jacobian_dtype` by default),
+        built (and its kernels compiled) once."""
+        blocks = np.dtype(dtype if jacobian_dtype is None else jacobian_dtype)
+        key = (np.dtype(dtype), blocks,
+               np.dtype(blocks if residual_dtype is None else residual_dtype))
         if key not in self._structures:
-            self._structures[key] = DeviceSchurStructure(self.context, *self._args, key[0],
-                                                         jacobian_dtype=key[1])
+            self._structures[key] = DeviceSchurStructure(
+                self.context, *self._args, key[0], jacobian_dtype=key[1],
+                residual_dtype=key[2])
         return self._structures[key]
 
     def solve(self, jacobian: BAJacobian | DeviceJacobian, residual: np.ndarray,
@@ -144,10 +153,11 @@ class OpenCLSchurPCGSolver:
 class MixedPrecisionPCGSolver(OpenCLSchurPCGSolver):
     """float32 Schur/PCG on the device for a float64 Jacobian, refined in float64.
 
-    The Jacobian, Schur products and CG run in float32: the step's kernels read the float64
-    blocks and residual (a `DeviceJacobian`'s own buffers, or a host `BAJacobian`
-    uploaded) and round them as they read, so no float32 copy of J is made; the step is
-    then checked in
+    The Jacobian, Schur products and CG run in float32: the OpenCL evaluator stores the
+    blocks in float32 beside the float64 residual (`precision.jacobian_block_dtype`), and
+    the step's kernels read them and the residual in place (a host `BAJacobian`'s float64
+    blocks are uploaded and rounded as they are read), so no float32 copy of J is made;
+    the step is then checked in
     float64 against the full normal equations, (J^T J + D^2) d = -J^T r (by the
     Jacobian's own products: kernels for a DeviceJacobian), and
     corrected by float32 solves of the same system with the float64 residual as
@@ -165,6 +175,11 @@ class MixedPrecisionPCGSolver(OpenCLSchurPCGSolver):
 
     @property
     def jacobian_dtype(self) -> np.dtype:
+        """float32 blocks (`precision.jacobian_block_dtype`); host Jacobians' are float64."""
+        return np.dtype(np.float32)
+
+    @property
+    def residual_dtype(self) -> np.dtype:
         return np.dtype(np.float64)
 
     def solve(self, jacobian: BAJacobian | DeviceJacobian, residual: np.ndarray,
@@ -174,7 +189,8 @@ class MixedPrecisionPCGSolver(OpenCLSchurPCGSolver):
         eta = self.options.eta if eta is None else eta
         t0 = time.perf_counter()
         zero = np.zeros(jacobian.shape[1], np.float64)
-        structure = self.structure(np.float32, jacobian.dtype)
+        structure = self.structure(np.float32, getattr(jacobian, "block_dtype", jacobian.dtype),
+                                   jacobian.dtype)
         step = self._prepare(structure, jacobian, residual, diagonal, zero, " (float32)")
         if isinstance(step, StepResult):
             return step
