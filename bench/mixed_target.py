@@ -42,6 +42,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                         help="cpu (numpy) and/or OpenCL device option values")
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--max-iterations", type=int, default=50)
+    parser.add_argument("--threshold", type=float, default=THRESHOLD,
+                        help=f"time to THRESHOLD·C* (default {THRESHOLD}); another value "
+                        "writes the block mixed-target-THRESHOLD")
     parser.add_argument("--time-limit", type=float, default=80.0,
                         help="max_wall_time_s of each solve")
     parser.add_argument("--json", type=Path, help="write the rows to this file")
@@ -66,10 +69,11 @@ def run_rounds(args: argparse.Namespace) -> list[dict[str, Any]]:
                 case = {"problem": problems.label(spec), "spec": spec, "round": index + 1,
                         "device": device, "solver": "pcg", "precision": precision,
                         "role": "case", "max_iterations": args.max_iterations,
-                        "time_limit_s": args.time_limit, "c_star": args.c_star}
+                        "time_limit_s": args.time_limit, "c_star": args.c_star,
+                        "threshold": args.threshold}
                 row = run_case(case)
                 hit = (None if "error" in row
-                       else metrics.time_to(row["trace"], THRESHOLD * args.c_star))
+                       else metrics.time_to(row["trace"], args.threshold * args.c_star))
                 row["to_threshold"] = hit
                 rows.append(row)
                 print(json.dumps({k: row.get(k) for k in (
@@ -86,13 +90,24 @@ def _hit(rows: list[dict[str, Any]], device: str, index: int, precision: str
     return tuple(hit) if hit else None
 
 
+def threshold(rows: list[dict[str, Any]]) -> float:
+    """The rows' threshold factor (rows written before `--threshold` existed: THRESHOLD)."""
+    return rows[0].get("threshold", THRESHOLD) if rows else THRESHOLD
+
+
+def block_name(factor: float) -> str:
+    """`mixed-target`, or `mixed-target-FACTOR` for another threshold than THRESHOLD."""
+    return BLOCK if factor == THRESHOLD else f"{BLOCK}-{factor:g}"
+
+
 def device_table(rows: list[dict[str, Any]], device: str) -> str:
-    """Per round: both times to THRESHOLD·C* and their ratio; then the summary line."""
+    """Per round: both times to threshold·C* and their ratio; then the summary line."""
     name = next((r.get("device_name") for r in rows if r["device"] == device
                  and r.get("device_name")), device)
     label = "numpy" if device == "cpu" else f"{device} ({name})"
     lines = [f"{label}:", "",
-             f"| round | float64 to {THRESHOLD}·C* | mixed to {THRESHOLD}·C* | mixed / float64 |",
+             f"| round | float64 to {threshold(rows)}·C* | mixed to {threshold(rows)}·C* "
+             "| mixed / float64 |",
              "| ---: | ---: | ---: | ---: |"]
     ratios = []
     for index in sorted({r["round"] for r in rows if r["device"] == device}):
@@ -122,7 +137,8 @@ def block(rows: list[dict[str, Any]], command: str) -> str:
     size_text = "" if sizes is None else (
         f" ({sizes[0]} cameras, {sizes[1]} points, {sizes[2]} observations)")
     return (f"### `mixed` vs float64 pcg, {first['problem']}{size_text}, time to "
-            f"{THRESHOLD}·C* (C* = {first['c_star']:.7e}), {time.strftime('%Y-%m-%d %H:%M %Z')}"
+            f"{threshold(rows)}·C* (C* = {first['c_star']:.7e}), "
+            f"{time.strftime('%Y-%m-%d %H:%M %Z')}"
             f"\n\n`{command}`\n\n{markdown.machine_info()}\n\n{render(rows)}\n")
 
 
@@ -132,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     command = "python -m bench.mixed_target " + shlex.join(argv)
     rows = (json.loads(args.print_file.read_text()) if args.print_file
             else run_rounds(args))
-    markdown.publish(render(rows), rows, args.json, args.write, BLOCK,
+    markdown.publish(render(rows), rows, args.json, args.write, block_name(threshold(rows)),
                      lambda: block(rows, command))
     return 0
 

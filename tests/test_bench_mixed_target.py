@@ -33,3 +33,12 @@ def test_render_gives_one_table_per_device_in_run_order():
     assert mixed_target.block(rows, "python -m bench.mixed_target x").startswith(
         "### `mixed` vs float64 pcg, synthetic 10×200 (10 cameras, 200 points, 1200 "
         "observations), time to 1.001·C* (C* = 1.0000000e+01)")
+
+
+def test_another_threshold_is_named_in_the_tables_and_gets_its_own_block():
+    rows = [{**r, "threshold": 1.0001} for r in ROWS]
+    assert "| round | float64 to 1.0001·C* | mixed to 1.0001·C* |" in mixed_target.device_table(
+        rows, "cpu")
+    assert "time to 1.0001·C*" in mixed_target.block(rows, "cmd")
+    assert mixed_target.block_name(mixed_target.threshold(rows)) == "mixed-target-1.0001"
+    assert mixed_target.block_name(mixed_target.threshold(ROWS)) == "mixed-target"
