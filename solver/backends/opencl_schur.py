@@ -150,7 +150,7 @@ class DeviceSchurStructure:
 
     def residual(self, jacobian: BAJacobian | DeviceJacobian, residual: np.ndarray) -> object:
         """The device buffer holding `residual`: the one `jacobian`'s evaluation left on
-        this device in `jacobian_dtype` when it is that array, else this structure's,
+        this device in `residual_dtype` when it is that array, else this structure's,
         uploaded."""
         if self._own(jacobian) and jacobian.dtype == self.residual_dtype:
             buffer = jacobian.residual_buffer(residual)
@@ -166,7 +166,8 @@ class DeviceSchurStructure:
                          dtype: np.dtype | None = None) -> object:
         """`array` written, in `dtype` (`jacobian_dtype` by default), into buffer `name`
         (allocated on first use: only host Jacobians need them)."""
-        host = np.ascontiguousarray(array, dtype=dtype or self.jacobian_dtype)
+        host = np.ascontiguousarray(array, dtype=self.jacobian_dtype if dtype is None
+                                    else dtype)
         cl = _cl()
         if name not in self.buffers:
             self.buffers[name] = cl.Buffer(self.ctx.context, cl.mem_flags.READ_WRITE,

@@ -151,7 +151,7 @@ class OpenCLSchurPCGSolver:
 
 
 class MixedPrecisionPCGSolver(OpenCLSchurPCGSolver):
-    """float32 Schur/PCG on the device for a float64 Jacobian, refined in float64.
+    """float32 Schur/PCG on the device for float64 residuals, refined in float64.
 
     The Jacobian, Schur products and CG run in float32: the OpenCL evaluator stores the
     blocks in float32 beside the float64 residual (`precision.jacobian_block_dtype`), and
