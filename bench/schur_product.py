@@ -2,9 +2,12 @@
 and thread count, on a synthetic problem's Jacobian at its start.
 
     python -m bench.schur_product --synthetic 1000 200000 --threads 1 2 --repeat 40
+    python -m bench.schur_product --synthetic 3000 600000 --threads 2 --orders file locality
 
-Each (dtype, threads) case builds its step once, then the cases' products are interleaved
-round by round (the machine is shared); prints the fastest and the median of each.
+Each (point order, dtype, threads) case builds its step once, then the cases' products are
+interleaved round by round (the machine is shared); prints the fastest and the median of
+each. `--orders`: the generator's point numbering (`file`, points at random) and/or the
+solver's (`locality`, `solver.ordering`, what `solve` works on; the default).
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from bench.schur_profile import problem_jacobian
 from solver.linear.blas import single_threaded_blas
 from solver.linear.pcg import ImplicitSchurPCGSolver
 from solver.options import SolverOptions
+from solver.ordering import locality_order
 from solver.synthetic import make_synthetic
 
 
@@ -27,19 +31,27 @@ def main(argv: list[str] | None = None) -> int:
                         metavar=("CAMERAS", "POINTS"))
     parser.add_argument("--threads", nargs="+", type=int, default=[1, 2])
     parser.add_argument("--repeat", type=int, default=40)
+    parser.add_argument("--orders", nargs="+", choices=["file", "locality"],
+                        default=["locality"])
     args = parser.parse_args(argv)
-    jac, residual = problem_jacobian(make_synthetic(*args.synthetic).problem,
-                                     np.dtype(np.float64))
-    diagonal = np.full(jac.shape[1], 1e-2)
+    problem = make_synthetic(*args.synthetic).problem
     cases = []
-    for threads in args.threads:
-        for dtype in (np.float32, np.float64):
-            solver = ImplicitSchurPCGSolver(jac.camera_index, jac.point_index, jac.num_cameras,
-                                            jac.num_points, SolverOptions(num_threads=threads))
-            _, _, operator = solver._prepare(jac, residual, diagonal,
-                                             np.zeros(jac.shape[1]), "", dtype)
-            x = np.random.default_rng(0).standard_normal(9 * jac.num_cameras).astype(dtype)
-            cases.append((f"{np.dtype(dtype).name}, {threads} thread(s)", operator, x, []))
+    for order in args.orders:
+        renumbering = locality_order(problem) if order == "locality" else None
+        jac, residual = problem_jacobian(
+            problem if renumbering is None else renumbering.apply(problem),
+            np.dtype(np.float64))
+        diagonal = np.full(jac.shape[1], 1e-2)
+        for threads in args.threads:
+            for dtype in (np.float32, np.float64):
+                solver = ImplicitSchurPCGSolver(jac.camera_index, jac.point_index,
+                                                jac.num_cameras, jac.num_points,
+                                                SolverOptions(num_threads=threads))
+                _, _, operator = solver._prepare(jac, residual, diagonal,
+                                                 np.zeros(jac.shape[1]), "", dtype)
+                x = np.random.default_rng(0).standard_normal(9 * jac.num_cameras).astype(dtype)
+                cases.append((f"{order} order, {np.dtype(dtype).name}, {threads} thread(s)",
+                              operator, x, []))
     with single_threaded_blas():
         for _ in range(args.repeat):
             for _, operator, x, times in cases:

@@ -12,6 +12,7 @@ from .bal import BALProblem
 from .evaluator import BundleAdjustmentEvaluator
 from .lm import minimize
 from .options import SolverOptions
+from .ordering import PointOrder, locality_order
 from .precision import Phase, jacobian_block_dtype, make_phase_step_solver, phases
 from .report import CONVERGED_STATUSES, IterationReport, SolveSummary
 
@@ -72,11 +73,22 @@ def solve(
     interrupted solve) starts the first phase there, with the Jacobi scaling of the
     problem's own start, so the run goes on as the interrupted one would have (given the
     same trust-region radius in `options`).
+
+    The solver works on the points renumbered for locality (`solver.ordering`); points in
+    and out (`resume_from`, snapshots, the summary) are in the problem's numbering.
     """
     start = time.perf_counter()
     options = options or SolverOptions()
+    if resume_from is not None and [np.size(a) for a in resume_from] != [
+            problem.cameras.size, problem.points.size]:
+        raise ValueError("resume_from does not match the problem's cameras and points")
+    order = locality_order(problem)
+    if order is not None:
+        problem = order.apply(problem)
+        if resume_from is not None:
+            resume_from = (resume_from[0], order.points_from_file(resume_from[1]))
     run = _PhasedRun(problem, options, callback, snapshot_every, snapshot_callback, start,
-                     resume_from)
+                     resume_from, order)
     for index, phase in enumerate(phases(options)):
         if index > 0 and not run.should_continue():
             break
@@ -94,8 +106,10 @@ class _PhasedRun:
     def __init__(self, problem: BALProblem, options: SolverOptions,
                  callback: IterationCallback | None, snapshot_every: int,
                  snapshot_callback: SnapshotCallback | None, start: float,
-                 resume_from: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+                 resume_from: tuple[np.ndarray, np.ndarray] | None = None,
+                 order: PointOrder | None = None) -> None:
         self.problem = problem
+        self.order = order
         self.resume_from = resume_from
         self.options = options
         self.callback = callback
@@ -137,9 +151,6 @@ class _PhasedRun:
         if not self.results and self.resume_from is not None:
             scale_at, x0 = x0, np.concatenate(
                 [np.ravel(a) for a in self.resume_from]).astype(evaluator.dtype)
-            if x0.shape != scale_at.shape:
-                raise ValueError("resume_from does not match the problem's cameras and "
-                                 "points")
         if not self.results:
             self.preprocessing = time.perf_counter() - self.start
 
@@ -152,7 +163,7 @@ class _PhasedRun:
             if (self.snapshot_callback and self.snapshot_every > 0
                     and report.iteration % self.snapshot_every == 0
                     and tracked.current is not None):
-                self.snapshot_callback(report.iteration, *evaluator.unpack(tracked.current))
+                self.snapshot_callback(report.iteration, *self.unpack(evaluator, tracked.current))
             return self.callback(report) if self.callback else None
 
         result = minimize(tracked, x0, step_solver, options, on_iteration,
@@ -168,12 +179,18 @@ class _PhasedRun:
             "gradient_tolerance": options.gradient_tolerance,
             "parameter_tolerance": options.parameter_tolerance})
 
+    def unpack(self, evaluator: BundleAdjustmentEvaluator, x: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """Cameras and points of x, the points in the problem's own numbering."""
+        cameras, points = evaluator.unpack(x)
+        return cameras, points if self.order is None else self.order.points_to_file(points)
+
     def summary(self) -> SolveSummary:
         evaluator, last, first = self.evaluator, self.results[-1], self.results[0]
         initial_cost = first.initial_cost
         if len(self.results) > 1:
             initial_cost = evaluator.cost(evaluator.x0())
-        cameras, points = evaluator.unpack(last.x)
+        cameras, points = self.unpack(evaluator, last.x)
         stats = evaluator.statistics(last.x)
         problem = self.problem
         return SolveSummary(
