@@ -130,6 +130,21 @@ def test_max_wall_time_stops_a_long_cg_inside_the_step(precision: str) -> None:
     assert summary.final_cost < summary.initial_cost
 
 
+def test_max_wall_time_stops_lsmr_inside_the_step() -> None:
+    """LSMR asked for an unreachable residual (it runs to machine precision: ~10 s here)
+    stops at the solve's time limit inside the first step; the step is lost, so the solve
+    ends at its start."""
+    problem = make_synthetic(100, 60000, observations_per_point=6, seed=1).problem
+    options = solver.SolverOptions(linear_solver="lsmr", max_wall_time_s=0.5, eta=1e-30,
+                                   max_linear_iterations=100_000)
+    reports = []
+    summary = solver.solve(problem, options, reports.append)
+    assert summary.status == "max_wall_time"
+    assert summary.wall_time_s < 10.0
+    assert summary.final_cost == summary.initial_cost
+    assert [r.step_accepted for r in reports] == [False, False]
+
+
 @pytest.mark.parametrize("linear_solver", ["dense_schur", "pcg"])
 def test_a_solve_resumed_from_an_iterate_goes_on_as_the_uninterrupted_one(real_problems,
                                                                            linear_solver):

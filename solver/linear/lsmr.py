@@ -28,7 +28,7 @@ from scipy.sparse.linalg import LinearOperator, lsmr
 
 from ..jacobian import CAMERA_SIZE, POINT_SIZE, BAJacobian, Jacobian, MatrixJacobian
 from ..options import SolverOptions
-from .base import StepResult
+from .base import StepResult, past
 from .blas import single_threaded_blas
 
 # Restarts are a safety net, not the method: cap them so a stagnating LSMR does not loop.
@@ -44,20 +44,28 @@ CAMERA_BLOCK_CHUNK = 100_000
 Apply = Callable[[np.ndarray], np.ndarray]
 
 
+class _PastDeadline(Exception):
+    """Raised by `augmented_operator`'s products once the solve's deadline has passed."""
+
+
 def augmented_operator(jacobian: Jacobian, diagonal: np.ndarray,
                        precondition: Apply | None = None,
-                       precondition_t: Apply | None = None) -> LinearOperator:
+                       precondition_t: Apply | None = None,
+                       deadline: float | None = None) -> LinearOperator:
     """[J; diag(d)] @ P as a LinearOperator (P = I by default, else P = L^-T, P.T = L^-1).
 
     Products run in the Jacobian's dtype; inputs and outputs are float64 so that LSMR's
     vectors and scalar recurrences (norm and condition estimates, which overflow in
-    float32) run in double precision.
+    float32) run in double precision. Past `deadline` a product raises `_PastDeadline`:
+    scipy's lsmr takes no callback, and its iterations are where a step spends its time.
     """
     m, n = jacobian.shape
     dtype = np.dtype(jacobian.dtype)
     d = diagonal.astype(dtype, copy=False)
 
     def matvec(v: np.ndarray) -> np.ndarray:
+        if past(deadline):
+            raise _PastDeadline
         v = np.asarray(v, dtype=dtype).ravel()
         if precondition is not None:
             v = precondition(v)
@@ -147,12 +155,15 @@ class LSMRSolver:
         deadline: float | None = None,
     ) -> StepResult:
         """Approximately solve (J.T J + diag(d)^2) x = -J.T r to relative residual eta
-        (`deadline` unused: scipy's lsmr takes no callback)."""
+        The solve's `deadline` interrupts LSMR; its iterate is lost (scipy's lsmr keeps
+        it), so a step cut short is an unsuccessful one and the LM stops at its time
+        limit with the last accepted solution."""
         m, n = jacobian.shape
         dtype = np.dtype(jacobian.dtype)
         products = _assembled(jacobian)
         precondition, precondition_t = preconditioner(products, jacobian, diagonal)
-        operator = augmented_operator(products, diagonal, precondition, precondition_t)
+        operator = augmented_operator(products, diagonal, precondition, precondition_t,
+                                      deadline)
         b = np.zeros(m + n)
         b[:m] = -residual
         target = eta * float(np.linalg.norm(operator.rmatvec(b)))
@@ -164,8 +175,13 @@ class LSMRSolver:
                 if normr == 0.0 or target == 0.0:
                     break
                 atol = min(eta, target / (norm_a * normr))
-                out = lsmr(operator, b, atol=atol, btol=0.0, conlim=0.0,
-                           maxiter=self.max_iterations - total, x0=y if total else None)
+                try:
+                    out = lsmr(operator, b, atol=atol, btol=0.0, conlim=0.0,
+                               maxiter=self.max_iterations - total, x0=y if total else None)
+                except _PastDeadline:
+                    return StepResult(step=np.zeros(n, dtype), iterations=max(total, 1),
+                                      success=False,
+                                      message="lsmr: stopped at the solve's time limit")
                 y, istop, itn, normr, normar = out[0], out[1], out[2], out[3], out[4]
                 total += itn
                 if normar <= target or total >= self.max_iterations or istop in (0, 4, 5, 6):
