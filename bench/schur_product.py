@@ -21,7 +21,6 @@ from bench.schur_profile import problem_jacobian
 from solver.linear.blas import single_threaded_blas
 from solver.linear.pcg import ImplicitSchurPCGSolver
 from solver.options import SolverOptions
-from solver.ordering import locality_order
 from solver.synthetic import make_synthetic
 
 
@@ -37,10 +36,8 @@ def main(argv: list[str] | None = None) -> int:
     problem = make_synthetic(*args.synthetic).problem
     cases = []
     for order in args.orders:
-        renumbering = locality_order(problem) if order == "locality" else None
-        jac, residual = problem_jacobian(
-            problem if renumbering is None else renumbering.apply(problem),
-            np.dtype(np.float64))
+        jac, residual = problem_jacobian(problem, np.dtype(np.float64),
+                                         locality=order == "locality")
         diagonal = np.full(jac.shape[1], 1e-2)
         for threads in args.threads:
             for dtype in (np.float32, np.float64):

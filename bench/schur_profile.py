@@ -49,10 +49,17 @@ def random_jacobian(num_cameras: int, num_points: int, num_observations: int,
     return jac, rng.standard_normal(2 * n).astype(dtype)
 
 
-def problem_jacobian(problem: object, dtype: np.dtype) -> tuple[BAJacobian, np.ndarray]:
-    """Jacobian and residual of a BALProblem at its start, as the LM driver sees them."""
+def problem_jacobian(problem: object, dtype: np.dtype, locality: bool = True
+                     ) -> tuple[BAJacobian, np.ndarray]:
+    """Jacobian and residual of a BALProblem at its start, as the LM driver sees them: on
+    the points renumbered as `solve` renumbers them (`solver.ordering`) unless `locality`
+    is false."""
     from solver.evaluator import BundleAdjustmentEvaluator
+    from solver.ordering import locality_order
 
+    order = locality_order(problem) if locality else None
+    if order is not None:
+        problem = order.apply(problem)
     evaluator = BundleAdjustmentEvaluator(problem, SolverOptions(precision=dtype.name))
     _, residual, jac = evaluator.linearize(evaluator.x0())
     return jac, residual

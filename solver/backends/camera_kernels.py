@@ -1,10 +1,12 @@
 """OpenCL BAL camera: residuals and analytic Jacobian blocks on a device.
 
 The kernel source is written once for any `real` type (the host prepends the typedef).
-One work-item per observation evaluates the model of `solver.camera` (Rodrigues with the
-same Taylor series below theta = 0.3, so w = 0 is exact) and writes the residual and the
-2 x 9 / 2 x 3 blocks, optionally whitened by a per-observation weight 1/sigma_k, into the
-buffers of a `DeviceJacobian` (`BAJacobian` layout), where they stay for the solve.
+One work-item per camera tabulates its rotation R(w) and the factor Jl(w) of its
+derivative (Rodrigues with the same Taylor series below theta = 0.3 as `solver.camera`,
+so w = 0 is exact); then one work-item per observation evaluates the model and writes the
+residual and the 2 x 9 / 2 x 3 blocks, optionally whitened by a per-observation weight
+1/sigma_k, into the buffers of a `DeviceJacobian` (`BAJacobian` layout), where they stay
+for the solve.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from .device_jacobian import DeviceJacobian, ObservationLayout, round_up
 from .opencl import DeviceContext, _cl
 
 LOCAL_SIZE = 64
+TABLE_SIZE = 18  # reals per camera in `camera_table`'s output: R, then Jl
 
 CAMERA_SOURCE = r"""
 /* (sin t / t, (1 - cos t) / t^2, (t - sin t) / t^3) as in solver.camera. */
@@ -47,19 +50,35 @@ static void rodrigues(const real *w, real c1, real c2, real *m)
                 + c2 * (w[i] * w[j] - (i == j) * t2);
 }
 
-/* Residual (and blocks when jc != 0) of observation k, times weight[k] when weight != 0. */
+/* Per camera: its rotation R(w) and the Jacobian factor Jl(w) of d(R X)/dw, 18 reals
+   (row-major R, then Jl): computed once per camera, not once per observation. */
+__kernel void camera_table(const int num_cameras, __global const real *cameras,
+                           __global real *table)
+{
+    int j = get_global_id(0);
+    if (j >= num_cameras) return;
+    __global const real *c = cameras + 9 * (long)j;
+    real w[3] = {c[0], c[1], c[2]};
+    real ca, cb, ce, m[9];
+    rotation_coefficients(w[0] * w[0] + w[1] * w[1] + w[2] * w[2], &ca, &cb, &ce);
+    rodrigues(w, ca, cb, m);
+    for (int i = 0; i < 9; ++i) table[18 * (long)j + i] = m[i];
+    rodrigues(w, cb, ce, m);
+    for (int i = 0; i < 9; ++i) table[18 * (long)j + 9 + i] = m[i];
+}
+
+/* Residual (and blocks when jc != 0) of observation k, times weight[k] when weight != 0;
+   R and Jl from `camera_table`. */
 static void observe(int k, __global const int *obs_camera, __global const int *obs_point,
                     __global const real *obs, __global const real *cameras,
-                    __global const real *points, __global const real *weight,
-                    __global real *res, __global jac_real *jc, __global jac_real *jp)
+                    __global const real *table, __global const real *points,
+                    __global const real *weight, __global real *res, __global jac_real *jc,
+                    __global jac_real *jp)
 {
     __global const real *c = cameras + 9 * (long)obs_camera[k];
+    __global const real *rot = table + 18 * (long)obs_camera[k];
+    __global const real *jl = rot + 9;
     __global const real *x = points + 3 * (long)obs_point[k];
-    real w[3] = {c[0], c[1], c[2]};
-    real ca, cb, ce;
-    rotation_coefficients(w[0] * w[0] + w[1] * w[1] + w[2] * w[2], &ca, &cb, &ce);
-    real rot[9];
-    rodrigues(w, ca, cb, rot);
     real rx[3], q[3];
     for (int i = 0; i < 3; ++i) {
         rx[i] = rot[3 * i] * x[0] + rot[3 * i + 1] * x[1] + rot[3 * i + 2] * x[2];
@@ -74,8 +93,6 @@ static void observe(int k, __global const int *obs_camera, __global const int *o
     res[2 * (long)k] = (f * lf * px - obs[2 * (long)k]) * wk;
     res[2 * (long)k + 1] = (f * lf * py - obs[2 * (long)k + 1]) * wk;
     if (!jc) return;
-    real jl[9];
-    rodrigues(w, cb, ce, jl);
     __global jac_real *ju = jc + 18 * (long)k;
     __global jac_real *pu = jp + 6 * (long)k;
     real p[2] = {px * wk, py * wk};
@@ -105,22 +122,23 @@ static void observe(int k, __global const int *obs_camera, __global const int *o
 
 __kernel void camera_residuals(
     const int num_obs, __global const int *obs_camera, __global const int *obs_point,
-    __global const real *obs, __global const real *cameras, __global const real *points,
-    __global const real *weight, __global real *res)
+    __global const real *obs, __global const real *cameras, __global const real *table,
+    __global const real *points, __global const real *weight, __global real *res)
 {
     int k = get_global_id(0);
     if (k < num_obs)
-        observe(k, obs_camera, obs_point, obs, cameras, points, weight, res, 0, 0);
+        observe(k, obs_camera, obs_point, obs, cameras, table, points, weight, res, 0, 0);
 }
 
 __kernel void camera_jacobian(
     const int num_obs, __global const int *obs_camera, __global const int *obs_point,
-    __global const real *obs, __global const real *cameras, __global const real *points,
-    __global const real *weight, __global real *res, __global jac_real *jc, __global jac_real *jp)
+    __global const real *obs, __global const real *cameras, __global const real *table,
+    __global const real *points, __global const real *weight, __global real *res,
+    __global jac_real *jc, __global jac_real *jp)
 {
     int k = get_global_id(0);
     if (k < num_obs)
-        observe(k, obs_camera, obs_point, obs, cameras, points, weight, res, jc, jp);
+        observe(k, obs_camera, obs_point, obs, cameras, table, points, weight, res, jc, jp);
 }
 """
 
@@ -146,12 +164,13 @@ class DeviceCamera:
         self.num_observations = nobs = layout.num_observations
         self.num_cameras, self.num_points = layout.num_cameras, layout.num_points
         self.kernels = {name: cl.Kernel(program, name)
-                        for name in ("camera_residuals", "camera_jacobian")}
+                        for name in ("camera_table", "camera_residuals", "camera_jacobian")}
         self.observations = layout.upload(
             np.asarray(observations, dtype=self.dtype).reshape(nobs, 2))
         self.weights = None if weights is None else layout.upload(
             np.broadcast_to(np.asarray(weights, dtype=self.dtype), (nobs,)))
         self.cameras = layout.allocate(CAMERA_SIZE * self.num_cameras, self.dtype)
+        self.table = layout.allocate(TABLE_SIZE * max(self.num_cameras, 1), self.dtype)
         self.points = layout.allocate(POINT_SIZE * self.num_points, self.dtype)
         self.residual = layout.allocate(2 * nobs, self.dtype)
         self.trial_residual = layout.allocate(2 * nobs, self.dtype)
@@ -172,9 +191,13 @@ class DeviceCamera:
         if n == 0:
             return
         ix = self.layout.index
+        nc = self.num_cameras
+        self.kernels["camera_table"](self.queue, (round_up(nc, self.local),), (self.local,),
+                                     np.int32(nc), self.cameras, self.table)
         self.kernels[name](self.queue, (round_up(n, self.local),), (self.local,), np.int32(n),
                            ix["obs_camera"], ix["obs_point"], self.observations, self.cameras,
-                           self.points, self.weights if whiten else None, residual, *blocks)
+                           self.table, self.points, self.weights if whiten else None,
+                           residual, *blocks)
 
     def residuals(self, cameras: np.ndarray, points: np.ndarray) -> np.ndarray:
         """Unweighted reprojection residuals (nobs x 2) of `cameras` (n x 9) and `points`
