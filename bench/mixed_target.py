@@ -109,12 +109,15 @@ def device_table(rows: list[dict[str, Any]], device: str) -> str:
              f"| round | float64 to {threshold(rows)}·C* | mixed to {threshold(rows)}·C* "
              "| mixed / float64 |",
              "| ---: | ---: | ---: | ---: |"]
-    ratios = []
+    ratios, fastest = [], {p: [] for p in PAIR}
     for index in sorted({r["round"] for r in rows if r["device"] == device}):
         f, m = (_hit(rows, device, index, p) for p in PAIR)
         ratio = metrics.ratio(m and m[0], f and f[0])
         if ratio is not None:
             ratios.append(ratio)
+        for precision, hit in zip(PAIR, (f, m), strict=True):
+            if hit:
+                fastest[precision].append(hit[0])
         cells = [f"{h[0]:.3g} s (it {h[1]})" if h else "not reached" for h in (f, m)]
         lines.append(f"| {index} | {cells[0]} | {cells[1]} | "
                      f"{'-' if ratio is None else format(ratio, '.2f')} |")
@@ -122,6 +125,12 @@ def device_table(rows: list[dict[str, Any]], device: str) -> str:
         met = sum(r <= TARGET for r in ratios)
         lines += ["", f"Median {statistics.median(ratios):.2f} (range {min(ratios):.2f}–"
                   f"{max(ratios):.2f}); {met} of {len(ratios)} rounds at or under {TARGET}."]
+    if all(fastest.values()):
+        # Interference on a shared machine only adds time: the fastest run of each
+        # precision is the least disturbed one.
+        low = {p: min(times) for p, times in fastest.items()}
+        lines.append(f"Fastest runs: float64 {low['float64']:.3g} s, mixed {low['mixed']:.3g} s"
+                     f", ratio {low['mixed'] / low['float64']:.2f}.")
     return "\n".join(lines)
 
 

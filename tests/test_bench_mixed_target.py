@@ -23,6 +23,8 @@ def test_device_table_lists_each_round_and_the_median_of_the_reached_ones():
     assert "| 2 | 10 s (it 5) | 9 s (it 5) | 0.90 |" in table
     assert "| 3 | 8 s (it 5) | not reached | - |" in table
     assert "Median 0.75 (range 0.60–0.90); 1 of 2 rounds at or under 0.7." in table
+    # The fastest of each precision, whichever rounds they come from.
+    assert "Fastest runs: float64 8 s, mixed 6 s, ratio 0.75." in table
 
 
 def test_render_gives_one_table_per_device_in_run_order():
