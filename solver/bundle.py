@@ -10,7 +10,7 @@ import numpy as np
 
 from .bal import BALProblem
 from .evaluator import BundleAdjustmentEvaluator
-from .lm import minimize
+from .lm import jacobi_scaling_at, minimize
 from .options import SolverOptions
 from .ordering import PointOrder, locality_order
 from .precision import Phase, jacobian_block_dtype, make_phase_step_solver, phases
@@ -59,6 +59,7 @@ def solve(
     snapshot_every: int = 0,
     snapshot_callback: SnapshotCallback | None = None,
     resume_from: tuple[np.ndarray, np.ndarray] | None = None,
+    resume_precision: str | None = None,
 ) -> SolveSummary:
     """Refine the cameras and points of `problem` by Levenberg-Marquardt.
 
@@ -67,12 +68,14 @@ def solve(
     `snapshot_every` iterations. Timing starts here, setup (symbolic analysis) included.
     A solve is one LM run per precision phase (`solver.precision.phases`: two for
     float32-then-float64); iterations are numbered consecutively across phases and the
-    summary's `phases` records each one.
+    summary's `phases` records each one. The Jacobi scaling is fixed once, at the
+    problem's start, for all phases.
 
     `resume_from` (cameras, points of the problem's shapes, e.g. a checkpoint of an
-    interrupted solve) starts the first phase there, with the Jacobi scaling of the
-    problem's own start, so the run goes on as the interrupted one would have (given the
-    same trust-region radius in `options`).
+    interrupted solve) starts the solve there, with the Jacobi scaling of the problem's
+    own start, so the run goes on as the interrupted one would have (given the same
+    trust-region radius in `options`); `resume_precision`, the `precision` of the
+    checkpoint's IterationReport, skips the phases before that one.
 
     The solver works on the points renumbered for locality (`solver.ordering`); points in
     and out (`resume_from`, snapshots, the summary) are in the problem's numbering.
@@ -89,11 +92,26 @@ def solve(
             resume_from = (resume_from[0], order.points_from_file(resume_from[1]))
     run = _PhasedRun(problem, options, callback, snapshot_every, snapshot_callback, start,
                      resume_from, order)
-    for index, phase in enumerate(phases(options)):
+    plan = phases(options)
+    first = _phase_index(plan, resume_precision, options) if resume_from is not None else 0
+    if first and options.jacobi_scaling:
+        run.scale = run.start_scaling(plan[0])
+    for index, phase in enumerate(plan[first:]):
         if index > 0 and not run.should_continue():
             break
         run.run_phase(phase)
     return run.summary()
+
+
+def _phase_index(plan: list[Phase], precision: str | None, options: SolverOptions) -> int:
+    """Where in `plan` a run resumed in the phase named `precision` starts."""
+    names = [phase.precision for phase in plan]
+    if precision is None:
+        return 0
+    if precision not in names:
+        raise ValueError(f"resume_precision {precision!r} is not a phase of precision "
+                         f"{options.precision!r} (its phases: {', '.join(names)})")
+    return names.index(precision)
 
 
 # A phase that ended this way ends the whole solve.
@@ -123,6 +141,7 @@ class _PhasedRun:
         self.radius = options.initial_trust_region_radius
         self.evaluator: BundleAdjustmentEvaluator | None = None
         self.step_solver = None
+        self.scale: np.ndarray | None = None
 
     @property
     def iterations(self) -> int:
@@ -132,6 +151,12 @@ class _PhasedRun:
         last = self.results[-1]
         return (last.status not in _FINAL_STATUSES
                 and self.iterations < self.options.max_iterations)
+
+    def start_scaling(self, phase: Phase) -> np.ndarray:
+        """The Jacobi scaling `phase`, run first, fixes at the problem's start."""
+        evaluator = make_evaluator(self.problem, phase.options,
+                                   jacobian_block_dtype(phase, self.problem.num_cameras))
+        return jacobi_scaling_at(evaluator, evaluator.x0())
 
     def run_phase(self, phase: Phase) -> None:
         """One LM run, continuing from the previous phase's solution and radius."""
@@ -147,10 +172,10 @@ class _PhasedRun:
         tracked = _SnapshotEvaluator(evaluator)
         step_solver = make_phase_step_solver(phase, evaluator)
         x0 = evaluator.x0() if self.x is None else self.x.astype(evaluator.dtype)
-        scale_at = None
         if not self.results and self.resume_from is not None:
-            scale_at, x0 = x0, np.concatenate(
-                [np.ravel(a) for a in self.resume_from]).astype(evaluator.dtype)
+            if self.scale is None and options.jacobi_scaling:
+                self.scale = jacobi_scaling_at(evaluator, x0)
+            x0 = np.concatenate([np.ravel(a) for a in self.resume_from]).astype(evaluator.dtype)
         if not self.results:
             self.preprocessing = time.perf_counter() - self.start
 
@@ -158,8 +183,8 @@ class _PhasedRun:
             if offset and report.iteration == 0:
                 return None
             self.radius = report.trust_region_radius
-            if offset:
-                report = report.model_copy(update={"iteration": report.iteration + offset})
+            report = report.model_copy(update={"iteration": report.iteration + offset,
+                                               "precision": phase.precision})
             if (self.snapshot_callback and self.snapshot_every > 0
                     and report.iteration % self.snapshot_every == 0
                     and tracked.current is not None):
@@ -167,8 +192,9 @@ class _PhasedRun:
             return self.callback(report) if self.callback else None
 
         result = minimize(tracked, x0, step_solver, options, on_iteration,
-                          start_time=self.start, scale_at=scale_at)
+                          start_time=self.start, scale=self.scale)
         self.x, self.evaluator, self.step_solver = result.x, evaluator, step_solver
+        self.scale = result.scale
         self.results.append(result)
         self.records.append({
             "precision": phase.precision, "linear_solver": step_solver.name,

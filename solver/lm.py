@@ -58,6 +58,8 @@ class MinimizerResult:
     linear_solver_time_s: float
     initial_gradient_max_norm: float
     final_gradient_max_norm: float
+    # The Jacobi column scaling the run used (None without jacobi_scaling).
+    scale: np.ndarray | None = None
 
 
 @dataclass
@@ -117,7 +119,7 @@ class _Minimizer:
 
     def __init__(self, evaluator: Evaluator, x0: np.ndarray, step_solver: StepSolver,
                  options: SolverOptions, callback: IterationCallback | None,
-                 start_time: float, scale_at: np.ndarray | None = None) -> None:
+                 start_time: float, scale: np.ndarray | None = None) -> None:
         self.evaluator = evaluator
         self.step_solver = step_solver
         self.options = options
@@ -130,9 +132,8 @@ class _Minimizer:
         self.x_norm = _norm(self.x)
         self.strategy = _LMStrategy(options)
         self.scale: np.ndarray | None = None
-        if scale_at is not None and options.jacobi_scaling:
-            _, _, jacobian = evaluator.linearize(np.asarray(scale_at, dtype=self.dtype))
-            self.scale = jacobi_scale(jacobian.column_norms_sq(), self.dtype)
+        if scale is not None and options.jacobi_scaling:
+            self.scale = np.asarray(scale, dtype=self.dtype)
         self.iteration = 0
         self.successful = 0
         self.invalid_streak = 0
@@ -371,7 +372,7 @@ class _Minimizer:
             residual_time_s=self.totals["residual"], jacobian_time_s=self.totals["jacobian"],
             linear_solver_time_s=self.totals["linear"],
             initial_gradient_max_norm=self.initial_gradient_max_norm,
-            final_gradient_max_norm=lin.gradient_max_norm)
+            final_gradient_max_norm=lin.gradient_max_norm, scale=self.scale)
 
 
 def _dot(a: np.ndarray, b: np.ndarray) -> float:
@@ -388,6 +389,13 @@ def _norm(a: np.ndarray) -> float:
     return math.sqrt(_dot(a, a))
 
 
+def jacobi_scaling_at(evaluator: Evaluator, x: np.ndarray) -> np.ndarray:
+    """The Jacobi scaling `minimize` would fix at x: a resumed run passes its start's."""
+    dtype = np.dtype(evaluator.dtype)
+    _, _, jacobian = evaluator.linearize(np.asarray(x, dtype=dtype))
+    return jacobi_scale(jacobian.column_norms_sq(), dtype)
+
+
 def minimize(
     evaluator: Evaluator,
     x0: np.ndarray,
@@ -395,15 +403,16 @@ def minimize(
     options: SolverOptions,
     callback: IterationCallback | None = None,
     start_time: float | None = None,
-    scale_at: np.ndarray | None = None,
+    scale: np.ndarray | None = None,
 ) -> MinimizerResult:
     """Minimize 0.5*|r(x)|^2 by Levenberg-Marquardt from x0 (copied, cast to evaluator.dtype).
 
     `callback` receives one IterationReport per iteration, iteration 0 being the initial
     state; returning False stops with status `cancelled`. `start_time` (a
     `time.perf_counter()` value) is where wall times count from, the call's start by default.
-    `scale_at`: the point whose Jacobian fixes the Jacobi scaling (x0 by default), so that
-    a run resumed from a checkpoint scales as the interrupted one did.
+    `scale`: the Jacobi scaling (cast to the evaluator's type; by default fixed at the
+    first linearization, at x0), so that a later precision phase or a run resumed from a
+    checkpoint scales as the solve's start did; the result carries the one used.
     """
     start = time.perf_counter() if start_time is None else start_time
-    return _Minimizer(evaluator, x0, step_solver, options, callback, start, scale_at).run()
+    return _Minimizer(evaluator, x0, step_solver, options, callback, start, scale).run()

@@ -44,6 +44,9 @@ class IterationReport(BaseModel):
     linear_solver_time_s: float
     iteration_time_s: float
     wall_time_s: float
+    precision: str | None = Field(
+        None, description="The precision phase the iteration ran in (float32, float64 or "
+        "mixed; float32-then-float64 reports float32, then float64).")
 
 
 class SolveSummary(BaseModel):

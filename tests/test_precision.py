@@ -98,6 +98,36 @@ def test_float32_then_float64_reports_both_phases():
                                                  rel=1e-13)
 
 
+@pytest.mark.parametrize("linear_solver", ["auto", "pcg"])
+def test_float32_then_float64_resumed_in_its_float64_phase_retraces_it(linear_solver):
+    """A checkpoint of the float64 phase resumes in that phase (`resume_precision`, from
+    the reports' `precision`), not with another float32 phase, and with the scaling the
+    solve fixed at its start it ends where the uninterrupted solve did."""
+    # A tighter function tolerance than the default gives the float64 phase accepted steps.
+    options = SolverOptions(precision="float32-then-float64", linear_solver=linear_solver,
+                            max_iterations=MAX_ITERATIONS, function_tolerance=1e-10)
+    reports, snapshots = [], {}
+    direct = solve(problem("trafalgar"), options, reports.append, snapshot_every=1,
+                   snapshot_callback=lambda i, c, p: snapshots.__setitem__(i, (c, p)))
+    first = direct.phases[0]["iterations"]
+    assert [r.precision for r in reports] == (
+        ["float32"] * (first + 1) + ["float64"] * (direct.iterations - first))
+    at = next(r for r in reports[first + 1:-1] if r.step_accepted)
+    rest = options.model_copy(update={"max_iterations": MAX_ITERATIONS - at.iteration,
+                                      "initial_trust_region_radius": at.trust_region_radius})
+    resumed_reports = []
+    resumed = solve(problem("trafalgar"), rest, resumed_reports.append,
+                    resume_from=snapshots[at.iteration], resume_precision="float64")
+    assert [p["precision"] for p in resumed.phases] == ["float64"]
+    assert {r.precision for r in resumed_reports} == {"float64"}
+    assert resumed.initial_cost == pytest.approx(at.cost, rel=1e-12)
+    assert resumed.final_cost == pytest.approx(direct.final_cost, rel=1e-10)
+    assert resumed.iterations == direct.iterations - at.iteration
+    with pytest.raises(ValueError, match="'mixed' is not a phase of precision"):
+        solve(problem("trafalgar"), rest, resume_from=snapshots[at.iteration],
+              resume_precision="mixed")
+
+
 def test_single_precision_runs_report_one_phase():
     summary, _ = run("trafalgar", "mixed", "pcg")
     assert [p["precision"] for p in summary.phases] == ["mixed"]

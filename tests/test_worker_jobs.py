@@ -98,6 +98,28 @@ def test_a_later_attempt_resumes_from_the_checkpoint(fake_stack):
     assert not store.redis.exists(store.keys.checkpoint(job_id))
 
 
+def test_a_checkpoint_of_the_float64_phase_resumes_in_that_phase(fake_stack):
+    from conftest import fixed_iterations
+
+    from worker.store import Checkpoint
+
+    store = fake_stack[0]
+    options = {**fixed_iterations(6), "precision": "float32-then-float64"}
+    job_id = submit_fake(fake_stack, DUBROVNIK.read_bytes(), **options)
+    store.update(job_id, attempts=1)
+    first = solve(read_bal(DUBROVNIK), SolverOptions(**{**options, "max_iterations": 3}))
+    store.save_checkpoint(job_id, Checkpoint(3, first.initial_cost, first.cameras,
+                                             first.points, 1e3, "float64"))
+    assert store.load_checkpoint(job_id).precision == "float64"
+    assert run(fake_stack, job_id) == "succeeded"
+    summary = store.get_job(job_id)["summary"]
+    assert [p["precision"] for p in summary["phases"]] == ["float64"]
+    assert summary["resumed_from_iteration"] == 3 and summary["iterations"] == 6
+    events = store.events(job_id)
+    assert [(e["iteration"], e["precision"]) for e in events] == [
+        (i, "float64") for i in range(3, 7)]
+
+
 def test_a_checkpoint_of_another_shape_is_ignored(fake_stack):
     import numpy as np
 
@@ -128,7 +150,7 @@ def test_running_jobs_store_checkpoints_every_checkpoint_s(fake_stack, monkeypat
     assert {c.iteration: c.radius for _, c in saved} == accepted
     assert {jid for jid, _ in saved} == {job_id}
     initial = store.get_job(job_id)["summary"]["initial_cost"]
-    assert all(c.initial_cost == initial for _, c in saved)
+    assert all(c.initial_cost == initial and c.precision == "float64" for _, c in saved)
     assert saved[-1][1].cameras.shape == (3, 9) and saved[-1][1].points.shape == (7, 3)
     off = settings.model_copy(update={"checkpoint_s": 0})
     saved.clear()

@@ -101,7 +101,7 @@ class JobRun:
         options = SolverOptions(**(record.get("options") or {}))
         problem = read_bal(self.store.input_bytes(self.job_id),
                            max_decompressed_bytes=self.settings.max_decompressed_bytes)
-        options, resume_from = self._resume(problem, options)
+        options, resume_from, resume_precision = self._resume(problem, options)
         options = within_budget(options, self.settings.job_timeout_s - self._elapsed())
         options = within_thread_cap(options, self.settings.max_threads_per_job)
         self.points_wanted = self.store.points_wanted(self.job_id)
@@ -110,7 +110,8 @@ class JobRun:
         # on the job's iteration numbers (a resumed run's do not start at 0).
         wanted = self.settings.snapshot_every > 0 or self.settings.checkpoint_s > 0
         summary = solve(problem, options, self._on_iteration, snapshot_every=int(wanted),
-                        snapshot_callback=self._on_snapshot, resume_from=resume_from)
+                        snapshot_callback=self._on_snapshot, resume_from=resume_from,
+                        resume_precision=resume_precision)
         fields: dict[str, Any] = {"summary": summary.record()}
         if self.offset:
             fields["summary"].update(resumed_from_iteration=self.offset,
@@ -122,22 +123,23 @@ class JobRun:
             return "failed", {**fields, "error": f"the solver failed: {summary.message}"}
         return "succeeded", {**fields, "cameras": summary.cameras, "points": summary.points}
 
-    def _resume(self, problem: Any, options: Any) -> tuple[Any, tuple | None]:
+    def _resume(self, problem: Any, options: Any) -> tuple[Any, tuple | None, str | None]:
         """From the last checkpoint of an earlier attempt, if there is one that fits: the
-        options with the iterations left and the checkpoint's trust-region radius, and its
+        options with the iterations left and the checkpoint's trust-region radius, its
         cameras and points to resume from (`solve`'s `resume_from`: the Jacobi scaling
-        stays the problem's start's, so the run goes on as the interrupted one)."""
+        stays the problem's start's, so the run goes on as the interrupted one) and the
+        precision phase it was in."""
         checkpoint = self.store.load_checkpoint(self.job_id) if self.attempt > 1 else None
         if (checkpoint is None or checkpoint.cameras.shape != problem.cameras.shape
                 or checkpoint.points.shape != problem.points.shape):
-            return options, None
+            return options, None, None
         self.offset, self.initial_cost = checkpoint.iteration, checkpoint.initial_cost
         log.info("job %s: attempt %d resumes from iteration %d", self.job_id, self.attempt,
                  self.offset)
         left = max(options.max_iterations - self.offset, 1)
         return (options.model_copy(update={"max_iterations": left,
                                            "initial_trust_region_radius": checkpoint.radius}),
-                (checkpoint.cameras, checkpoint.points))
+                (checkpoint.cameras, checkpoint.points), checkpoint.precision)
 
     def _on_iteration(self, report: Any) -> bool:
         """Publish one IterationReport (numbered from the job's first attempt); False stops
@@ -152,7 +154,8 @@ class JobRun:
                 and report.step_accepted):
             iteration, cameras, points = self.pending_checkpoint
             self.store.save_checkpoint(self.job_id, Checkpoint(
-                iteration, self.initial_cost, cameras, points, report.trust_region_radius))
+                iteration, self.initial_cost, cameras, points, report.trust_region_radius,
+                report.precision))
             self.last_checkpoint_s = self._elapsed()
         self.pending_checkpoint = None
         self.iterations = max(self.iterations, event["iteration"])

@@ -35,13 +35,15 @@ DURATION_BUCKETS = (0.1, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 300.0, 1800.0)
 class Checkpoint:
     """A running job's solution at `iteration` (numbered from the job's first attempt),
     with the cost the job started from and the LM trust-region radius there, so a later
-    attempt resumes where this one was and reports as one."""
+    attempt resumes where this one was and reports as one. `precision` is the precision
+    phase the iteration ran in (float32-then-float64 resumes in that phase)."""
 
     iteration: int
     initial_cost: float
     cameras: np.ndarray
     points: np.ndarray
     radius: float
+    precision: str | None = None
 
 
 def utc_now() -> str:
@@ -298,7 +300,7 @@ class JobStore:
     def save_checkpoint(self, job_id: str, checkpoint: Checkpoint) -> None:
         self.redis.hset(self.keys.checkpoint(job_id), mapping={
             "iteration": checkpoint.iteration, "initial_cost": repr(checkpoint.initial_cost),
-            "radius": repr(checkpoint.radius),
+            "radius": repr(checkpoint.radius), "precision": checkpoint.precision or "",
             **_encode_result(checkpoint.cameras, checkpoint.points)})
 
     def load_checkpoint(self, job_id: str) -> Checkpoint | None:
@@ -306,7 +308,8 @@ class JobStore:
         if not raw:
             return None
         return Checkpoint(int(raw[b"iteration"]), float(raw[b"initial_cost"]),
-                          *_decode_result(raw), float(raw[b"radius"]))
+                          *_decode_result(raw), float(raw[b"radius"]),
+                          raw.get(b"precision", b"").decode() or None)
 
     # -- results ------------------------------------------------------------------------
 
