@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import time
 from collections.abc import Callable
 from typing import Any
@@ -163,6 +164,10 @@ class _PhasedRun:
         t0 = time.perf_counter()
         options = phase.options
         offset = self.iterations
+        # The previous phase's evaluator and step solver (J, Zt, factorizations, device
+        # buffers) go before this phase builds its own, so the phases' peaks do not add.
+        self.evaluator = self.step_solver = None
+        gc.collect()
         if self.results:
             options = options.model_copy(update={
                 "max_iterations": self.options.max_iterations - offset,

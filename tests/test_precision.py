@@ -128,6 +128,33 @@ def test_float32_then_float64_resumed_in_its_float64_phase_retraces_it(linear_so
               resume_precision="mixed")
 
 
+def test_the_float32_phase_is_released_before_the_float64_phase_builds(monkeypatch):
+    """The phases' memory peaks do not add up: when the float64 phase makes its evaluator,
+    nothing holds the float32 phase's evaluator or step solver (J, Schur step, buffers)."""
+    import weakref
+
+    import solver.bundle
+
+    made, alive_at_build = [], []
+
+    def tracking(real):
+        def make(*args, **kwargs):
+            if real is real_evaluator:
+                alive_at_build.append([ref() is not None for ref in made])
+            made.append(weakref.ref(built := real(*args, **kwargs)))
+            return built
+        return make
+
+    real_evaluator = solver.bundle.make_evaluator
+    monkeypatch.setattr(solver.bundle, "make_evaluator", tracking(real_evaluator))
+    monkeypatch.setattr(solver.bundle, "make_phase_step_solver",
+                        tracking(solver.bundle.make_phase_step_solver))
+    summary = solve(problem("trafalgar"), SolverOptions(precision="float32-then-float64",
+                                                        linear_solver="pcg"))
+    assert [p["precision"] for p in summary.phases] == ["float32", "float64"]
+    assert alive_at_build == [[], [False, False]]
+
+
 def test_single_precision_runs_report_one_phase():
     summary, _ = run("trafalgar", "mixed", "pcg")
     assert [p["precision"] for p in summary.phases] == ["mixed"]
