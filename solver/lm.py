@@ -26,7 +26,7 @@ import numpy as np
 
 from .errors import LinearSolverError
 from .jacobian import Jacobian
-from .linear.base import StepResult, StepSolver
+from .linear.base import StepResult, StepSolver, dot64, model_terms, norm64
 from .options import SolverOptions
 from .problem import Evaluator
 from .report import IterationReport, Status
@@ -129,7 +129,7 @@ class _Minimizer:
         self.deadline = start_time + options.max_wall_time_s
         self.dtype = np.dtype(evaluator.dtype)
         self.x = np.array(x0, dtype=self.dtype).ravel()
-        self.x_norm = _norm(self.x)
+        self.x_norm = norm64(self.x)
         self.strategy = _LMStrategy(options)
         self.scale: np.ndarray | None = None
         if scale is not None and options.jacobi_scaling:
@@ -186,10 +186,8 @@ class _Minimizer:
         a, b = -math.inf, 0.0
         if result.success and result.step.shape == self.x.shape and np.all(
                 np.isfinite(result.step)):
-            jd = result.jacobian_step
-            if jd is None:
-                jd = lin.jacobian.matvec(result.step)
-            a, b = -_dot(jd, lin.residual), _dot(jd, jd)
+            a, b = result.model_terms or model_terms(lin.jacobian, result.step,
+                                                     lin.residual)
         self.totals["linear"] += time.perf_counter() - t
         return result, a, b
 
@@ -200,7 +198,7 @@ class _Minimizer:
         Returns the first shortened candidate with sufficient decrease (or None) and the
         number of shortened steps tried.
         """
-        slope = _dot(lin.gradient, delta)
+        slope = dot64(lin.gradient, delta)
         if not slope < 0.0:
             return None, 0
         alpha = 1.0
@@ -212,7 +210,7 @@ class _Minimizer:
                 model = alpha * model_a - 0.5 * alpha * alpha * model_b
                 change = lin.cost - c
                 rho = change / model if model > 0 else 0.0
-                return _Candidate(x_try, c, alpha * _norm(delta), change,
+                return _Candidate(x_try, c, alpha * norm64(delta), change,
                                   rho, n), n
         return None, self.options.max_backtracking_steps
 
@@ -330,7 +328,7 @@ class _Minimizer:
                                  cand.rho, False, iters)
             return lin, self.finalize(report, lin, False)
         self.x = cand.x
-        self.x_norm = _norm(self.x)
+        self.x_norm = norm64(self.x)
         new_lin = self.linearize(self.x)
         self.successful += 1
         self.strategy.accepted(cand.rho, cand.backtracks)
@@ -347,7 +345,7 @@ class _Minimizer:
         c = self.cost(x_new)
         change = lin.cost - c if math.isfinite(c) else -_HUGE
         rho = max(change / model_change, -_HUGE)
-        return _Candidate(x_new, c, _norm(delta), change, rho)
+        return _Candidate(x_new, c, norm64(delta), change, rho)
 
     def stop_on_candidate(self, lin: _Linearization, cand: _Candidate, t_start: float,
                           totals0: dict[str, float], iters: int,
@@ -375,18 +373,6 @@ class _Minimizer:
             final_gradient_max_norm=lin.gradient_max_norm, scale=self.scale)
 
 
-def _dot(a: np.ndarray, b: np.ndarray) -> float:
-    """Inner product accumulated in float64 (costs are compared in double precision).
-
-    einsum rather than BLAS: a multithreaded OpenBLAS ddot on a busy 2-core machine was
-    measured at ~10 ms for 86 000 entries (waking its second thread), einsum at ~0.1 ms.
-    """
-    return float(np.einsum("i,i->", a, b, dtype=np.float64))
-
-
-def _norm(a: np.ndarray) -> float:
-    """Euclidean norm in float64, without BLAS (see `_dot`)."""
-    return math.sqrt(_dot(a, a))
 
 
 def jacobi_scaling_at(evaluator: Evaluator, x: np.ndarray) -> np.ndarray:

@@ -99,6 +99,39 @@ def test_device_jacobian_products_match_bajacobian(dtype, tol, loss, sigma):
 
 @needs_opencl
 @pytest.mark.parametrize(("dtype", "tol"), PRECISIONS)
+@pytest.mark.parametrize("attached", [True, False])
+def test_model_terms_and_defect_on_the_device_match_the_host(dtype, tol, attached):
+    """The LM model terms and the normal-equations defect kept on the device (J d and
+    r + J d never downloaded) against the host formulas on the same blocks, with the
+    linearization's attached residual and with a residual that must be uploaded."""
+    from solver.linear.base import model_terms
+    from solver.linear.mixed_pcg import normal_equations_defect
+
+    evaluator = device_evaluator(dtype, "huber", 2.5)
+    _, residual, jacobian = evaluator.linearize(evaluator.x0())
+    if not attached:
+        residual = residual * 0.5
+        assert jacobian.residual_buffer(residual) is None
+    host = host_copy(jacobian)
+    rng = np.random.default_rng(1)
+    step = rng.standard_normal(host.shape[1]).astype(dtype)
+    d2 = rng.random(host.shape[1]).astype(dtype)
+    r64, d64 = residual.astype(np.float64), step.astype(np.float64)
+    jd = host.matvec(d64)
+    want_terms = (-(jd @ r64), jd @ jd)
+    want_defect = -host.rmatvec(r64 + jd) - d2 * d64
+    got_terms = model_terms(jacobian, step, residual)
+    defect, terms = normal_equations_defect(jacobian, residual, d2, step)
+    assert got_terms == pytest.approx(want_terms, rel=tol)
+    assert terms == pytest.approx(want_terms, rel=tol)
+    assert rel(defect, want_defect) <= tol
+    # The host path (a BAJacobian has neither method) gives the same numbers.
+    assert normal_equations_defect(host, r64, d2.astype(np.float64), d64)[1] == pytest.approx(
+        want_terms, rel=1e-12)
+
+
+@needs_opencl
+@pytest.mark.parametrize(("dtype", "tol"), PRECISIONS)
 @pytest.mark.parametrize("loss", ["trivial", "huber"])
 def test_linearization_residual_stays_on_the_device(dtype, tol, loss):
     """linearize attaches its residual's device copy (the corrected one with a robust loss)
@@ -273,7 +306,10 @@ def test_mixed_step_from_a_device_jacobian_matches_the_host_one(eta):
     d = on_device.step
     defect = host.rmatvec(host.matvec(d) + residual) + diagonal**2 * d
     assert np.linalg.norm(defect) <= 1.01 * eta * b_norm
-    assert rel(on_device.jacobian_step, host.matvec(d)) <= 1e-12
+    jd = host.matvec(d)
+    a, b = on_device.model_terms
+    assert a == pytest.approx(-jd @ residual, rel=1e-12)
+    assert b == pytest.approx(jd @ jd, rel=1e-12)
     if eta == 0.1:
         from_host = solver.solve(host, residual, diagonal, eta)
         assert on_device.iterations == from_host.iterations

@@ -21,6 +21,8 @@ from ..jacobian import CAMERA_SIZE, POINT_SIZE, BAJacobian, ObservationGrouping
 from .opencl import DeviceContext, _cl
 
 LOCAL_SIZE = 64
+# Work-groups of the model-term reduction (the host sums their partial sums).
+REDUCTION_GROUPS = 64
 
 JACOBIAN_SOURCE = r"""
 /* Per observation: y_k = Jc_k x_c(k) + Jp_k x_p(k); x holds the points from offset on. */
@@ -40,6 +42,38 @@ __kernel void jacobian_matvec(
         for (int j = 0; j < 9; ++j) acc += a[j] * xc[j];
         for (int j = 0; j < 3; ++j) acc += b[j] * xp[j];
         y[2 * (long)k + i] = acc;
+    }
+}
+
+/* The LM model terms of y = J d over n rows: per work-group partial sums of y.r and y.y
+   (acc_real), and s = r + y where s is not null (s may be r itself). */
+__kernel void model_partials(
+    const int n, __global const real *y, __global const real *r, __global real *s,
+    __global acc_real *partials, __local acc_real *scratch)
+{
+    int lid = get_local_id(0), size = get_local_size(0);
+    acc_real a = 0, b = 0;
+    int lo, hi, stride;
+    item_range(0, n, get_global_id(0), get_global_size(0), &lo, &hi, &stride);
+    for (int i = lo; i < hi; i += stride) {
+        real yi = y[i], ri = r[i];
+        a += (acc_real)yi * ri;
+        b += (acc_real)yi * yi;
+        if (s) s[i] = ri + yi;
+    }
+    scratch[2 * lid] = a;
+    scratch[2 * lid + 1] = b;
+    barrier(CLK_LOCAL_MEM_FENCE);
+    for (int step = size / 2; step > 0; step /= 2) {
+        if (lid < step) {
+            scratch[2 * lid] += scratch[2 * (lid + step)];
+            scratch[2 * lid + 1] += scratch[2 * (lid + step) + 1];
+        }
+        barrier(CLK_LOCAL_MEM_FENCE);
+    }
+    if (lid == 0) {
+        partials[2 * get_group_id(0)] = scratch[0];
+        partials[2 * get_group_id(0) + 1] = scratch[1];
     }
 }
 
@@ -248,7 +282,7 @@ class DeviceJacobian:
         # Own kernel objects: their arguments are per instance, so Jacobians never share them.
         self.kernels = {name: cl.Kernel(program, name) for name in (
             "jacobian_matvec", "camera_reduce", "point_reduce", "scale_blocks",
-            "correct_blocks")}
+            "correct_blocks", "model_partials")}
         self.jc = layout.allocate(18 * nobs, self.block_dtype)
         self.jp = layout.allocate(6 * nobs, self.block_dtype)
         self.rows = layout.allocate(2 * nobs, self.dtype)
@@ -261,6 +295,9 @@ class DeviceJacobian:
         self._coefficients: tuple[Any, Any] | None = None
         # (host residual, device buffer holding it): see `attach_residual`.
         self._residual: tuple[np.ndarray, Any] | None = None
+        # A 2 nobs buffer for r + J d and an uploaded residual; the model partial sums.
+        self._spare: Any | None = None
+        self._partials: Any | None = None
 
     # -- transfers --------------------------------------------------------------------------
 
@@ -305,14 +342,58 @@ class DeviceJacobian:
 
     # -- the Jacobian protocol --------------------------------------------------------------
 
-    def matvec(self, x: np.ndarray) -> np.ndarray:
-        """J @ x."""
+    def _matvec_on_device(self, x: np.ndarray) -> None:
+        """rows <- J @ x, left on the device."""
         self._write(self.columns, x, self.shape[1], "x")
         ix = self.layout.index
         self._per_observation("jacobian_matvec", ix["obs_camera"], ix["obs_point"], self.jc,
                               self.jp, self.columns, np.int32(self.num_camera_params),
                               self.rows)
+
+    def matvec(self, x: np.ndarray) -> np.ndarray:
+        """J @ x."""
+        self._matvec_on_device(x)
         return self._read(self.rows, (self.shape[0],))
+
+    def _residual_on_device(self, residual: np.ndarray) -> Any:
+        """The attached buffer of `residual`, or the spare buffer with it uploaded."""
+        buffer = self.residual_buffer(residual)
+        if buffer is not None:
+            return buffer
+        if self._spare is None:
+            self._spare = self.layout.allocate(self.shape[0], self.dtype)
+        self._write(self._spare, residual, self.shape[0], "r")
+        return self._spare
+
+    def _model(self, r: Any, shifted: Any | None) -> tuple[float, float]:
+        """(-y.r, y.y) for y = rows on the device, r a device buffer; shifted <- r + y."""
+        cl, groups = _cl(), REDUCTION_GROUPS
+        acc = np.dtype(np.float64 if self.ctx.fp64 else self.dtype)  # acc_real
+        if self._partials is None:
+            self._partials = self.layout.allocate(2 * groups, acc)
+        scratch = cl.LocalMemory(2 * self.group * acc.itemsize)
+        self.kernels["model_partials"](
+            self.queue, (groups * self.group,), (self.group,), np.int32(self.shape[0]),
+            self.rows, r, shifted, self._partials, scratch)
+        sums = self.layout.read(self._partials, (groups, 2), acc).sum(axis=0, dtype=np.float64)
+        return -float(sums[0]), float(sums[1])
+
+    def model_terms(self, step: np.ndarray, residual: np.ndarray) -> tuple[float, float]:
+        """(-(J step).r, |J step|^2), the LM model's terms, with J step kept on the device
+        (two scalars cross instead of 2 nobs values)."""
+        self._matvec_on_device(step)
+        return self._model(self._residual_on_device(residual), None)
+
+    def normal_equations_defect(self, residual: np.ndarray, d2: np.ndarray,
+                                step: np.ndarray) -> tuple[np.ndarray, tuple[float, float]]:
+        """(-J^T r - (J^T J + D^2) step, model terms), as
+        `mixed_pcg.normal_equations_defect`, with J step and r + J step on the device."""
+        self._matvec_on_device(step)
+        r = self._residual_on_device(residual)
+        if self._spare is None:
+            self._spare = self.layout.allocate(self.shape[0], self.dtype)
+        terms = self._model(r, self._spare)
+        return -self._reduce(self._spare) - d2 * step, terms
 
     def _reduce(self, r: Any) -> np.ndarray:
         """J^T r (r a device buffer) or, with r None, diag(J^T J), as a host vector."""

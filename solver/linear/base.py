@@ -10,6 +10,7 @@ LM model monotonically, so each is a usable step); the others ignore it.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import Protocol
@@ -27,9 +28,32 @@ class StepResult:
     iterations: int = 1
     success: bool = True
     message: str = ""
-    # J @ step when the solver computed it anyway (the mixed-precision check does): the
-    # LM driver then skips its own product for the model decrease.
-    jacobian_step: np.ndarray | None = None
+    # (-(J step).r, |J step|^2) when the solver computed them anyway (the mixed-precision
+    # check does): the LM driver then skips its own product for the model decrease.
+    model_terms: tuple[float, float] | None = None
+
+
+def dot64(a: np.ndarray, b: np.ndarray) -> float:
+    """a.b accumulated in float64, without BLAS: a multithreaded OpenBLAS ddot wakes its
+    second thread past ~10 000 entries, which on a busy 2-core machine was measured at
+    ~10 ms a call for 86 000 entries (einsum: ~0.1 ms)."""
+    return float(np.einsum("i,i->", a, b, dtype=np.float64))
+
+
+def norm64(a: np.ndarray) -> float:
+    """Euclidean norm in float64, without BLAS (see `dot64`)."""
+    return math.sqrt(dot64(a, a))
+
+
+def model_terms(jacobian: Jacobian, step: np.ndarray, residual: np.ndarray
+                ) -> tuple[float, float]:
+    """(-(J step).r, |J step|^2), the LM model's terms: by the Jacobian's own
+    `model_terms` when it has one (a device Jacobian keeps J step on the device)."""
+    own = getattr(jacobian, "model_terms", None)
+    if own is not None:
+        return own(step, residual)
+    jd = jacobian.matvec(step)
+    return -dot64(jd, residual), dot64(jd, jd)
 
 
 def past(deadline: float | None) -> bool:

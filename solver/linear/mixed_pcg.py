@@ -22,22 +22,28 @@ import numpy as np
 
 from ..jacobian import BAJacobian, Jacobian
 from ..options import SolverOptions
-from .base import StepResult, past
+from .base import StepResult, dot64, past
 from .blas import single_threaded_blas
 from .pcg import ImplicitSchurPCGSolver
 from .schur import CAMERA_SIZE, POINT_SIZE, ImplicitSchurOperator, SchurStep
 
 
-def normal_equations_defect(jacobian: BAJacobian, residual: np.ndarray, d2: np.ndarray,
-                            step: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(-J^T r - (J^T J + D^2) step, J step), in the Jacobian's precision (float64 here).
+def normal_equations_defect(jacobian: Jacobian, residual: np.ndarray, d2: np.ndarray,
+                            step: np.ndarray) -> tuple[np.ndarray, tuple[float, float]]:
+    """(-J^T r - (J^T J + D^2) step, the LM model terms of step: -(J step).r and
+    |J step|^2), in the Jacobian's precision (float64 here); a device Jacobian computes
+    them with J step and r + J step kept on the device (its own method).
 
     Written -J^T (r + J step) - D^2 step: one product with J and one with J^T (a fused
     single pass over the blocks measured no faster: the per-observation einsums, not the
     memory traffic, take most of the ~120 ms on 10^6 observations).
     """
+    own = getattr(jacobian, "normal_equations_defect", None)
+    if own is not None:
+        return own(residual, d2, step)
     jd = jacobian.matvec(step)
-    return -jacobian.rmatvec(residual + jd) - d2 * step, jd
+    return (-jacobian.rmatvec(residual + jd) - d2 * step,
+            (-dot64(jd, residual), dot64(jd, jd)))
 
 
 Correction = Callable[[np.ndarray, float, int], tuple[np.ndarray | None, int, str]]
@@ -62,7 +68,7 @@ def refine_in_float64(jacobian: Jacobian, residual: np.ndarray, diagonal: np.nda
     d2 = np.square(np.asarray(diagonal, np.float64))
     refinements = 0
     while True:
-        defect, jd = normal_equations_defect(jacobian, r64, d2, step)
+        defect, terms = normal_equations_defect(jacobian, r64, d2, step)
         defect_norm = float(np.linalg.norm(defect))
         relative = defect_norm / b_norm if b_norm > 0 else 0.0
         spent = iterations >= budget
@@ -81,7 +87,7 @@ def refine_in_float64(jacobian: Jacobian, residual: np.ndarray, diagonal: np.nda
         "stopped at the solve's time limit" if past(deadline) else
         f"stopped at {iterations} CG iterations (the cap)" if spent else
         f"stopped after {refinements} refinements")
-    return StepResult(step, iterations=iterations, jacobian_step=jd, message=(
+    return StepResult(step, iterations=iterations, model_terms=terms, message=(
         f"{state}: float64 relative residual {relative:.3g} "
         f"({refinements} float32 corrections)")), relative, refinements
 

@@ -9,7 +9,6 @@ min_linear_iterations), or max_linear_iterations.
 
 from __future__ import annotations
 
-import math
 import time
 
 import numpy as np
@@ -17,7 +16,7 @@ import numpy as np
 from ..jacobian import BAJacobian
 from ..options import SolverOptions
 from ..parallel import resolve_threads
-from .base import StepResult, past, time_limit_message
+from .base import StepResult, dot64, norm64, past, time_limit_message
 from .blas import single_threaded_blas
 from .schur import CAMERA_SIZE, ImplicitSchurOperator, SchurStep, SchurStructure
 
@@ -35,15 +34,6 @@ def block_jacobi_inverse(blocks: np.ndarray) -> np.ndarray | None:
     return inverse if np.all(np.isfinite(inverse)) else None
 
 
-def _dot(a: np.ndarray, b: np.ndarray) -> float:
-    """a.b in float64 without BLAS: a threaded OpenBLAS ddot wakes its second thread for
-    vectors past ~10 000 entries, which on a busy 2-core machine costs milliseconds per call
-    (three calls per CG iteration)."""
-    return float(np.einsum("i,i->", a, b, dtype=np.float64))
-
-
-def _norm(a: np.ndarray) -> float:
-    return math.sqrt(_dot(a, a))
 
 
 class ImplicitSchurPCGSolver:
@@ -120,7 +110,7 @@ class ImplicitSchurPCGSolver:
                  preconditioner: np.ndarray, eta: float, deadline: float | None, cap: int
                  ) -> tuple[np.ndarray | None, int, str]:
         x = np.zeros_like(b)
-        b_norm = _norm(b)
+        b_norm = norm64(b)
         self.relative_residual = 0.0
         if b_norm == 0.0:
             return x, 0, "zero right-hand side"
@@ -128,23 +118,23 @@ class ImplicitSchurPCGSolver:
         r = b.copy()
         z = self._precondition(preconditioner, r)
         p = z.copy()
-        rz = _dot(r, z)
+        rz = dot64(r, z)
         for iteration in range(1, cap + 1):
             q = operator.matvec(p)
-            pq = _dot(p, q)
+            pq = dot64(p, q)
             if not pq > 0 or not np.isfinite(pq):
                 return None, iteration, "S is not positive definite (p^T S p <= 0 in CG)"
             alpha = rz / pq
             x += alpha * p
             r -= alpha * q
-            r_norm = _norm(r)
+            r_norm = norm64(r)
             self.relative_residual = r_norm / b_norm
             if r_norm <= tolerance and iteration >= self.options.min_linear_iterations:
                 return x, iteration, f"converged: relative residual {r_norm / b_norm:.3g}"
             if past(deadline):
                 return x, iteration, time_limit_message(iteration, self.relative_residual)
             z = self._precondition(preconditioner, r)
-            rz_new = _dot(r, z)
+            rz_new = dot64(r, z)
             p *= rz_new / rz
             p += z
             rz = rz_new
