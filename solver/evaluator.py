@@ -49,10 +49,8 @@ class BundleAdjustmentEvaluator:
             check_indices(problem.camera_index, self.num_cameras, "camera"))
         self.point_index = np.ascontiguousarray(
             check_indices(problem.point_index, self.num_points, "point"))
-        threads = resolve_threads(options.num_threads)
-        self._grouping = ObservationGrouping(
-            self.camera_index, self.point_index, self.num_cameras, self.num_points,
-            threads=threads)
+        self.threads = threads = resolve_threads(options.num_threads)
+        self._grouping: ObservationGrouping | None = None
         self.observations = np.ascontiguousarray(problem.observations, dtype=self.dtype)
         self.inv_sigma = self._inverse_sigma(problem, options)
         nobs, dtype = self.num_observations, self.dtype
@@ -61,6 +59,16 @@ class BundleAdjustmentEvaluator:
         self._residual = np.empty((nobs, 2), dtype=dtype)
         self._camera_blocks = np.empty((nobs, 2, CAMERA_SIZE), dtype=dtype)
         self._point_blocks = np.empty((nobs, 2, POINT_SIZE), dtype=dtype)
+
+    @property
+    def grouping(self) -> ObservationGrouping:
+        """The chunked camera and point sums of the host Jacobians, built on first use (an
+        OpenCL evaluator never needs them)."""
+        if self._grouping is None:
+            self._grouping = ObservationGrouping(
+                self.camera_index, self.point_index, self.num_cameras, self.num_points,
+                threads=self.threads)
+        return self._grouping
 
     def _inverse_sigma(self, problem: Any, options: SolverOptions) -> np.ndarray | None:
         """Per-observation 1/sigma, or None when every sigma is 1 (no whitening needed)."""
@@ -136,7 +144,7 @@ class BundleAdjustmentEvaluator:
             _, rho1, rho2 = self.loss.evaluate(s)
             correct(r, (jc, jp), s, rho1, rho2)
         jacobian = BAJacobian(jc, jp, self.camera_index, self.point_index,
-                              self.num_cameras, self.num_points, self._grouping)
+                              self.num_cameras, self.num_points, self.grouping)
         return cost, r.reshape(-1), jacobian
 
     def statistics(self, x: np.ndarray) -> dict[str, float | int]:
