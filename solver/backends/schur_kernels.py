@@ -305,7 +305,10 @@ __kernel void invert_blocks(
 
 /* Per point: w_p = sum_k Zt_k x_c(k) = L_p^-1 (W^T x)_p, over the positions t of the point
    ordering: Zt at zt_slot[t] of the camera-major zt, or at t of a point-major copy
-   (zt_slot null). */
+   (zt_slot null). The products accumulate elementwise (27 sums, the 9-term dot products
+   formed once at the end): a compiler vectorizes that over the camera parameters, where
+   three running dot products compiled to scalar code on PoCL (float32 point_product in a
+   3000x600000 solve: 5.8 -> 3.8-4.2 s for 129 calls; float64 unchanged). */
 __kernel void point_product(
     const int num_points, __global const int *point_ptr, __global const int *point_camera,
     __global const int *zt_slot, __global const real *zt, __global const real *x,
@@ -313,19 +316,19 @@ __kernel void point_product(
 {
     int p = get_global_id(0);
     if (p >= num_points) return;
-    real a0 = 0, a1 = 0, a2 = 0;
+    real acc[27];
+    for (int e = 0; e < 27; ++e) acc[e] = 0;
     for (int t = point_ptr[p]; t < point_ptr[p + 1]; ++t) {
         __global const real *z = zt + 27 * (long)(zt_slot ? zt_slot[t] : t);
         __global const real *xc = x + CS * (long)point_camera[t];
-        for (int j = 0; j < CS; ++j) {
-            a0 += z[j] * xc[j];
-            a1 += z[CS + j] * xc[j];
-            a2 += z[2 * CS + j] * xc[j];
-        }
+        for (int i = 0; i < PS; ++i)
+            for (int j = 0; j < CS; ++j) acc[CS * i + j] += z[CS * i + j] * xc[j];
     }
-    w[3 * (long)p] = a0;
-    w[3 * (long)p + 1] = a1;
-    w[3 * (long)p + 2] = a2;
+    for (int i = 0; i < PS; ++i) {
+        real s = 0;
+        for (int j = 0; j < CS; ++j) s += acc[CS * i + j];
+        w[3 * (long)p + i] = s;
+    }
 }
 
 /* One work-group per camera: y = (U + D^2) x - sum_k Zt_k^T w_p(k), Zt camera-major, and
