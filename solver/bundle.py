@@ -91,12 +91,10 @@ def solve(
         problem = order.apply(problem)
         if resume_from is not None:
             resume_from = (resume_from[0], order.points_from_file(resume_from[1]))
-    run = _PhasedRun(problem, options, callback, snapshot_every, snapshot_callback, start,
-                     resume_from, order)
     plan = phases(options)
     first = _phase_index(plan, resume_precision, options) if resume_from is not None else 0
-    if first and options.jacobi_scaling:
-        run.scale = run.start_scaling(plan[0])
+    run = _PhasedRun(problem, options, callback, snapshot_every, snapshot_callback, start,
+                     resume_from, order, plan[0])
     for index, phase in enumerate(plan[first:]):
         if index > 0 and not run.should_continue():
             break
@@ -126,8 +124,10 @@ class _PhasedRun:
                  callback: IterationCallback | None, snapshot_every: int,
                  snapshot_callback: SnapshotCallback | None, start: float,
                  resume_from: tuple[np.ndarray, np.ndarray] | None = None,
-                 order: PointOrder | None = None) -> None:
+                 order: PointOrder | None = None, first_phase: Phase | None = None) -> None:
         self.problem = problem
+        # The solve's first phase, whose start fixes the Jacobi scaling of every phase.
+        self.first_phase = first_phase
         self.order = order
         self.resume_from = resume_from
         self.options = options
@@ -153,10 +153,13 @@ class _PhasedRun:
         return (last.status not in _FINAL_STATUSES
                 and self.iterations < self.options.max_iterations)
 
-    def start_scaling(self, phase: Phase) -> np.ndarray:
-        """The Jacobi scaling `phase`, run first, fixes at the problem's start."""
-        evaluator = make_evaluator(self.problem, phase.options,
-                                   jacobian_block_dtype(phase, self.problem.num_cameras))
+    def start_scaling(self, phase: Phase, evaluator: BundleAdjustmentEvaluator) -> np.ndarray:
+        """The Jacobi scaling the solve's first phase fixes at the problem's start: by
+        `evaluator` when `phase` is that phase, else by an evaluator made for it."""
+        first = self.first_phase
+        if first is not None and first != phase:
+            evaluator = make_evaluator(self.problem, first.options,
+                                       jacobian_block_dtype(first, self.problem.num_cameras))
         return jacobi_scaling_at(evaluator, evaluator.x0())
 
     def run_phase(self, phase: Phase) -> None:
@@ -166,8 +169,9 @@ class _PhasedRun:
         offset = self.iterations
         # The previous phase's evaluator and step solver (J, Zt, factorizations, device
         # buffers) go before this phase builds its own, so the phases' peaks do not add.
-        self.evaluator = self.step_solver = None
-        gc.collect()
+        if self.evaluator is not None:
+            self.evaluator = self.step_solver = None
+            gc.collect()
         if self.results:
             options = options.model_copy(update={
                 "max_iterations": self.options.max_iterations - offset,
@@ -179,7 +183,7 @@ class _PhasedRun:
         x0 = evaluator.x0() if self.x is None else self.x.astype(evaluator.dtype)
         if not self.results and self.resume_from is not None:
             if self.scale is None and options.jacobi_scaling:
-                self.scale = jacobi_scaling_at(evaluator, x0)
+                self.scale = self.start_scaling(phase, evaluator)
             x0 = np.concatenate([np.ravel(a) for a in self.resume_from]).astype(evaluator.dtype)
         if not self.results:
             self.preprocessing = time.perf_counter() - self.start

@@ -373,8 +373,6 @@ class _Minimizer:
             final_gradient_max_norm=lin.gradient_max_norm, scale=self.scale)
 
 
-
-
 def jacobi_scaling_at(evaluator: Evaluator, x: np.ndarray) -> np.ndarray:
     """The Jacobi scaling `minimize` would fix at x: a resumed run passes its start's."""
     dtype = np.dtype(evaluator.dtype)

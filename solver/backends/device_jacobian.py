@@ -355,14 +355,18 @@ class DeviceJacobian:
         self._matvec_on_device(x)
         return self._read(self.rows, (self.shape[0],))
 
+    def _spare_rows(self) -> Any:
+        """The spare 2 nobs buffer (r + J d, or an uploaded residual), made on first use."""
+        if self._spare is None:
+            self._spare = self.layout.allocate(self.shape[0], self.dtype)
+        return self._spare
+
     def _residual_on_device(self, residual: np.ndarray) -> Any:
         """The attached buffer of `residual`, or the spare buffer with it uploaded."""
         buffer = self.residual_buffer(residual)
         if buffer is not None:
             return buffer
-        if self._spare is None:
-            self._spare = self.layout.allocate(self.shape[0], self.dtype)
-        self._write(self._spare, residual, self.shape[0], "r")
+        self._write(self._spare_rows(), residual, self.shape[0], "r")
         return self._spare
 
     def _model(self, r: Any, shifted: Any | None) -> tuple[float, float]:
@@ -390,10 +394,9 @@ class DeviceJacobian:
         `mixed_pcg.normal_equations_defect`, with J step and r + J step on the device."""
         self._matvec_on_device(step)
         r = self._residual_on_device(residual)
-        if self._spare is None:
-            self._spare = self.layout.allocate(self.shape[0], self.dtype)
-        terms = self._model(r, self._spare)
-        return -self._reduce(self._spare) - d2 * step, terms
+        shifted = self._spare_rows()
+        terms = self._model(r, shifted)
+        return -self._reduce(shifted) - d2 * step, terms
 
     def _reduce(self, r: Any) -> np.ndarray:
         """J^T r (r a device buffer) or, with r None, diag(J^T J), as a host vector."""

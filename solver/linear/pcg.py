@@ -34,8 +34,6 @@ def block_jacobi_inverse(blocks: np.ndarray) -> np.ndarray | None:
     return inverse if np.all(np.isfinite(inverse)) else None
 
 
-
-
 class ImplicitSchurPCGSolver:
     """Inexact LM steps by preconditioned CG on the implicit Schur complement."""
 
