@@ -1,10 +1,11 @@
 """CPU threads for the numpy loops of a step: disjoint ranges of cameras or chunks at once.
 
-numpy releases the GIL inside BLAS calls, `take`, einsum and ufunc loops, so Python
-threads running the same per-camera or per-chunk loop over disjoint ranges use several
-cores; what holds the GIL (scipy.sparse products, the loops' Python overhead) stays
-serial. On the 2-core machine a 5-iteration pcg solve of 10^6 observations became 1.50x
-faster in float64 and 1.38x in `mixed` (the `precision` block of docs/benchmarks.md).
+numpy releases the GIL inside BLAS calls, `take`, einsum and ufunc loops, and scipy
+inside its sparse products, so Python threads running the same per-camera or per-chunk
+loop over disjoint ranges use several cores; what holds the GIL (the loops' Python
+overhead, small arrays) stays serial. On the 2-core machine a 5-iteration pcg solve of
+10^6 observations became 1.50x faster in float64 and 1.38x in `mixed` (the `precision`
+block of docs/benchmarks.md).
 
 One pool per process, created on first use (and anew in a forked child: RQ's work horses
 fork); the caller's thread takes parts too, and does not wait for a pool thread that is late.

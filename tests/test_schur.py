@@ -402,6 +402,9 @@ def test_implicit_schur_products_match_the_dense_reduced_system(layout, threads,
     for c, block in enumerate(blocks):
         assert np.allclose(block, dense[9 * c:9 * c + 9, 9 * c:9 * c + 9], rtol=1e-12,
                            atol=1e-12)
+    # The pair lists are built only where a product layout needs them.
+    assert ("schur_pairs" in vars(structure)) == (layout == "BlockSparseZ" or duplicates)
+    assert ("camera_pairs" in vars(structure)) == (layout == "BlockSparseZ")
     # Zc y = sum over observations of Zt_k^T y[point k]: the transpose of Zp.
     y = np.random.default_rng(3).standard_normal(3 * jac.num_points)
     zp = step.zp.toarray()

@@ -17,6 +17,8 @@ S is stored as its lower block triangle (block (i, j) with i >= j), the half CHO
 
 from __future__ import annotations
 
+from functools import cached_property
+
 import numpy as np
 import scipy.sparse as sp
 
@@ -187,24 +189,13 @@ class SchurStructure:
         self.point_indptr = np.zeros(self.num_points + 1, dtype=np.int32)
         np.cumsum(np.bincount(self.point_index, minlength=self.num_points),
                   out=self.point_indptr[1:])
-        a, b = self._observation_pairs(pairs)
-        # Block (row i, column j), i >= j, keyed column-major: the CSC order of S's lower half.
-        keys = self.sorted_camera[b] * self.num_cameras + self.sorted_camera[a]
-        order = np.argsort(keys)
-        a, b, keys = a[order], b[order], keys[order]
-        del order
-        diag_keys = np.arange(self.num_cameras) * (self.num_cameras + 1)
-        unique = np.union1d(keys[np.r_[True, keys[1:] != keys[:-1]]], diag_keys)
-        self.block_rows = unique % self.num_cameras
-        self.block_cols = unique // self.num_cameras
-        self.num_blocks = len(unique)
-        self.diagonal_block = np.searchsorted(unique, diag_keys)
-        target = np.searchsorted(unique, keys)
-        del keys
-        self.schur_pairs = PairReducer(a, b, target, self.num_blocks, chunk)
-        del a, b, target
-        obs = np.arange(self.num_observations)
-        self.camera_pairs = PairReducer(obs, obs, self.camera_index, self.num_cameras, chunk)
+        self._chunk = chunk
+        if pairs:
+            self.schur_pairs = self._full_pattern(*self._observation_pairs(True))
+        else:  # the diagonal blocks alone; their pairs are built on first use
+            self.block_rows = self.block_cols = np.arange(self.num_cameras)
+            self.num_blocks = self.num_cameras
+            self.diagonal_block = np.arange(self.num_cameras)
         self.camera_major = np.argsort(self.sorted_camera, kind="stable")
         self.zp_columns = self.sorted_camera.astype(np.int32)
         self.zc_columns = self.sorted_point[self.camera_major].astype(np.int32)
@@ -223,6 +214,38 @@ class SchurStructure:
         chunk_ends = np.r_[0, [e for _, e, _, _ in self.observation_chunks]]
         self.chunk_parts = balanced_ranges(chunk_ends, self.threads)
         self._workspaces: dict[np.dtype, dict[str, object]] = {}
+
+    def _full_pattern(self, a: np.ndarray, b: np.ndarray) -> PairReducer:
+        """Set the stored blocks of S from every observation pair (a, b) and return their
+        `PairReducer`."""
+        # Block (row i, column j), i >= j, keyed column-major: the CSC order of S's lower half.
+        keys = self.sorted_camera[b] * self.num_cameras + self.sorted_camera[a]
+        order = np.argsort(keys)
+        a, b, keys = a[order], b[order], keys[order]
+        del order
+        diag_keys = np.arange(self.num_cameras) * (self.num_cameras + 1)
+        unique = np.union1d(keys[np.r_[True, keys[1:] != keys[:-1]]], diag_keys)
+        self.block_rows = unique % self.num_cameras
+        self.block_cols = unique // self.num_cameras
+        self.num_blocks = len(unique)
+        self.diagonal_block = np.searchsorted(unique, diag_keys)
+        return PairReducer(a, b, np.searchsorted(unique, keys), self.num_blocks, self._chunk)
+
+    @cached_property
+    def schur_pairs(self) -> PairReducer:
+        """The observation pairs summed into S's stored blocks (set at construction with
+        `pairs=True`; otherwise those of the diagonal blocks, built when first needed: `pcg`
+        on many observations per camera never needs them, and they took ~0.5 s to build at
+        3.6e6 observations)."""
+        a, b = self._observation_pairs(False)
+        return PairReducer(a, b, self.sorted_camera[a], self.num_cameras, self._chunk)
+
+    @cached_property
+    def camera_pairs(self) -> PairReducer:
+        """Each observation with itself, by camera: U's sums where cameras have few
+        observations (`SchurStep.camera_hessian`)."""
+        obs = np.arange(self.num_observations)
+        return PairReducer(obs, obs, self.camera_index, self.num_cameras, self._chunk)
 
     def _point_aligned_chunks(self, size: int) -> list[tuple[int, int, int, int]]:
         """(first obs, end obs, first point, end point) ranges of about `size` point-major
@@ -693,8 +716,12 @@ class CameraMajorZ:
                                               - st.camera_indptr[cameras])
         self.row_points = np.zeros(total, np.intp)
         self.row_points[padded] = self.points
-        self._point_sum = summation_matrix(self.points, st.num_points, dtype,
-                                           columns=padded, width=total)
+        point_sum = summation_matrix(self.points, st.num_points, dtype, columns=padded,
+                                     width=total)
+        # Point ranges of about equal observation counts, one product each (scipy's sparse
+        # products release the GIL: 27 -> 19 ms in float32 on two threads at 3.6e6 rows).
+        self._point_sums = [(a, b, point_sum[a:b]) for a, b in
+                            balanced_ranges(point_sum.indptr, st.threads)]
         # Pieces for `run_parts`: (group, first, end) camera slices and padded row ranges,
         # several per thread so that a late thread's share is taken by the others.
         pieces = PIECES_PER_THREAD * st.threads
@@ -762,8 +789,15 @@ class CameraMajorZ:
             np.matmul(xs[a + j0:a + j1, None, :], self._z[g][j0:j1],
                       out=self._row_groups[g][j0:j1])
 
+        out = np.empty((self.structure.num_points, POINT_SIZE), self.dtype)
+
+        def sums(_: int, part: tuple[int, int, sp.csr_matrix]) -> None:
+            a, b, matrix = part
+            out[a:b] = matrix @ self._rows
+
         run_parts(rows, self._pieces, self.structure.threads)
-        return (self._point_sum @ self._rows).ravel()
+        run_parts(sums, self._point_sums, self.structure.threads)
+        return out.ravel()
 
     def camera_sums(self, y: np.ndarray) -> np.ndarray:
         y3 = y.reshape(-1, POINT_SIZE)
