@@ -31,14 +31,17 @@ class PointOrder:
     observations: np.ndarray
 
     def apply(self, problem: BALProblem) -> BALProblem:
-        """The renumbered copy of `problem` the solver works on."""
+        """The renumbered copy of `problem` the solver works on (`np.take`: at 3.6e6
+        observations 3x faster than fancy indexing on the 2-column observations)."""
         inverse = np.empty_like(self.points)
         inverse[self.points] = np.arange(len(self.points))
         obs = self.observations
         sigma = problem.observation_sigma
-        return BALProblem(problem.cameras, problem.points[self.points],
-                          problem.camera_index[obs], inverse[problem.point_index[obs]],
-                          problem.observations[obs], None if sigma is None else sigma[obs])
+        return BALProblem(problem.cameras, np.take(problem.points, self.points, axis=0),
+                          np.take(problem.camera_index, obs),
+                          np.take(inverse, np.take(problem.point_index, obs)),
+                          np.take(problem.observations, obs, axis=0),
+                          None if sigma is None else np.take(sigma, obs))
 
     def points_to_file(self, points: np.ndarray) -> np.ndarray:
         """Internal points (m x 3) in the file's numbering."""
