@@ -52,7 +52,11 @@ def model_terms(jacobian: Jacobian, step: np.ndarray, residual: np.ndarray
     own = getattr(jacobian, "model_terms", None)
     if own is not None:
         return own(step, residual)
-    jd = jacobian.matvec(step)
+    return terms_of_product(jacobian.matvec(step), residual)
+
+
+def terms_of_product(jd: np.ndarray, residual: np.ndarray) -> tuple[float, float]:
+    """(-jd.r, |jd|^2): the LM model's terms from a computed J step."""
     return -dot64(jd, residual), dot64(jd, jd)
 
 

@@ -22,7 +22,7 @@ import numpy as np
 
 from ..jacobian import BAJacobian, Jacobian
 from ..options import SolverOptions
-from .base import StepResult, dot64, past
+from .base import StepResult, past, terms_of_product
 from .blas import single_threaded_blas
 from .pcg import ImplicitSchurPCGSolver
 from .schur import CAMERA_SIZE, POINT_SIZE, ImplicitSchurOperator, SchurStep
@@ -42,8 +42,7 @@ def normal_equations_defect(jacobian: Jacobian, residual: np.ndarray, d2: np.nda
     if own is not None:
         return own(residual, d2, step)
     jd = jacobian.matvec(step)
-    return (-jacobian.rmatvec(residual + jd) - d2 * step,
-            (-dot64(jd, residual), dot64(jd, jd)))
+    return -jacobian.rmatvec(residual + jd) - d2 * step, terms_of_product(jd, residual)
 
 
 Correction = Callable[[np.ndarray, float, int], tuple[np.ndarray | None, int, str]]
