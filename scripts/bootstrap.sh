@@ -15,6 +15,9 @@ dpkg -s libsuitesparse-dev >/dev/null 2>&1 || missing+=(libsuitesparse-dev)
 # CHOLMOD calls the system BLAS; Debian's default reference BLAS factors 4-20x slower.
 dpkg -s libopenblas0-pthread >/dev/null 2>&1 || missing+=(libopenblas0-pthread)
 command -v redis-server >/dev/null || missing+=(redis-server)
+# Debian's PoCL (LLVM 15) compiles OpenCL kernels for CPUs newer than the PoCL inside the
+# pyopencl wheel knows (that one fails with "unknown target CPU" on e.g. Zen 5).
+dpkg -s pocl-opencl-icd >/dev/null 2>&1 || missing+=(pocl-opencl-icd)
 command -v chromium >/dev/null || missing+=(chromium)            # web page e2e tests
 command -v chromedriver >/dev/null || missing+=(chromium-driver)
 if [ ${#missing[@]} -gt 0 ]; then
