@@ -32,7 +32,8 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 # Debian's PoCL: an OpenCL CPU device whose LLVM knows newer CPUs than the wheel's PoCL.
 RUN apt-get update \
     && apt-get install -y --no-install-recommends libcholmod3 libopenblas0-pthread \
-       $(case "$EXTRAS" in *opencl*) echo pocl-opencl-icd;; esac) \
+    && case "$EXTRAS" in *opencl*) \
+         apt-get install -y --no-install-recommends pocl-opencl-icd;; esac \
     && rm -rf /var/lib/apt/lists/*
 RUN --mount=type=bind,from=builder,source=/wheels,target=/wheels \
     pip install --no-index --find-links=/wheels "faisceau${EXTRAS:+[$EXTRAS]}"
