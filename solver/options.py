@@ -15,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 LinearSolverName = Literal["auto", "cholmod", "dense_schur", "pcg", "lsmr", "dense_qr"]
 OrderingName = Literal["amd", "metis", "nesdis", "colamd", "natural"]
 PrecisionName = Literal["float64", "float32", "mixed", "float32-then-float64"]
+CpuKernelsName = Literal["auto", "compiled", "numpy"]
 LOSS_NAMES = ("trivial", "huber", "cauchy", "soft_l1", "two_gaussian")
 DEVICE_PATTERN = re.compile(r"cpu|opencl(:[^:]+:[^:]+)?")
 
@@ -87,6 +88,12 @@ class SolverOptions(BaseModel):
         "cpu", description="Where the camera model, the Jacobian and the pcg step run: cpu "
         "(numpy), opencl (first OpenCL device) or opencl:PLATFORM:DEVICE (indices or name "
         "substrings).")
+
+    cpu_kernels: CpuKernelsName = Field(
+        "auto", description="How the CPU runs the hot loops (camera model, Jacobian, point "
+        "elimination, Schur products): compiled (numba kernels, compiled once and cached on "
+        "disk), numpy (the vectorized reference implementation) or auto (compiled where "
+        "numba is installed, numpy otherwise).")
 
     @field_validator("device")
     @classmethod
