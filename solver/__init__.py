@@ -3,6 +3,7 @@ solvers. A library first: no queue, no HTTP. `python -m solver` is its command l
 
 from __future__ import annotations
 
+import logging
 from importlib import import_module
 from typing import Any
 
@@ -14,6 +15,7 @@ _EXPORTS = {
     "write_bal": "bal",
     "BALFormatError": "errors",
     "SolverError": "errors",
+    "DeviceError": "errors",
     "SolverOptions": "options",
     "IterationReport": "report",
     "SolveSummary": "report",
@@ -21,6 +23,9 @@ _EXPORTS = {
 }
 
 __all__ = [*_EXPORTS, "__version__"]
+
+# A library logs to whoever configures logging (the worker, the service), else nowhere.
+logging.getLogger(__name__).addHandler(logging.NullHandler())
 
 
 def __getattr__(name: str) -> Any:

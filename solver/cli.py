@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 from .bal import BALProblem, read_bal, write_bal
-from .errors import BALFormatError
+from .errors import BALFormatError, DeviceError
 from .export import npz_bytes, ply_bytes
 from .options_cli import add_option_flags, options_from_args
 from .report import IterationReport, SolveSummary
@@ -66,6 +66,9 @@ def _solve(args: argparse.Namespace) -> int:
     except ValueError as err:
         print(f"error: invalid options: {err}", file=sys.stderr)
         return 2
+    if options.device != "cpu":
+        from .backends.opencl import select_device
+        select_device(options.device)  # a DeviceError before any output, not mid-table
     problem = read_bal(args.file)
     from .bundle import solve
 
@@ -96,9 +99,12 @@ def _info(args: argparse.Namespace) -> int:
 
 
 def _devices(args: argparse.Namespace) -> int:
-    from .backends.opencl import devices
+    from .backends.opencl import devices, unusable_devices
 
     found = devices()
+    for d in unusable_devices():
+        print(f"left out {d['spec']} ({d['platform']} / {d['device']}): it cannot build "
+              f"OpenCL kernels: {d['error']}", file=sys.stderr)
     if args.json:
         print(json.dumps(found, indent=2))
     elif not found:
@@ -138,6 +144,9 @@ def main(argv: list[str] | None = None) -> int:
         return args.run(args)
     except BALFormatError as err:
         print(f"error: {getattr(args, 'file', '')}: {err}", file=sys.stderr)
+        return 2
+    except DeviceError as err:
+        print(f"error: {err}", file=sys.stderr)
         return 2
     except BrokenPipeError:
         # The reader went away (`... | head`): not an error; keep Python from reporting the

@@ -19,3 +19,8 @@ class BALFormatError(SolverError, ValueError):
 
 class LinearSolverError(SolverError):
     """A step solver could not produce a step (e.g. a factorization that is not positive)."""
+
+
+class DeviceError(SolverError):
+    """The `device` option names no usable device: none matches, pyopencl is missing, or
+    the device cannot build kernels (its compiler does not know this CPU, say)."""

@@ -175,7 +175,8 @@ def test_info_lists_each_workers_devices(device_service):
     by_name = {w["name"]: w for w in info["workers"]}
     assert by_name[names["cpu"]]["devices"] == []
     opencl = by_name[names["opencl"]]["devices"]
-    assert opencl and opencl[0]["spec"] == "opencl:0:0"
+    from solver.backends.opencl import devices
+    assert opencl and opencl[0]["spec"] == devices()[0]["spec"]
     assert by_name[names["opencl"]]["queues"][0].endswith("-opencl")
     assert info["devices"]["opencl_workers"] == 1
     assert info["devices"]["opencl"][0]["workers"] == [names["opencl"]]

@@ -1,7 +1,9 @@
 """OpenCL devices: discovery, selection by the `device` option, cached contexts and programs.
 
 pyopencl is optional (the `[opencl]` extra): it is imported on first use, and every failure
-to find or use a device is a `SolverError` naming what was asked for and what exists.
+to find or use a device is a `DeviceError` naming what was asked for and what exists.
+A device is offered only once it has built a tiny kernel (`probe_error`): a runtime may list
+a device its compiler cannot build for.
 A context and queue are made once per device and a program is built once per device,
 source and floating-point type, so repeated solves in one process (a worker) compile
 nothing after the first.
@@ -9,24 +11,26 @@ nothing after the first.
 
 from __future__ import annotations
 
+import logging
 import threading
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from ..errors import SolverError
+from ..errors import DeviceError, SolverError
 
+log = logging.getLogger(__name__)
 _LOCK = threading.Lock()
 _CONTEXTS: dict[tuple[int, int], DeviceContext] = {}
 
 
 def _cl() -> Any:
-    """The pyopencl module, or a SolverError saying how to get it."""
+    """The pyopencl module, or a DeviceError saying how to get it."""
     try:
         import pyopencl
     except ImportError as exc:
-        raise SolverError("device=opencl needs pyopencl: pip install 'faisceau[opencl]' "
+        raise DeviceError("device=opencl needs pyopencl: pip install 'faisceau[opencl]' "
                           f"({exc})") from None
     return pyopencl
 
@@ -47,6 +51,69 @@ def _platform_devices(platform: Any) -> list[Any]:
         return []
 
 
+# Built once per device before the device is offered: an OpenCL runtime can list a device
+# whose compiler cannot build for it (the PoCL inside the pyopencl wheel, LLVM 14, fails
+# with "unknown target CPU" on CPUs newer than it knows).
+PROBE_SOURCE = "__kernel void probe(__global float *a) { a[get_global_id(0)] = 1.0f; }"
+_PROBES: dict[tuple[int, int], str | None] = {}
+
+
+def _compiler_error(exc: Exception) -> str:
+    """The compiler's own `error:` lines of a failed build, else the exception's text."""
+    text = str(exc)
+    lines = [line.strip() for line in text.splitlines() if "error" in line.lower()
+             and "clBuildProgram failed" not in line]
+    return "; ".join(dict.fromkeys(lines)) or " ".join(text.split())[:300]
+
+
+def probe_error(device: Any) -> str | None:
+    """Why `device` cannot run kernels (its compiler's error), or None when it can.
+
+    Builds `PROBE_SOURCE` once per device and process; a failure is logged once.
+    """
+    key = (int(device.platform.int_ptr), int(device.int_ptr))
+    with _LOCK:
+        if key not in _PROBES:
+            cl = _cl()
+            try:
+                context = cl.Context([device])
+                cl.Program(context, PROBE_SOURCE).build()
+                _PROBES[key] = None
+            except cl.Error as exc:
+                _PROBES[key] = _compiler_error(exc)
+                log.warning("OpenCL device %r (%s) is left out: it cannot build kernels: %s",
+                            device.name.strip(), device.platform.name.strip(), _PROBES[key])
+        return _PROBES[key]
+
+
+@dataclass(frozen=True)
+class _Found:
+    """One device as the runtime lists it, with its build probe's verdict."""
+
+    platform_index: int
+    platform: Any
+    device_index: int
+    device: Any
+    error: str | None
+
+    @property
+    def spec(self) -> str:
+        return f"opencl:{self.platform_index}:{self.device_index}"
+
+    @property
+    def label(self) -> str:
+        version = " ".join(self.platform.version.split()[2:4])  # e.g. "PoCL 3.1+debian"
+        return (f"{self.spec} ({self.platform.name.strip()} {version} / "
+                f"{self.device.name.strip()})")
+
+
+def _enumerate() -> list[_Found]:
+    """Every listed device, probed; specs keep the runtime's indices."""
+    return [_Found(p, platform, d, device, probe_error(device))
+            for p, platform in enumerate(_platforms())
+            for d, device in enumerate(_platform_devices(platform))]
+
+
 def has_fp64(device: Any) -> bool:
     """Whether the device does double precision (cl_khr_fp64 or a double config)."""
     return "cl_khr_fp64" in device.extensions.split() or bool(
@@ -62,31 +129,40 @@ def device_type(device: Any) -> str:
 
 
 def devices() -> list[dict[str, Any]]:
-    """Every OpenCL device of this machine, one dict each (empty without pyopencl/ICD).
+    """Every usable OpenCL device of this machine, one dict each (empty without
+    pyopencl/ICD). A device whose build probe fails is left out (`unusable_devices`).
 
     Keys: spec ("opencl:P:D", usable as the `device` option), platform_index, platform,
     device_index, device, type, fp64, global_memory_bytes, compute_units, version.
     """
     try:
-        platforms = _platforms()
+        found = _enumerate()
     except SolverError:
         return []
-    found = []
-    for p, platform in enumerate(platforms):
-        for d, device in enumerate(_platform_devices(platform)):
-            found.append({
-                "spec": f"opencl:{p}:{d}",
-                "platform_index": p,
-                "platform": platform.name.strip(),
-                "device_index": d,
-                "device": device.name.strip(),
-                "type": device_type(device),
-                "fp64": has_fp64(device),
-                "global_memory_bytes": int(device.global_mem_size),
-                "compute_units": int(device.max_compute_units),
-                "version": device.version.strip(),
-            })
-    return found
+    return [{
+        "spec": f.spec,
+        "platform_index": f.platform_index,
+        "platform": f.platform.name.strip(),
+        "device_index": f.device_index,
+        "device": f.device.name.strip(),
+        "type": device_type(f.device),
+        "fp64": has_fp64(f.device),
+        "global_memory_bytes": int(f.device.global_mem_size),
+        "compute_units": int(f.device.max_compute_units),
+        "version": f.device.version.strip(),
+    } for f in found if f.error is None]
+
+
+def unusable_devices() -> list[dict[str, str]]:
+    """The listed devices left out because they cannot build kernels: spec, platform,
+    device and the compiler's error."""
+    try:
+        found = _enumerate()
+    except SolverError:
+        return []
+    return [{"spec": f.spec, "platform": f.platform.name.strip(),
+             "device": f.device.name.strip(), "error": f.error}
+            for f in found if f.error is not None]
 
 
 def _matches(selector: str, index: int, name: str) -> bool:
@@ -97,20 +173,27 @@ def _matches(selector: str, index: int, name: str) -> bool:
 
 
 def select_device(spec: str) -> Any:
-    """The pyopencl device named by a `device` option value ("opencl" or "opencl:P:D")."""
+    """The usable pyopencl device named by a `device` option value ("opencl" or
+    "opencl:P:D"); a DeviceError names what was asked, what exists and why a matching
+    device cannot be used."""
     parts = spec.split(":")
     if parts[0] != "opencl" or len(parts) not in (1, 3):
-        raise SolverError(f"device {spec!r} is not an OpenCL device (opencl or opencl:P:D)")
-    platform_sel, device_sel = (parts[1], parts[2]) if len(parts) == 3 else ("", "")
-    listing = []
-    for p, platform in enumerate(_platforms()):
-        for d, device in enumerate(_platform_devices(platform)):
-            listing.append(f"opencl:{p}:{d} ({platform.name.strip()} / {device.name.strip()})")
-            if len(parts) == 1 or (_matches(platform_sel, p, platform.name)
-                                   and _matches(device_sel, d, device.name)):
-                return device
-    available = ", ".join(listing) if listing else "none"
-    raise SolverError(f"no OpenCL device matches {spec!r}; available: {available}")
+        raise DeviceError(f"device {spec!r} is not an OpenCL device (opencl or opencl:P:D)")
+    found = _enumerate()
+    matching = [f for f in found if len(parts) == 1 or (
+        _matches(parts[1], f.platform_index, f.platform.name)
+        and _matches(parts[2], f.device_index, f.device.name))]
+    usable = [f for f in matching if f.error is None]
+    if usable:
+        return usable[0].device
+    if matching:
+        reasons = "; ".join(f"{f.label} cannot build OpenCL kernels: {f.error}"
+                            for f in matching)
+        raise DeviceError(f"no usable OpenCL device for {spec!r}: {reasons}. Install an "
+                          "OpenCL platform whose compiler knows this machine (on Debian: "
+                          "apt-get install pocl-opencl-icd) or use device=cpu")
+    available = ", ".join(f.label for f in found if f.error is None) or "none"
+    raise DeviceError(f"no OpenCL device matches {spec!r}; available: {available}")
 
 
 def _c_type(dtype: np.dtype) -> str:
@@ -181,7 +264,7 @@ class DeviceContext:
         residual_dtype = (jacobian_dtype if residual_dtype is None
                           else np.dtype(residual_dtype))
         if np.float64 in (dtype, jacobian_dtype, residual_dtype) and not self.fp64:
-            raise SolverError(f"OpenCL device {self.name!r} has no cl_khr_fp64: use "
+            raise DeviceError(f"OpenCL device {self.name!r} has no cl_khr_fp64: use "
                               "precision=float32")
         key = (source, dtype.name, jacobian_dtype.name, residual_dtype.name)
         with _LOCK:
@@ -193,7 +276,7 @@ class DeviceContext:
                 try:
                     self.programs[key] = cl.Program(self.context, header + source).build()
                 except cl.Error as exc:
-                    raise SolverError(f"OpenCL build failed on {self.name!r}: {exc}") from None
+                    raise DeviceError(f"OpenCL build failed on {self.name!r}: {exc}") from None
             return self.programs[key]
 
 
