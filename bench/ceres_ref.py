@@ -40,16 +40,29 @@ _PROGRESS = re.compile(
     r"(?P<ls>\d+)\s+(?P<itime>[-+0-9.e]+)\s+(?P<total>[-+0-9.e]+)\s*$")
 
 
+MIN_RELATIVE_DECREASE = 1e-3  # Solver::Options::min_relative_decrease: steps above it are kept
+
+
 @dataclass(frozen=True)
 class CeresIteration:
-    """One line of Ceres' progress log."""
+    """One line of Ceres' progress log. `cost` is the candidate's cost: on a rejected step
+    Ceres prints the cost of the step it rejected, not the cost it keeps."""
 
     iteration: int
     cost: float
+    cost_change: float
     gradient_max_norm: float
+    step_norm: float
+    relative_decrease: float
+    trust_region_radius: float
     linear_solver_iterations: int
     iteration_time_s: float
     wall_time_s: float
+
+    @property
+    def accepted(self) -> bool:
+        """Whether Ceres kept this step (iteration 0 is the start, always kept)."""
+        return self.iteration == 0 or self.relative_decrease > MIN_RELATIVE_DECREASE
 
 
 def behind_camera(bal: BALArrays) -> np.ndarray:
@@ -164,9 +177,22 @@ def parse_progress(text: str) -> list[CeresIteration]:
         if match:
             out.append(CeresIteration(
                 iteration=int(match["iter"]), cost=float(match["cost"]),
-                gradient_max_norm=float(match["grad"]), linear_solver_iterations=int(match["ls"]),
+                cost_change=float(match["change"]), gradient_max_norm=float(match["grad"]),
+                step_norm=float(match["step"]), relative_decrease=float(match["ratio"]),
+                trust_region_radius=float(match["radius"]),
+                linear_solver_iterations=int(match["ls"]),
                 iteration_time_s=float(match["itime"]), wall_time_s=float(match["total"])))
     return out
+
+
+def accepted_trace(iterations: list[CeresIteration]) -> list[list[float]]:
+    """[cost kept after the iteration, cumulative seconds] per progress line: a rejected
+    step leaves the previous cost (its printed cost is the rejected candidate's)."""
+    trace: list[list[float]] = []
+    for it in iterations:
+        cost = it.cost if it.accepted or not trace else trace[-1][0]
+        trace.append([cost, it.wall_time_s])
+    return trace
 
 
 class _CapturedStdout:
@@ -232,7 +258,7 @@ def run(bal: BALArrays, max_iterations: int = 100, num_threads: int = 2,
         "num_parameters": cs.num_parameters,
         "num_effective_parameters": cs.num_effective_parameters,
         "num_residuals": cs.num_residuals,
-        "trace": [[it.cost, it.wall_time_s] for it in iterations],
+        "trace": accepted_trace(iterations),
         "versions": {"pycolmap": pycolmap.__version__,
                      "ceres": getattr(pycolmap, "__ceres_version__", "?")},
     }
