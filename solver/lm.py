@@ -97,6 +97,47 @@ class _LMStrategy:
         self.decrease_factor *= 2.0
 
 
+class _StepEvaluator:
+    """Ceres' TrustRegionStepEvaluator: the step quality rho, optionally non-monotonic.
+
+    With `max_nonmonotonic` = 0 rho is the plain (cost - candidate) / model decrease. With
+    more (`use_nonmonotonic_steps`), rho is also measured against a reference iterate up to
+    that many accepted steps back, so a step may raise the cost if the run as a whole still
+    descends (Conn, Gould & Toint, Trust Region Methods, algorithm 10.1.2).
+    """
+
+    def __init__(self, initial_cost: float, max_nonmonotonic: int) -> None:
+        self.max_nonmonotonic = max_nonmonotonic
+        self.minimum = self.current = self.reference = self.candidate = initial_cost
+        self.reference_model_change = self.candidate_model_change = 0.0
+        self.nonmonotonic = 0
+
+    def quality(self, cost: float, model_change: float) -> float:
+        if not math.isfinite(cost):
+            return -_HUGE
+        rho = (self.current - cost) / model_change
+        historical = ((self.reference - cost)
+                      / (self.reference_model_change + model_change))
+        return max(rho, historical)
+
+    def accepted(self, cost: float, model_change: float) -> None:
+        self.current = cost
+        self.candidate_model_change += model_change
+        self.reference_model_change += model_change
+        if cost < self.minimum:
+            self.minimum = self.candidate = cost
+            self.nonmonotonic = 0
+            self.candidate_model_change = 0.0
+        else:
+            self.nonmonotonic += 1
+            if cost > self.candidate:
+                self.candidate = cost
+                self.candidate_model_change = 0.0
+        if self.nonmonotonic == self.max_nonmonotonic:
+            self.reference = self.candidate
+            self.reference_model_change = self.candidate_model_change
+
+
 @dataclass
 class _Candidate:
     """A trial point along the LM step and the numbers the report needs."""
@@ -139,6 +180,10 @@ class _Minimizer:
         self.invalid_streak = 0
         self.totals = {"residual": 0.0, "jacobian": 0.0, "linear": 0.0}
         self.initial_gradient_max_norm = math.nan
+        self.steps: _StepEvaluator | None = None  # made at the first linearization
+        # The lowest-cost accepted point: the result (as Ceres' parameters), which only
+        # differs from the last one after non-monotonic steps.
+        self.best: tuple[np.ndarray, float, float] | None = None
 
     # -- evaluation -------------------------------------------------------------------
 
@@ -273,6 +318,9 @@ class _Minimizer:
         lin = self.linearize(self.x)
         initial_cost = lin.cost
         self.initial_gradient_max_norm = lin.gradient_max_norm
+        self.steps = _StepEvaluator(lin.cost, self.options.max_consecutive_nonmonotonic_steps
+                                    if self.options.use_nonmonotonic_steps else 0)
+        self.best = (self.x, lin.cost, lin.gradient_max_norm)
         if not (math.isfinite(lin.cost) and math.isfinite(lin.gradient_max_norm)):
             return self.result(lin, initial_cost, "failure",
                                "Residual and Jacobian evaluation failed at the initial point.")
@@ -332,6 +380,9 @@ class _Minimizer:
         new_lin = self.linearize(self.x)
         self.successful += 1
         self.strategy.accepted(cand.rho, cand.backtracks)
+        self.steps.accepted(new_lin.cost, model_change)
+        if new_lin.cost < self.best[1]:
+            self.best = (self.x, new_lin.cost, new_lin.gradient_max_norm)
         report = self.report(new_lin, t_start, totals0, cand.cost_change, cand.step_norm,
                              cand.rho, True, iters)
         if not (math.isfinite(new_lin.cost) and math.isfinite(new_lin.gradient_max_norm)):
@@ -344,7 +395,7 @@ class _Minimizer:
         x_new = self.x + delta
         c = self.cost(x_new)
         change = lin.cost - c if math.isfinite(c) else -_HUGE
-        rho = max(change / model_change, -_HUGE)
+        rho = max(self.steps.quality(c, model_change), -_HUGE)
         return _Candidate(x_new, c, norm64(delta), change, rho)
 
     def stop_on_candidate(self, lin: _Linearization, cand: _Candidate, t_start: float,
@@ -362,15 +413,19 @@ class _Minimizer:
 
     def result(self, lin: _Linearization, initial_cost: float, status: Status,
                message: str) -> MinimizerResult:
+        """The run's outcome at its lowest-cost accepted point."""
+        x, cost, gmax = (self.x, lin.cost, lin.gradient_max_norm)
+        if self.best is not None and math.isfinite(self.best[1]) and self.best[1] < cost:
+            x, cost, gmax = self.best
         return MinimizerResult(
-            x=self.x, status=status, message=message, initial_cost=initial_cost,
-            final_cost=lin.cost, iterations=self.iteration,
+            x=x, status=status, message=message, initial_cost=initial_cost,
+            final_cost=cost, iterations=self.iteration,
             successful_iterations=self.successful,
             wall_time_s=time.perf_counter() - self.start,
             residual_time_s=self.totals["residual"], jacobian_time_s=self.totals["jacobian"],
             linear_solver_time_s=self.totals["linear"],
             initial_gradient_max_norm=self.initial_gradient_max_norm,
-            final_gradient_max_norm=lin.gradient_max_norm, scale=self.scale)
+            final_gradient_max_norm=gmax, scale=self.scale)
 
 
 def jacobi_scaling_at(evaluator: Evaluator, x: np.ndarray) -> np.ndarray:

@@ -68,6 +68,12 @@ class SolverOptions(BaseModel):
         "shrinking the trust region (Angla et al. 3.11).")
     max_backtracking_steps: int = Field(
         4, ge=1, le=50, description="Shorter steps tried per rejected step when backtracking.")
+    use_nonmonotonic_steps: bool = Field(
+        False, description="Accept steps that raise the cost while the run still descends "
+        "against a reference iterate up to max_consecutive_nonmonotonic_steps back (Ceres' "
+        "use_nonmonotonic_steps).")
+    max_consecutive_nonmonotonic_steps: int = Field(
+        5, ge=0, le=1000, description="Window of the non-monotonic step test.")
     eta: float = Field(
         0.1, gt=0, lt=1, description="Forcing term of the iterative step solvers: "
         "relative residual at which pcg/lsmr stop.")
