@@ -1,11 +1,18 @@
 """What the routes talk to: the Redis clients (sync and async), the job store and the queue,
-for a real Redis or the embedded one. Built once per app and injected into routes."""
+for a real Redis or the embedded one, the event tail and the stream slots. Built once per
+app and injected into routes.
+
+The async client's pool is a blocking one: past `ASYNC_POOL_CONNECTIONS` commands in flight,
+a request waits (up to `ASYNC_POOL_TIMEOUT_S`) for a connection instead of failing with "Too
+many connections". Nothing holds a pooled connection while idle: websockets and long-polls
+wait on the event tail's own connection."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
 from redis import Redis
+from redis.asyncio import BlockingConnectionPool
 from redis.asyncio import Redis as AsyncRedis
 from rq import Queue
 
@@ -15,6 +22,12 @@ from worker.settings import Settings, configure
 from worker.store import JobStore
 from worker.watchdog import Watchdog
 
+from .quotas import StreamSlots
+from .tail import EventTail
+
+ASYNC_POOL_CONNECTIONS = 100
+ASYNC_POOL_TIMEOUT_S = 10.0
+
 
 @dataclass
 class Backend:
@@ -23,6 +36,8 @@ class Backend:
     aredis: AsyncRedis
     store: JobStore
     queue: Queue
+    tail: EventTail
+    streams: StreamSlots
     embedded: EmbeddedBackend | None = None
     watchdog: Watchdog | None = field(default=None, repr=False)
 
@@ -38,6 +53,7 @@ class Backend:
             self.embedded.stop()
         if self.watchdog is not None:
             self.watchdog.stop()
+        await self.tail.aclose()
         await self.aredis.aclose()
 
 
@@ -46,10 +62,14 @@ def open_backend(settings: Settings) -> Backend:
     configure(settings)
     if settings.redis_url:
         redis = Redis.from_url(settings.redis_url, health_check_interval=30)
-        aredis = AsyncRedis.from_url(settings.redis_url)
+        aredis = AsyncRedis.from_pool(BlockingConnectionPool.from_url(
+            settings.redis_url, max_connections=ASYNC_POOL_CONNECTIONS,
+            timeout=ASYNC_POOL_TIMEOUT_S))
+        tail_redis = AsyncRedis.from_url(settings.redis_url)
         embedded = None
     else:
         embedded = EmbeddedBackend(settings)
-        redis, aredis = embedded.redis, embedded.async_redis()
+        redis, aredis, tail_redis = embedded.redis, embedded.async_redis(), embedded.async_redis()
     store = JobStore(redis, settings.queue)
-    return Backend(settings, redis, aredis, store, rq_queue(redis, settings), embedded)
+    return Backend(settings, redis, aredis, store, rq_queue(redis, settings),
+                   EventTail(tail_redis), StreamSlots(settings.max_streams_per_key), embedded)

@@ -6,6 +6,9 @@
 - submissions per key in any 60 s (429 `rate-limited` with `Retry-After`): a sliding
   window of submission times in Redis, timed by Redis' clock, so every API process shares
   it; both checks are WATCH/MULTI transactions, so concurrent submissions cannot overshoot;
+- streams (websockets and `events?wait=` long-polls) a key holds open at once on this API
+  process (429 `too-many-streams`, websocket close 4429): counted in memory, since what
+  they use up (connections, tasks) is this process's; without API keys, per client address;
 - cameras / points / observations of a problem, from its header (413 `problem-too-large`);
 - the solve time: a user's `max_wall_time_s` is capped at `job_timeout_s`.
 """
@@ -14,20 +17,25 @@ from __future__ import annotations
 
 import math
 import uuid
-from collections.abc import Callable
+from collections import Counter
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 from redis.client import Pipeline
 from redis.exceptions import WatchError
+from starlette.requests import HTTPConnection
 
 from solver import SolverOptions
 from worker.settings import Settings
 from worker.store import TERMINAL, JobStore
 
+from .auth import Caller
 from .problems import Problem
 
 WINDOW_S = 60
 ACTIVE_RETRY_AFTER_S = 5
+STREAM_RETRY_AFTER_S = 5
 UPLOAD_GRACE_S = 3600
 
 
@@ -97,6 +105,50 @@ def count_submission(store: JobStore, owner: str, limit: int) -> None:
         return commit
 
     _transaction(store, key, attempt)
+
+
+class StreamSlots:
+    """The streams each holder (a key, or a client address) has open on this process, at
+    most `limit` each (0: no limit). Only the event loop touches it: no lock needed."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self._open: Counter[str] = Counter()
+
+    @contextmanager
+    def hold(self, holder: str) -> Iterator[None]:
+        """One slot of `holder` for the duration of the block; 429 when none is free."""
+        if self.limit and self._open[holder] >= self.limit:
+            raise too_many_streams(self.limit, holder)
+        self._open[holder] += 1
+        try:
+            yield
+        finally:
+            self._open[holder] -= 1
+            if self._open[holder] <= 0:
+                del self._open[holder]
+
+    @property
+    def total(self) -> int:
+        """Streams open now, all holders together."""
+        return sum(self._open.values())
+
+
+def stream_holder(connection: HTTPConnection, caller: Caller) -> str:
+    """Whose slots a stream takes: the caller's key, or without keys the client address."""
+    if caller.enforced:
+        return caller.owner
+    return "address:" + (connection.client.host if connection.client else "unknown")
+
+
+def too_many_streams(limit: int, holder: str) -> Problem:
+    who = "client address" if holder.startswith("address:") else "API key"
+    return Problem(
+        429, f"This {who} already has {limit} streams open (websockets and long-polls "
+        f"with `wait`), at most {limit} at once; close one, or poll without `wait`.",
+        slug="too-many-streams", title="Too many streams",
+        headers={"Retry-After": str(STREAM_RETRY_AFTER_S)}, limit=limit,
+        limit_name="max_streams_per_key", retry_after_s=STREAM_RETRY_AFTER_S)
 
 
 def check_problem_size(num_cameras: int, num_points: int, num_observations: int,

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
 import time
 from typing import Annotated, Any
 
@@ -16,11 +15,13 @@ from worker.store import TERMINAL, current_attempt_events, decode_event
 
 from . import quotas
 from .auth import CallerDep
+from .backend import Backend
 from .deps import BackendDep, StoreDep, require_job, require_job_async
 from .ingest import UploadSink, inspect_input, receive_multipart, receive_raw
 from .option_parsing import parse_options, parse_options_json
 from .problems import Problem
 from .results import ResultFormat, result_response
+from .tail import RECHECK_S
 from .views import job_view, links
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
@@ -109,14 +110,25 @@ async def get_job(job_id: str, backend: BackendDep, caller: CallerDep) -> JSONRe
 
 
 @router.get("/{job_id}/events", summary="Iteration reports after iteration N")
-async def get_events(job_id: str, backend: BackendDep, caller: CallerDep,
+async def get_events(job_id: str, request: Request, backend: BackendDep, caller: CallerDep,
                      after: Annotated[int, Query(ge=-1)] = -1,
                      wait: Annotated[float, Query(ge=0)] = 0.0) -> dict[str, Any]:
     """With `wait` > 0, long-polls up to `wait` seconds (at most 30) until an event exists
-    or the job is terminal."""
-    store, aredis = backend.store, backend.aredis
+    or the job is terminal; a long-poll takes one of the key's stream slots (429 past
+    `max_streams_per_key`)."""
     record = await require_job_async(backend, job_id, caller)
-    deadline = time.monotonic() + min(wait, MAX_WAIT_S)
+    if wait <= 0:
+        return await _events_after(request, backend, record, after, 0.0)
+    with backend.streams.hold(quotas.stream_holder(request, caller)):
+        return await _events_after(request, backend, record, after, min(wait, MAX_WAIT_S))
+
+
+async def _events_after(request: Request, backend: Backend, record: dict[str, Any],
+                        after: int, wait: float) -> dict[str, Any]:
+    """The job's events after iteration `after`, waiting on the event tail up to `wait`
+    seconds for one (or for the end of the job, or for the client to leave)."""
+    store, aredis, job_id = backend.store, backend.aredis, record["id"]
+    deadline = time.monotonic() + wait
     key = store.keys.events(job_id)
     while True:
         entries = await aredis.xrange(key)
@@ -124,12 +136,11 @@ async def get_events(job_id: str, backend: BackendDep, caller: CallerDep,
         status = (await aredis.hget(store.keys.job(job_id), "status") or b"").decode()
         status = status or record["status"]
         remaining = deadline - time.monotonic()
-        if events or status in TERMINAL or remaining <= 0:
+        if (events or status in TERMINAL or remaining <= 0
+                or await request.is_disconnected()):
             return {"id": job_id, "status": status, "events": events}
         last = entries[-1][0] if entries else "0-0"
-        block_ms = max(1, int(min(remaining, 1.0) * 1000))
-        await aredis.xread({key: last}, block=block_ms, count=1)
-        await asyncio.sleep(0)
+        await backend.tail.wait(key, last, min(remaining, RECHECK_S))
 
 
 @router.get("/{job_id}/result", summary="The solution of a finished job",

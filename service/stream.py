@@ -1,11 +1,17 @@
 """`WS /v1/jobs/{id}/stream`: replay the job's iteration records after `after`, tail new
-ones live (XREAD BLOCK on the async Redis), optionally send the current points every K
-iterations, then the summary and the solution in parts, then close normally."""
+ones live (woken by the backend's event tail), optionally send the current points every K
+iterations, then the summary and the solution in parts, then close normally.
+
+Each stream takes one of its key's stream slots (close 4429 when none is free) until the
+job ends or the client goes away; a listener notices the client leaving even while the job
+sends nothing, so a slot is never held by a closed connection."""
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import time
+from collections.abc import Awaitable
 from contextlib import suppress
 from typing import Any
 
@@ -17,12 +23,17 @@ from worker.store import TERMINAL, decode_event
 
 from .auth import Caller, caller_of
 from .backend import Backend
+from .deps import is_job_id
+from .problems import Problem
+from .quotas import stream_holder
+from .tail import RECHECK_S
 
 log = logging.getLogger(__name__)
 router = APIRouter(tags=["jobs"])
 
 SOLUTION_PART_POINTS = 50_000
-BLOCK_MS = 1000
+CLOSE_NOT_FOUND = 4404
+CLOSE_TOO_MANY_STREAMS = 4429
 # A client with points_every > 0 keeps the job's `points_wanted` flag alive; the worker
 # stores snapshots only while it is set.
 POINTS_WANTED_TTL_S = 30
@@ -35,14 +46,49 @@ async def stream(websocket: WebSocket, job_id: str, after: int = -1,
     backend: Backend = websocket.app.state.backend
     caller = caller_of(websocket)
     await websocket.accept()
+    if not is_job_id(job_id):
+        await _not_found(websocket, job_id)
+        return
     try:
-        await _Streamer(backend, websocket, job_id, after, points_every, caller).run()
+        with backend.streams.hold(stream_holder(websocket, caller)):
+            streamer = _Streamer(backend, websocket, job_id, after, points_every, caller)
+            await _until_disconnect(websocket, streamer.run())
+    except Problem as refused:
+        await websocket.send_json({"type": "error", "status": refused.status,
+                                   "detail": refused.detail})
+        await websocket.close(code=CLOSE_TOO_MANY_STREAMS, reason=f"too many streams: "
+                              f"{backend.streams.limit} streams open already")
     except WebSocketDisconnect:
         return
     except Exception:
         log.exception("stream of job %s failed", job_id)
         with suppress(Exception):
             await websocket.close(code=1011)
+
+
+async def _until_disconnect(websocket: WebSocket, work: Awaitable[None]) -> None:
+    """Run `work` until it ends or the client disconnects, whichever comes first."""
+    task = asyncio.ensure_future(work)
+    listener = asyncio.ensure_future(_disconnected(websocket))
+    try:
+        await asyncio.wait({task, listener}, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        for pending in (task, listener):
+            pending.cancel()
+        await asyncio.gather(task, listener, return_exceptions=True)
+    if not task.cancelled():
+        task.result()
+
+
+async def _disconnected(websocket: WebSocket) -> None:
+    """Return once the client has gone (what it sends is ignored)."""
+    while (await websocket.receive())["type"] != "websocket.disconnect":
+        pass
+
+
+async def _not_found(websocket: WebSocket, job_id: str) -> None:
+    await websocket.send_json({"type": "error", "detail": f"There is no job {job_id!r}."})
+    await websocket.close(code=CLOSE_NOT_FOUND)
 
 
 class _Streamer:
@@ -61,18 +107,15 @@ class _Streamer:
         aredis = self.backend.aredis
         status, owner = await aredis.hmget(self.keys.job(self.job_id), ["status", "owner"])
         if status is None or not self.caller.can_see({"owner": owner and owner.decode()}):
-            await self.ws.send_json({"type": "error",
-                                     "detail": f"There is no job {self.job_id!r}."})
-            await self.ws.close(code=4404)
+            await _not_found(self.ws, self.job_id)
             return
         await self._want_points()
         await self._replay()
+        events_key = self.keys.events(self.job_id)
         while True:
             await self._want_points()
             status = await self._status()
-            entries = await aredis.xread({self.keys.events(self.job_id): self.cursor},
-                                         block=None if status in TERMINAL else BLOCK_MS,
-                                         count=1000)
+            entries = await aredis.xread({events_key: self.cursor}, count=1000)
             for _, batch in entries:
                 for entry_id, fields in batch:
                     self.cursor = entry_id
@@ -80,6 +123,8 @@ class _Streamer:
             if status in TERMINAL and not entries:
                 await self._finish(status)
                 return
+            if not entries:
+                await self.backend.tail.wait(events_key, self.cursor, RECHECK_S)
 
     async def _want_points(self) -> None:
         """Tell the worker (every few seconds) that this client wants the live points."""

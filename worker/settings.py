@@ -57,6 +57,10 @@ class Settings(BaseSettings):
     max_submissions_per_minute: int = Field(
         120, ge=0, description="Submissions one key may make in any 60 s (0 = no limit); "
         "counted in Redis, so every API process shares the window.")
+    max_streams_per_key: int = Field(
+        20, ge=0, description="Websockets plus long-polls (`events?wait=`) one key may hold "
+        "open at once on each API process (0 = no limit); without API keys, per client "
+        "address. Past it: 429, or websocket close 4429.")
     max_cameras: int = Field(100_000, gt=0, description="Most cameras a problem may have.")
     max_points: int = Field(20_000_000, gt=0, description="Most points a problem may have.")
     max_observations: int = Field(
