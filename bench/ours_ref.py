@@ -22,12 +22,16 @@ def device_info(device: str) -> dict[str, str]:
 
 
 def run(problem: object, linear_solver: str, precision: str, max_iterations: int = 100,
-        time_limit_s: float = 1e9, device: str = "cpu") -> dict[str, Any]:
-    """Solve `problem` (a `solver.BALProblem`); returns a JSON-ready record with a trace."""
+        time_limit_s: float = 1e9, device: str = "cpu",
+        cpu_kernels: str | None = None) -> dict[str, Any]:
+    """Solve `problem` (a `solver.BALProblem`); returns a JSON-ready record with a trace.
+    `cpu_kernels` (compiled, numpy, auto) is left at its default when None."""
     from solver import SolverOptions, solve
 
+    extra = {} if cpu_kernels is None else {"cpu_kernels": cpu_kernels}
     options = SolverOptions(linear_solver=linear_solver, precision=precision, device=device,
-                            max_iterations=max_iterations, max_wall_time_s=time_limit_s)
+                            max_iterations=max_iterations, max_wall_time_s=time_limit_s,
+                            **extra)
     trace: list[list[float]] = []
 
     def callback(report: Any) -> None:
@@ -52,6 +56,7 @@ def run(problem: object, linear_solver: str, precision: str, max_iterations: int
             "linear": summary.linear_solver_time_s,
         },
         "phases": [f"{p['precision']}:{p['iterations']}" for p in summary.phases or ()],
+        "cpu_kernels": getattr(options, "cpu_kernels", None),
         "trace": trace,
     }
     if summary.cameras is not None and summary.points is not None:

@@ -1,16 +1,44 @@
 """Run a command as a child process and measure what a user feels of it: whole-process wall
-time, peak resident memory and CPU time (`os.wait4`'s resource usage of that child alone)."""
+time, peak resident memory and CPU time (`os.wait4`'s resource usage of that child alone).
+
+Linux folds the memory high-water mark of the process that calls exec into the new
+program's peak RSS, and a forked child starts as a copy of its parent: a 30 MiB program
+started straight from a benchmark process that has loaded a 1 GiB problem would report
+1 GiB. So the command is started by a small launcher (`python -S`, ~10 MiB), which forks
+and execs it and reports the grandchild's `wait4` usage: a peak RSS is then the command's
+own, with a floor of the launcher's size.
+"""
 
 from __future__ import annotations
 
+import json
 import os
+import signal
 import subprocess
+import sys
 import tempfile
 import threading
-import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+
+_LAUNCHER = r"""
+import json, os, sys, time
+out, cmd = sys.argv[1], sys.argv[2:]
+start = time.perf_counter()
+pid = os.fork()
+if pid == 0:
+    try:
+        os.execvp(cmd[0], cmd)
+    except OSError as err:
+        sys.stderr.write(f"cannot run {cmd[0]}: {err}\n")
+    os._exit(127)
+_, status, ru = os.wait4(pid, 0)
+wall = time.perf_counter() - start
+with open(out, "w") as f:
+    json.dump({"returncode": os.waitstatus_to_exitcode(status), "wall_s": wall,
+               "maxrss_kib": ru.ru_maxrss, "user_s": ru.ru_utime, "sys_s": ru.ru_stime}, f)
+"""
 
 
 @dataclass(frozen=True)
@@ -29,32 +57,38 @@ class ProcessRun:
 
 def run_measured(cmd: Sequence[str], *, env: Mapping[str, str] | None = None,
                  cwd: str | Path | None = None, timeout_s: float | None = None) -> ProcessRun:
-    """Run `cmd` to completion (killed after `timeout_s`); its output goes to temporary
-    files, not pipes, so a chatty child never blocks and reading costs it nothing."""
-    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
-        start = time.perf_counter()
-        proc = subprocess.Popen(list(cmd), stdout=out, stderr=err, cwd=cwd,
-                                env=None if env is None else dict(env))
+    """Run `cmd` to completion (its process group killed after `timeout_s`); its output
+    goes to temporary files, not pipes, so a chatty child never blocks on them."""
+    with (tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err,
+          tempfile.TemporaryDirectory() as tmp):
+        usage_file = Path(tmp) / "usage.json"
+        proc = subprocess.Popen([sys.executable, "-S", "-c", _LAUNCHER, str(usage_file),
+                                 *cmd], stdout=out, stderr=err, cwd=cwd,
+                                env=None if env is None else dict(env),
+                                start_new_session=True)
         killed = threading.Event()
 
         def kill() -> None:
             killed.set()
-            proc.kill()
+            os.killpg(proc.pid, signal.SIGKILL)
 
         timer = threading.Timer(timeout_s, kill) if timeout_s else None
         if timer:
             timer.start()
         try:
-            _, status, usage = os.wait4(proc.pid, 0)
+            proc.wait()
         finally:
             if timer:
                 timer.cancel()
-        wall = time.perf_counter() - start
-        proc.returncode = os.waitstatus_to_exitcode(status)
         out.seek(0)
         err.seek(0)
-        return ProcessRun(returncode=proc.returncode,
-                          stdout=out.read().decode(errors="replace"),
-                          stderr=err.read().decode(errors="replace"), wall_s=wall,
-                          peak_rss_mb=usage.ru_maxrss / 1024, user_s=usage.ru_utime,
-                          sys_s=usage.ru_stime, timed_out=killed.is_set())
+        stdout, stderr = (f.read().decode(errors="replace") for f in (out, err))
+        if not usage_file.exists():
+            return ProcessRun(returncode=proc.returncode or -9, stdout=stdout, stderr=stderr,
+                              wall_s=float("nan"), peak_rss_mb=float("nan"), user_s=0.0,
+                              sys_s=0.0, timed_out=killed.is_set())
+        usage = json.loads(usage_file.read_text())
+        return ProcessRun(returncode=usage["returncode"], stdout=stdout, stderr=stderr,
+                          wall_s=usage["wall_s"], peak_rss_mb=usage["maxrss_kib"] / 1024,
+                          user_s=usage["user_s"], sys_s=usage["sys_s"],
+                          timed_out=killed.is_set())

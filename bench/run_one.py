@@ -2,9 +2,9 @@
 `bench.compare`; one fresh process per run so its peak RSS belongs to that run alone).
 
 `python -m bench.run_one SOLVER SPEC --out FILE [--front-only] [--max-iterations N]
-[--time-limit S] [--threads T]`, SOLVER one of `ceres`, `scipy`,
+[--time-limit S] [--threads T] [--cpu-kernels K]`, SOLVER one of `ceres`, `scipy`,
 `faisceau:LINEAR_SOLVER:PRECISION[:DEVICE]` (DEVICE a `device` option value, e.g.
-`opencl:0:0`; default cpu).
+`opencl:0:0`; default cpu; K the `cpu_kernels` option of Faisceau's runs).
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ def peak_rss_mb() -> float:
 
 
 def run(solver: str, spec: str, front_only: bool, max_iterations: int, time_limit_s: float,
-        threads: int) -> dict[str, Any]:
+        threads: int, cpu_kernels: str | None = None) -> dict[str, Any]:
     """Load the problem (not timed as solving), run the solver, add memory and load time."""
     from bench import problems
 
@@ -53,7 +53,7 @@ def run(solver: str, spec: str, front_only: bool, max_iterations: int, time_limi
         load_time = time.perf_counter() - start
         sizes = [len(problem.cameras), len(problem.points), len(problem.observations)]
         record = ours_ref.run(problem, linear_solver, precision, max_iterations, time_limit_s,
-                              device)
+                              device, cpu_kernels)
     else:
         bal = problems.load_arrays(spec, front_only)
         load_time = time.perf_counter() - start
@@ -82,9 +82,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-iterations", type=int, default=100)
     parser.add_argument("--time-limit", type=float, default=1e9)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--cpu-kernels", choices=("auto", "compiled", "numpy"))
     args = parser.parse_args(argv)
     record = run(args.solver, args.spec, args.front_only, args.max_iterations,
-                 args.time_limit, args.threads)
+                 args.time_limit, args.threads, args.cpu_kernels)
     args.out.write_text(json.dumps(record))
     return 0
 
