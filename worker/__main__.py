@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 
 from .process import serve
+from .registration import NameInUse
 from .settings import configure, get_settings
 
 
@@ -21,7 +23,11 @@ def main(argv: list[str] | None = None) -> int:
     configure(settings)
     logging.basicConfig(level=settings.log_level.upper(),
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    serve(settings)
+    try:
+        serve(settings)
+    except NameInUse as exc:
+        print(f"python -m worker: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -20,6 +20,7 @@ from rq.timeouts import TimerDeathPenalty
 from .devices import local_devices, worker_queues
 from .presence import Presence
 from .queue import ClaimingQueue, rq_queue
+from .registration import take_name
 from .settings import Settings
 from .store import JobStore
 from .watchdog import Watchdog
@@ -97,12 +98,15 @@ def build(connection: Redis, settings: Settings, *, name: str | None = None,
 
 
 def serve(settings: Settings) -> None:
-    """Run a worker until SIGINT/SIGTERM (`python -m worker`)."""
+    """Run a worker until SIGINT/SIGTERM (`python -m worker`). A dead worker's registration
+    under the same name is taken over first (`registration.take_name`)."""
     if not settings.redis_url:
         raise SystemExit("python -m worker needs FAISCEAU_REDIS_URL (the queue's Redis)")
     connection = Redis.from_url(settings.redis_url)
     preload_solver()
     worker, presence, watchdog = build(connection, settings)
+    take_name(connection, presence.keys, worker.name,
+              wait_s=settings.heartbeat_ttl_s + settings.heartbeat_s)
     presence.start()
     watchdog.start()
     log.info("worker %s on %s, queue %s", worker.name, settings.redis_url, settings.queue)
