@@ -126,7 +126,7 @@ def test_snapshots_are_stored_only_while_a_client_wants_points(fake_stack, monke
     store, _, settings = fake_stack
     saved: list[tuple[str, int]] = []
     monkeypatch.setattr(store, "save_snapshot",
-                        lambda job_id, iteration, points: saved.append((job_id, iteration)))
+                        lambda jid, iteration, _points, _pipe=None: saved.append((jid, iteration)))
     unwatched = submit_fake(fake_stack, DUBROVNIK.read_bytes(), max_iterations=3)
     assert JobRun(store, settings, unwatched, "w").run() == "succeeded"
     assert saved == []

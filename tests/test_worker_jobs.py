@@ -140,7 +140,7 @@ def test_running_jobs_store_checkpoints_every_checkpoint_s(fake_stack, monkeypat
                          function_tolerance=0, gradient_tolerance=0, parameter_tolerance=0)
     saved = []
     monkeypatch.setattr(store, "save_checkpoint",
-                        lambda jid, checkpoint: saved.append((jid, checkpoint)))
+                        lambda jid, checkpoint, pipe=None: saved.append((jid, checkpoint)))
     quick = settings.model_copy(update={"checkpoint_s": 1e-9})
     assert JobRun(store, quick, job_id, "unit-worker").run() == "succeeded"
     # One per accepted iteration here, each with the radius of that iteration's report.

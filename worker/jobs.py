@@ -3,7 +3,9 @@
 Loads the input blob, parses it (a format error fails the job with the parser's message,
 line included), runs `solver.solve`, appends every iteration to the job's stream, checks
 the cancel flag and the time limit between iterations, stores the result. Whatever
-happens, the job leaves `running`.
+happens, the job leaves `running`. Every write of the attempt is fenced by its attempt
+number (`JobStore.owned_write`): an attempt the watchdog gave up on (its worker was
+stopped, not dead) stops at its next write and writes nothing more.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from redis.exceptions import ConnectionError as RedisConnectionError
 from redis.exceptions import TimeoutError as RedisTimeoutError
 
 from .settings import Settings, get_settings
-from .store import Checkpoint, JobStore
+from .store import Checkpoint, JobStore, StaleAttempt
 
 log = logging.getLogger(__name__)
 
@@ -43,7 +45,8 @@ class JobTimeLimitExceeded(Exception):
 
 def run_job(job_id: str) -> str:
     """Run job `job_id` to a terminal status; returns that status ("skipped" when the job
-    was not queued any more: cancelled, deleted or taken by another worker)."""
+    was not queued any more: cancelled, deleted or taken by another worker; "superseded"
+    when this attempt lost the job while it ran)."""
     settings = get_settings()
     store = JobStore(_connection(settings), settings.queue)
     return JobRun(store, settings, job_id, _worker_name()).run()
@@ -82,6 +85,9 @@ class JobRun:
                 log.warning("job %s: lost Redis mid-run; abandoning attempt %d",
                             self.job_id, self.attempt)
                 raise
+            except StaleAttempt as exc:
+                log.warning("%s; this attempt stops and writes nothing more", exc)
+                return "superseded"
             except JobTimeLimitExceeded:
                 status, fields = "failed", {"error": (
                     f"the job exceeded its time limit of {self.settings.job_timeout_s:g} s")}
@@ -89,8 +95,11 @@ class JobRun:
                 status, fields = "failed", {"error": _describe(exc)}
                 if not _is_expected(exc):
                     log.exception("job %s failed", self.job_id)
-            self.store.finish(self.job_id, status, attempt=self.attempt,
-                              ttl_s=self.settings.result_ttl_s, **fields)
+            if not self.store.finish(self.job_id, status, attempt=self.attempt,
+                                     ttl_s=self.settings.result_ttl_s, **fields):
+                log.warning("job %s: attempt %d no longer owns the job; its %s outcome is "
+                            "dropped", self.job_id, self.attempt, status)
+                return "superseded"
         self.store.record_run(self.iterations, time.monotonic() - self.started)
         return status
 
@@ -150,20 +159,25 @@ class JobRun:
             self.initial_cost = report.cost
         # Only at accepted steps: the LM's shrink factor is reset there, so the radius is
         # all of its state a resumed run needs.
+        checkpoint = None
         if (self.pending_checkpoint and self.pending_checkpoint[0] == event["iteration"]
                 and report.step_accepted):
             iteration, cameras, points = self.pending_checkpoint
-            self.store.save_checkpoint(self.job_id, Checkpoint(
-                iteration, self.initial_cost, cameras, points, report.trust_region_radius,
-                report.precision))
-            self.last_checkpoint_s = self._elapsed()
+            checkpoint = Checkpoint(iteration, self.initial_cost, cameras, points,
+                                    report.trust_region_radius, report.precision)
         self.pending_checkpoint = None
-        self.iterations = max(self.iterations, event["iteration"])
-        with self.store.redis.pipeline() as pipe:
+
+        def publish(pipe: Any) -> None:
+            if checkpoint is not None:
+                self.store.save_checkpoint(self.job_id, checkpoint, pipe)
             self.store.append_event(self.job_id, event, self.settings.events_maxlen, pipe=pipe)
             pipe.exists(self.store.keys.cancel(self.job_id))
             pipe.exists(self.store.keys.points_wanted(self.job_id))
-            cancelled, wanted = pipe.execute()[-2:]
+
+        cancelled, wanted = self.store.owned_write(self.job_id, self.attempt, publish)[-2:]
+        if checkpoint is not None:
+            self.last_checkpoint_s = self._elapsed()
+        self.iterations = max(self.iterations, event["iteration"])
         self.points_wanted = bool(wanted)
         previous, self.last_report_s = self.last_report_s, self._elapsed()
         if previous > self.settings.job_timeout_s + BACKSTOP_GRACE_S:
@@ -177,7 +191,8 @@ class JobRun:
         with the radius of the same iteration's report (`solve` calls it next)."""
         every, iteration = self.settings.snapshot_every, iteration + self.offset
         if self.points_wanted and every and iteration % every == 0:
-            self.store.save_snapshot(self.job_id, iteration, points)
+            self.store.owned_write(self.job_id, self.attempt, lambda pipe: self.store.save_snapshot(
+                self.job_id, iteration, points, pipe))
         due = self.settings.checkpoint_s > 0 and (
             self._elapsed() - self.last_checkpoint_s >= self.settings.checkpoint_s)
         if due and iteration > self.offset and self.initial_cost is not None:
@@ -188,13 +203,18 @@ class JobRun:
 
     @contextmanager
     def _heartbeat(self) -> Iterator[None]:
-        """Refresh the job's heartbeat from a thread while the solve runs."""
+        """Refresh the job's heartbeat from a thread while the solve runs, as long as this
+        attempt owns the job (a stale attempt's beat would keep the job's successor alive
+        in the watchdog's eyes)."""
         stop = threading.Event()
 
         def beat() -> None:
             while not stop.wait(self.settings.heartbeat_s):
                 try:
-                    self.store.beat(self.job_id, self.worker, self.settings.heartbeat_ttl_s)
+                    self.store.owned_write(self.job_id, self.attempt, lambda pipe: self.store.beat(
+                        self.job_id, self.worker, self.settings.heartbeat_ttl_s, pipe))
+                except StaleAttempt:
+                    return
                 except Exception:  # a Redis hiccup; the next beat retries
                     continue
 

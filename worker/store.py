@@ -4,7 +4,9 @@ API and workers share nothing but the Redis URL. A job record is a hash; its inp
 list of chunks (uploads stream in, nothing is held whole); its events are one bounded
 Stream; its result is two float64 arrays. State changes go through `transition`, a
 WATCH/MULTI check-and-set, so a lost worker, a watchdog and a cancel never overwrite
-each other.
+each other. A running attempt writes (events, progress, snapshots, checkpoints, its
+heartbeat) only through `owned_write`, fenced by its attempt number: once the job was
+re-queued, cancelled or claimed again, a stale attempt's write raises `StaleAttempt`.
 """
 
 from __future__ import annotations
@@ -44,6 +46,12 @@ class Checkpoint:
     points: np.ndarray
     radius: float
     precision: str | None = None
+
+
+class StaleAttempt(Exception):
+    """An attempt wrote to a job it no longer owns (the watchdog re-queued it after its
+    heartbeat expired, it was cancelled or deleted, or a later attempt claimed it): the
+    write was not made, and the attempt must stop."""
 
 
 def utc_now() -> str:
@@ -191,6 +199,29 @@ class JobStore:
                 except WatchError:
                     continue
 
+    def owned_write(self, job_id: str, attempt: int,
+                    commands: Callable[[Pipeline], None]) -> list[Any]:
+        """Run the commands that `commands` adds to a pipeline in one MULTI/EXEC, only
+        while attempt `attempt` owns the job: the record is `running` at that attempt
+        number (the fencing token, raised by every claim), checked under WATCH of the
+        record. Returns the commands' replies; raises StaleAttempt, writing nothing,
+        when the attempt does not own the job."""
+        key = self.keys.job(job_id)
+        with self.redis.pipeline() as pipe:
+            while True:
+                try:
+                    pipe.watch(key)
+                    status, attempts = pipe.hmget(key, "status", "attempts")
+                    if status != b"running" or int(attempts or 0) != attempt:
+                        raise StaleAttempt(
+                            f"job {job_id}: attempt {attempt} no longer owns the job (now "
+                            f"{(status or b'gone').decode()} at attempt {int(attempts or 0)})")
+                    pipe.multi()
+                    commands(pipe)
+                    return pipe.execute()
+                except WatchError:
+                    continue
+
     def claim(self, job_id: str, worker: str, heartbeat_ttl_s: float) -> int | None:
         """queued -> running for one worker; returns the attempt number, or None when the
         job is not queued (cancelled, deleted, or already taken)."""
@@ -285,10 +316,11 @@ class JobStore:
     def points_wanted(self, job_id: str) -> bool:
         return bool(self.redis.exists(self.keys.points_wanted(job_id)))
 
-    def save_snapshot(self, job_id: str, iteration: int, points: np.ndarray) -> None:
+    def save_snapshot(self, job_id: str, iteration: int, points: np.ndarray,
+                      pipe: Pipeline | None = None) -> None:
         data = np.ascontiguousarray(points, dtype=np.float64)
-        self.redis.hset(self.keys.snapshot(job_id),
-                        mapping={"iteration": iteration, "points": data.tobytes()})
+        (pipe if pipe is not None else self.redis).hset(
+            self.keys.snapshot(job_id), mapping={"iteration": iteration, "points": data.tobytes()})
 
     def load_snapshot(self, job_id: str) -> tuple[int, np.ndarray] | None:
         raw = self.redis.hgetall(self.keys.snapshot(job_id))
@@ -297,8 +329,9 @@ class JobStore:
         points = np.frombuffer(raw[b"points"], np.float64).reshape(-1, 3).copy()
         return int(raw[b"iteration"]), points
 
-    def save_checkpoint(self, job_id: str, checkpoint: Checkpoint) -> None:
-        self.redis.hset(self.keys.checkpoint(job_id), mapping={
+    def save_checkpoint(self, job_id: str, checkpoint: Checkpoint,
+                        pipe: Pipeline | None = None) -> None:
+        (pipe if pipe is not None else self.redis).hset(self.keys.checkpoint(job_id), mapping={
             "iteration": checkpoint.iteration, "initial_cost": repr(checkpoint.initial_cost),
             "radius": repr(checkpoint.radius), "precision": checkpoint.precision or "",
             **_encode_result(checkpoint.cameras, checkpoint.points)})
@@ -325,8 +358,10 @@ class JobStore:
     def cancel_requested(self, job_id: str) -> bool:
         return bool(self.redis.exists(self.keys.cancel(job_id)))
 
-    def beat(self, job_id: str, worker: str, ttl_s: float) -> None:
-        self.redis.set(self.keys.heartbeat(job_id), worker, px=int(ttl_s * 1000))
+    def beat(self, job_id: str, worker: str, ttl_s: float,
+             pipe: Pipeline | None = None) -> None:
+        (pipe if pipe is not None else self.redis).set(self.keys.heartbeat(job_id), worker,
+                                                       px=int(ttl_s * 1000))
 
     def heartbeat_alive(self, job_id: str) -> bool:
         return bool(self.redis.exists(self.keys.heartbeat(job_id)))
