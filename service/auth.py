@@ -27,6 +27,7 @@ from starlette.websockets import WebSocket
 from worker.apikeys import ANONYMOUS, DIGEST_PREFIX, owner_id
 
 from .problems import Problem, problem_response
+from .redact import is_token_name
 
 SCOPE_KEY = "faisceau.caller"
 PUBLIC_API_PATHS = frozenset({"/v1/health"})
@@ -133,16 +134,19 @@ def _header_key(scope: Scope) -> str | None:
 
 
 def _pop_query_token(scope: Scope) -> str | None:
-    """Remove `?token=` from the scope (in place, so access logs never show it)."""
+    """Remove every `token` parameter from the scope, however its name is spelled (in
+    place, so access logs never show it); the value of the last one named exactly `token`
+    (once decoded, as any query parameter) is the key."""
     raw = scope.get("query_string") or b""
-    if TOKEN_PARAM.encode() not in raw:
+    if b"=" not in raw:
         return None
     pairs = parse_qsl(raw.decode("latin-1"), keep_blank_values=True)
-    tokens = [v for k, v in pairs if k == TOKEN_PARAM]
-    if not tokens:
+    kept = [(k, v) for k, v in pairs if not is_token_name(k)]
+    if len(kept) == len(pairs):
         return None
-    scope["query_string"] = urlencode([(k, v) for k, v in pairs if k != TOKEN_PARAM]).encode()
-    return tokens[-1].strip() or None
+    scope["query_string"] = urlencode(kept).encode()
+    tokens = [v.strip() for k, v in pairs if k == TOKEN_PARAM]
+    return tokens[-1] if tokens and tokens[-1] else None
 
 
 def unauthorized(missing: bool) -> Problem:

@@ -114,6 +114,7 @@ class StreamSlots:
     def __init__(self, limit: int) -> None:
         self.limit = limit
         self._open: Counter[str] = Counter()
+        self._total = 0
 
     @contextmanager
     def hold(self, holder: str) -> Iterator[None]:
@@ -121,17 +122,19 @@ class StreamSlots:
         if self.limit and self._open[holder] >= self.limit:
             raise too_many_streams(self.limit, holder)
         self._open[holder] += 1
+        self._total += 1
         try:
             yield
         finally:
+            self._total -= 1
             self._open[holder] -= 1
             if self._open[holder] <= 0:
                 del self._open[holder]
 
     @property
     def total(self) -> int:
-        """Streams open now, all holders together."""
-        return sum(self._open.values())
+        """Streams open now, all holders together (safe to read from another thread)."""
+        return self._total
 
 
 def stream_holder(connection: HTTPConnection, caller: Caller) -> str:

@@ -1,4 +1,8 @@
-"""Health, info and Prometheus metrics."""
+"""Health, info and Prometheus metrics.
+
+With API keys, `/v1/info` names only the caller's own jobs (a worker busy with another
+key's job shows `current_job: null`), and `/metrics` carries only aggregates, never a job
+id or an owner."""
 
 from __future__ import annotations
 
@@ -11,8 +15,9 @@ from rq import Queue
 
 from worker.devices import device_queue_name, devices_summary
 from worker.presence import live_workers
-from worker.store import DURATION_BUCKETS
+from worker.store import DURATION_BUCKETS, JobStore
 
+from .auth import Caller, CallerDep
 from .deps import BackendDep
 from .problems import Problem
 
@@ -34,18 +39,35 @@ def health(backend: BackendDep) -> dict[str, Any]:
 
 
 @router.get("/v1/info", summary="Version, workers and queues")
-def info(backend: BackendDep) -> dict[str, Any]:
+def info(backend: BackendDep, caller: CallerDep) -> dict[str, Any]:
+    """Workers with their state, queues and devices; a worker's `current_job` only when
+    the caller may see that job."""
     from solver import __version__
 
     live = live_workers(backend.redis, backend.store.keys)
-    workers = [{k: w.get(k) for k in ("name", "hostname", "state", "current_job", "queues")}
-               | {"devices": w.get("devices") or []} for w in live]
+    shown = _visible_ids(backend.store, caller, [w.get("current_job") for w in live])
+    workers = [{k: w.get(k) for k in ("name", "hostname", "state", "queues")}
+               | {"current_job": w.get("current_job") if w.get("current_job") in shown
+                  else None, "devices": w.get("devices") or []} for w in live]
     device_queue = device_queue_name(backend.queue.name)
     depth = backend.redis.llen(Queue(device_queue, connection=backend.redis).key)
     return {"version": __version__, "embedded": backend.embedded is not None,
             "workers": workers, "devices": devices_summary(live),
             "queues": {backend.queue.name: len(backend.queue)},
             "device_queues": {device_queue: depth}}
+
+
+def _visible_ids(store: JobStore, caller: Caller, job_ids: list[str | None]) -> set[str]:
+    """Those of `job_ids` whose job belongs to `caller` (all of them without keys)."""
+    ids = [i for i in job_ids if i]
+    if not caller.enforced or not ids:
+        return set(ids)
+    with store.redis.pipeline(transaction=False) as pipe:
+        for job_id in ids:
+            pipe.hget(store.keys.job(job_id), "owner")
+        owners = pipe.execute()
+    return {i for i, owner in zip(ids, owners, strict=True)
+            if owner is not None and caller.can_see({"owner": owner.decode()})}
 
 
 @router.get("/v1/options/schema", summary="JSON schema of the solver options")
@@ -79,6 +101,9 @@ def metrics(backend: BackendDep) -> PlainTextResponse:
               f"faisceau_job_duration_seconds_sum {stats.get('duration_sum', 0.0)}",
               f"faisceau_job_duration_seconds_count {count}",
               "# HELP faisceau_workers Workers alive now.", "# TYPE faisceau_workers gauge",
-              f"faisceau_workers {workers}"]
+              f"faisceau_workers {workers}",
+              "# HELP faisceau_streams_open Websockets and long-polls open on this API process.",
+              "# TYPE faisceau_streams_open gauge",
+              f"faisceau_streams_open {backend.streams.total}"]
     return PlainTextResponse("\n".join(lines) + "\n",
                              media_type="text/plain; version=0.0.4; charset=utf-8")

@@ -21,6 +21,7 @@ from websockets.exceptions import ConnectionClosed
 from worker.store import JobStore
 
 pytestmark = pytest.mark.integration
+FILES = {"file": ("p.bz2", DUBROVNIK.read_bytes())}
 
 QUEUE = "faisceau-fair"
 CAP = 20
@@ -39,7 +40,7 @@ class Service:
 
     def submit(self, name: str | None) -> str:
         with self.client(name) as api:
-            return accepted_id(api.post("/v1/jobs", files={"file": ("p.bz2", DUBROVNIK.read_bytes())},
+            return accepted_id(api.post("/v1/jobs", files=FILES,
                                         data={"options": json.dumps({"max_iterations": 5})}))
 
 
