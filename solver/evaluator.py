@@ -9,6 +9,12 @@ Buffers are allocated once and reused: `cost` and `linearize` each fill their ow
 The residual and `BAJacobian` returned by `linearize` alias the linearization buffers, so
 they stay valid until the next `linearize` call (the LM driver linearizes only at
 accepted iterates and evaluates trial points with `cost`, which does not touch them).
+
+On the CPU, where `solver.backends.compiled.use_compiled(options.cpu_kernels)` holds,
+`cost` and `linearize` run the fused numba kernels (`solver.backends.numba_camera`:
+projection, Jacobian, whitening and correction in one pass) and the returned Jacobian's
+products run compiled too (`solver.backends.numba_jacobian`); the numpy code below is the
+reference they are tested against.
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .backends.compiled import use_compiled
 from .camera import CameraWorkspace, check_indices, residuals, residuals_and_jacobian
 from .jacobian import CAMERA_SIZE, POINT_SIZE, BAJacobian, ObservationGrouping
 from .loss import correct, make_loss
@@ -59,6 +66,18 @@ class BundleAdjustmentEvaluator:
         self._residual = np.empty((nobs, 2), dtype=dtype)
         self._camera_blocks = np.empty((nobs, 2, CAMERA_SIZE), dtype=dtype)
         self._point_blocks = np.empty((nobs, 2, POINT_SIZE), dtype=dtype)
+        self.compiled = options.device == "cpu" and use_compiled(options.cpu_kernels)
+        self._camera_kernels = self._jacobian_kernels = None
+        if self.compiled:
+            from .backends.numba_camera import CameraKernels
+            from .backends.numba_jacobian import JacobianKernels
+
+            self._camera_kernels = CameraKernels(
+                self.camera_index, self.point_index, self.observations, self.inv_sigma,
+                self.loss, self.num_cameras, dtype, threads)
+            self._jacobian_kernels = JacobianKernels(
+                self.camera_index, self.point_index, self.num_cameras, self.num_points,
+                threads)
 
     @property
     def grouping(self) -> ObservationGrouping:
@@ -123,12 +142,22 @@ class BundleAdjustmentEvaluator:
 
     def cost(self, x: np.ndarray) -> float:
         """0.5 * sum_k rho(|r_k / sigma_k|^2) at x."""
+        if self._camera_kernels is not None:
+            cameras, points = self.split(np.asarray(x, dtype=self.dtype))
+            return self._camera_kernels.cost(cameras, points)
         r = self._whiten(self._raw_residuals(x, self._cost_residual))
         return self._cost_from(self._squared_norms(r))
 
     def linearize(self, x: np.ndarray) -> tuple[float, np.ndarray, BAJacobian]:
         """(cost, corrected residual (2 nobs,), corrected BAJacobian) at x."""
         cameras, points = self.split(np.asarray(x, dtype=self.dtype))
+        if self._camera_kernels is not None:
+            r, jc, jp = self._residual, self._camera_blocks, self._point_blocks
+            cost = self._camera_kernels.linearize(cameras, points, r, jc, jp)
+            jacobian = BAJacobian(jc, jp, self.camera_index, self.point_index,
+                                  self.num_cameras, self.num_points, lambda: self.grouping,
+                                  self._jacobian_kernels)
+            return cost, r.reshape(-1), jacobian
         r, jc, jp = residuals_and_jacobian(
             cameras, points, self.camera_index, self.point_index, self.observations,
             out=(self._residual, self._camera_blocks, self._point_blocks),

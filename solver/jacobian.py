@@ -10,12 +10,15 @@ observation-major (u0, v0, u1, v1, ...).
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 import scipy.sparse as sp
 
 from .parallel import balanced_ranges, run_parts
+
+if TYPE_CHECKING:
+    from .backends.numba_jacobian import JacobianKernels
 
 CAMERA_SIZE = 9
 POINT_SIZE = 3
@@ -152,6 +155,11 @@ class BAJacobian:
 
     `camera_blocks[k]` is d r_k / d camera[camera_index[k]] (2x9) and `point_blocks[k]`
     is d r_k / d point[point_index[k]] (2x3).
+
+    `grouping` (or a function returning it, called on first use) serves the numpy
+    products; with `kernels` (`solver.backends.numba_jacobian.JacobianKernels`) the
+    products, column norms and scaling run compiled instead and the grouping is built
+    only if something asks for it.
     """
 
     def __init__(
@@ -162,7 +170,8 @@ class BAJacobian:
         point_index: np.ndarray,
         num_cameras: int,
         num_points: int,
-        grouping: ObservationGrouping | None = None,
+        grouping: ObservationGrouping | Callable[[], ObservationGrouping] | None = None,
+        kernels: JacobianKernels | None = None,
     ) -> None:
         self.camera_blocks = camera_blocks
         self.point_blocks = point_blocks
@@ -171,10 +180,23 @@ class BAJacobian:
         self.num_cameras = num_cameras
         self.num_points = num_points
         self.dtype = camera_blocks.dtype
-        self.grouping = grouping or ObservationGrouping(
-            camera_index, point_index, num_cameras, num_points)
+        self._grouping = grouping
+        self.kernels = kernels
         self.num_camera_params = CAMERA_SIZE * num_cameras
         self.shape = (2 * len(camera_index), self.num_camera_params + POINT_SIZE * num_points)
+
+    @property
+    def grouping(self) -> ObservationGrouping:
+        """The chunked camera and point sums of the numpy products (built on first use)."""
+        if not isinstance(self._grouping, ObservationGrouping):
+            self._grouping = (self._grouping() if callable(self._grouping) else
+                              ObservationGrouping(self.camera_index, self.point_index,
+                                                  self.num_cameras, self.num_points))
+        return self._grouping
+
+    def _compiled(self, dtype: np.dtype) -> bool:
+        """Whether a product with a vector of `dtype` runs the compiled kernels."""
+        return self.kernels is not None and self.kernels.supports(self.dtype, dtype)
 
     def split(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Views of a parameter vector as (cameras n x 9, points m x 3)."""
@@ -182,6 +204,8 @@ class BAJacobian:
         return x[:c].reshape(-1, CAMERA_SIZE), x[c:].reshape(-1, POINT_SIZE)
 
     def matvec(self, x: np.ndarray) -> np.ndarray:
+        if self._compiled(x.dtype):
+            return self.kernels.matvec(self.camera_blocks, self.point_blocks, x)
         out = np.empty((len(self.camera_index), 2), np.result_type(self.dtype, x.dtype))
         self.grouping.for_chunks(lambda s, e, t: self._chunk_matvec(x, s, e, out[s:e], t))
         return out.ravel()
@@ -234,17 +258,24 @@ class BAJacobian:
                 np.einsum("kij,ki->kj", self.point_blocks[s:e], r, out=out_p))
 
     def rmatvec(self, r: np.ndarray) -> np.ndarray:
+        if self._compiled(r.dtype):
+            return self.kernels.rmatvec(self.camera_blocks, self.point_blocks, r)
         r2 = r.reshape(-1, 2)
         return self._sums(lambda s, e, oc, op: self._transposed(s, e, r2[s:e], oc, op),
                           np.result_type(self.dtype, r.dtype))
 
     def column_norms_sq(self) -> np.ndarray:
         cb, pb = self.camera_blocks, self.point_blocks
+        if self._compiled(self.dtype):
+            return self.kernels.column_norms_sq(cb, pb)
         return self._sums(lambda s, e, oc, op: (
             np.einsum("kij,kij->kj", cb[s:e], cb[s:e], out=oc),
             np.einsum("kij,kij->kj", pb[s:e], pb[s:e], out=op)), self.dtype)
 
     def scale_columns(self, s: np.ndarray) -> None:
+        if self._compiled(self.dtype):
+            self.kernels.scale_columns(self.camera_blocks, self.point_blocks, s)
+            return
         sc, spt = self.split(s.astype(self.dtype, copy=False))
         g = self.grouping
 

@@ -18,7 +18,10 @@ from ..errors import SolverError
 
 # Modules holding @njit kernels; each has `warm_up()` that calls every kernel once on tiny
 # inputs of every dtype it is used with.
-KERNEL_MODULES: tuple[str, ...] = ()
+KERNEL_MODULES: tuple[str, ...] = (
+    "solver.backends.numba_camera",
+    "solver.backends.numba_jacobian",
+)
 
 
 @cache
