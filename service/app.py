@@ -12,6 +12,7 @@ from worker.settings import Settings, get_settings
 from . import problems, redact, routes_jobs, routes_system, routes_web, stream
 from .auth import AuthMiddleware, Keyring
 from .backend import open_backend
+from .encoding import SafeJSONResponse
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -30,6 +31,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     from solver import __version__
 
     app = FastAPI(title="Faisceau", version=__version__, lifespan=lifespan,
+                  default_response_class=SafeJSONResponse,
                   description="Bundle adjustment as a service: upload a BAL problem, watch "
                   "it converge, fetch the refined cameras and points.")
     app.state.backend = backend

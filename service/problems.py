@@ -13,6 +13,8 @@ from redis.exceptions import ConnectionError as RedisConnectionError
 from redis.exceptions import TimeoutError as RedisTimeoutError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from .encoding import SafeJSONResponse
+
 log = logging.getLogger(__name__)
 
 PROBLEM_BASE = "https://faisceau.dev/problems/"
@@ -44,8 +46,9 @@ class Problem(Exception):
 
 
 def problem_response(problem: Problem, instance: str) -> JSONResponse:
-    return JSONResponse(problem.body(instance), status_code=problem.status,
-                        media_type=MEDIA_TYPE, headers=problem.headers)
+    """The problem+json response; a client's text echoed in it never breaks its encoding."""
+    return SafeJSONResponse(problem.body(instance), status_code=problem.status,
+                            media_type=MEDIA_TYPE, headers=problem.headers)
 
 
 def validation_errors(errors: list[dict[str, Any]], *, skip_loc: int = 0) -> list[dict[str, str]]:

@@ -5,9 +5,11 @@ from __future__ import annotations
 from typing import Any, Literal
 
 import numpy as np
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import Response
 
 from worker.store import JobStore
+
+from .encoding import SafeJSONResponse
 
 ResultFormat = Literal["json", "bal", "ply", "npz"]
 
@@ -16,8 +18,8 @@ def result_response(store: JobStore, record: dict[str, Any], cameras: np.ndarray
                     points: np.ndarray, fmt: ResultFormat) -> Response:
     job_id = record["id"]
     if fmt == "json":
-        return JSONResponse({"id": job_id, "cameras": cameras.tolist(),
-                             "points": points.tolist(), "summary": record.get("summary")})
+        return SafeJSONResponse({"id": job_id, "cameras": cameras.tolist(),
+                                 "points": points.tolist(), "summary": record.get("summary")})
     if fmt == "bal":
         return Response(_bal_text(store, job_id, cameras, points), media_type="text/plain",
                         headers=_attachment(job_id, "bal.txt"))

@@ -1,8 +1,10 @@
 """`SolverOptions`: the single definition of every solver option.
 
 The CLI flags, the HTTP API's `options` JSON, the client's keyword arguments and the web
-form are all derived from or validated by this model. Unknown keys are errors. Defaults
-follow Ceres' `Solver::Options` where Ceres has the same option.
+form are all derived from or validated by this model. Unknown keys are errors, and so are
+numbers that are not finite or fall outside an option's range: whatever this model accepts
+can be stored, echoed as strict JSON and solved. Defaults follow Ceres' `Solver::Options`
+where Ceres has the same option.
 """
 
 from __future__ import annotations
@@ -10,20 +12,20 @@ from __future__ import annotations
 import re
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
 LinearSolverName = Literal["auto", "cholmod", "dense_schur", "pcg", "lsmr", "dense_qr"]
 OrderingName = Literal["amd", "metis", "nesdis", "colamd", "natural"]
 PrecisionName = Literal["float64", "float32", "mixed", "float32-then-float64"]
 CpuKernelsName = Literal["auto", "compiled", "numpy"]
-LOSS_NAMES = ("trivial", "huber", "cauchy", "soft_l1", "two_gaussian")
 DEVICE_PATTERN = re.compile(r"cpu|opencl(:[^:]+:[^:]+)?")
+MAX_TEXT = 200  # characters of a text option (a device name, a loss spec)
 
 
 class SolverOptions(BaseModel):
     """Options of one solve. Frozen so one instance can be shared safely."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     linear_solver: LinearSolverName = Field(
         "auto", description="Step solver: cholmod (reduced camera system, sparse "
@@ -40,27 +42,30 @@ class SolverOptions(BaseModel):
     max_wall_time_s: float = Field(
         1e9, gt=0, description="Stop after this many seconds of solving.")
     function_tolerance: float = Field(
-        1e-6, ge=0, description="Stop when |cost change| / cost falls below this.")
+        1e-6, ge=0, le=1, description="Stop when |cost change| / cost falls below this.")
     gradient_tolerance: float = Field(
         1e-10, ge=0, description="Stop when the gradient max-norm falls below this.")
     relative_gradient_tolerance: float = Field(
-        0.0, ge=0, description="Stop when the gradient max-norm falls below this fraction "
+        0.0, ge=0, le=1, description="Stop when the gradient max-norm falls below this fraction "
         "of the initial gradient max-norm (0 disables).")
     parameter_tolerance: float = Field(
-        1e-8, ge=0, description="Stop when |step| <= tol * (|x| + tol).")
+        1e-8, ge=0, le=1, description="Stop when |step| <= tol * (|x| + tol).")
     small_cost_tolerance: float = Field(
         0.0, ge=0, description="Stop when the cost falls to or below this.")
     initial_trust_region_radius: float = Field(
         1e4, gt=0, description="Initial trust-region radius (1/lambda of LM).")
     max_trust_region_radius: float = Field(1e16, gt=0, description="Largest radius allowed.")
     min_trust_region_radius: float = Field(
-        1e-32, gt=0, description="Stop (status min_trust_region_radius) below this radius.")
+        1e-32, gt=0, validate_default=True,
+        description="Stop (status min_trust_region_radius) below this radius.")
     min_relative_decrease: float = Field(
-        1e-3, ge=0, description="Accept a step when actual/predicted reduction exceeds this.")
+        1e-3, ge=0, lt=1,
+        description="Accept a step when actual/predicted reduction exceeds this.")
     min_lm_diagonal: float = Field(
         1e-6, gt=0, description="Lower clamp of the LM diagonal diag(J^T J).")
     max_lm_diagonal: float = Field(
-        1e32, gt=0, description="Upper clamp of the LM diagonal diag(J^T J).")
+        1e32, gt=0, validate_default=True,
+        description="Upper clamp of the LM diagonal diag(J^T J).")
     jacobi_scaling: bool = Field(
         True, description="Scale Jacobian columns by 1/(1+|J_j|), fixed at iteration 0.")
     backtracking: bool = Field(
@@ -80,20 +85,21 @@ class SolverOptions(BaseModel):
     max_linear_iterations: int = Field(
         500, ge=1, le=100_000, description="Iteration cap of pcg/lsmr per LM step.")
     min_linear_iterations: int = Field(
-        0, ge=0, description="pcg runs at least this many iterations per LM step.")
+        0, ge=0, le=100_000, description="pcg runs at least this many iterations per LM step.")
     loss: str = Field(
-        "trivial", description="Robust loss as name[:param[:param]]: trivial, huber:s, "
-        "cauchy:s, soft_l1:s, two_gaussian:k:chi2_cutoff.")
+        "trivial", max_length=MAX_TEXT, description="Robust loss as name[:param[:param]]: "
+        "trivial, huber:s, cauchy:s, soft_l1:s, two_gaussian:k:chi2_cutoff.")
     observation_sigma_px: float = Field(
-        1.0, gt=0, description="Standard deviation of every observation, in pixels.")
+        1.0, ge=1e-6, le=1e6,
+        description="Standard deviation of every observation, in pixels (1e-6 to 1e6).")
     num_threads: int = Field(
         0, ge=0, le=1024, description="CPU threads of the numpy step solvers' per-camera "
         "and per-chunk loops (point elimination, implicit Schur products): 0 uses every "
         "CPU the process may run on; more than that is capped.")
     device: str = Field(
-        "cpu", description="Where the camera model, the Jacobian and the pcg step run: cpu "
-        "(numpy), opencl (first OpenCL device) or opencl:PLATFORM:DEVICE (indices or name "
-        "substrings).")
+        "cpu", max_length=MAX_TEXT, description="Where the camera model, the Jacobian and "
+        "the pcg step run: cpu (numpy), opencl (first OpenCL device) or "
+        "opencl:PLATFORM:DEVICE (indices or name substrings).")
 
     cpu_kernels: CpuKernelsName = Field(
         "auto", description="How the CPU runs the hot loops (camera model, Jacobian, point "
@@ -101,25 +107,34 @@ class SolverOptions(BaseModel):
         "disk), numpy (the vectorized reference implementation) or auto (compiled where "
         "numba is installed, numpy otherwise).")
 
+    @field_validator("min_trust_region_radius")
+    @classmethod
+    def _check_min_radius(cls, value: float, info: ValidationInfo) -> float:
+        largest = info.data.get("max_trust_region_radius")
+        if largest is not None and value > largest:
+            raise ValueError(f"must not exceed max_trust_region_radius ({largest:g})")
+        return value
+
+    @field_validator("max_lm_diagonal")
+    @classmethod
+    def _check_max_diagonal(cls, value: float, info: ValidationInfo) -> float:
+        smallest = info.data.get("min_lm_diagonal")
+        if smallest is not None and value < smallest:
+            raise ValueError(f"must be at least min_lm_diagonal ({smallest:g})")
+        return value
+
     @field_validator("device")
     @classmethod
     def _check_device(cls, value: str) -> str:
         value = value.strip()
-        if not DEVICE_PATTERN.fullmatch(value):
+        if not (DEVICE_PATTERN.fullmatch(value) and value.isprintable()):
             raise ValueError(f"device {value!r}: expected cpu, opencl or opencl:PLATFORM:DEVICE")
         return value
 
     @field_validator("loss")
     @classmethod
     def _check_loss(cls, value: str) -> str:
-        name, *params = value.strip().split(":")
-        if name not in LOSS_NAMES:
-            raise ValueError(f"unknown loss {name!r}; expected one of {', '.join(LOSS_NAMES)}")
-        for p in params:
-            try:
-                number = float(p)
-            except ValueError:
-                raise ValueError(f"loss parameter {p!r} is not a number") from None
-            if not number > 0 or number == float("inf"):
-                raise ValueError(f"loss parameter {p!r} must be a positive finite number")
+        from .loss import make_loss
+
+        make_loss(value)
         return value.strip()
