@@ -11,6 +11,7 @@ import os
 import sys
 from pathlib import Path
 
+from .backends.kernel_load import PRECISION_DTYPES, KernelLoad, load_kernels
 from .bal import BALProblem, read_bal, write_bal
 from .errors import BALFormatError, DeviceError
 from .export import npz_bytes, ply_bytes
@@ -43,6 +44,8 @@ def summary_text(s: SolveSummary) -> str:
         f"time: preprocessing {s.preprocessing_time_s:.3f} s, residuals {s.residual_time_s:.3f} s, "
         f"jacobians {s.jacobian_time_s:.3f} s, linear solver {s.linear_solver_time_s:.3f} s",
     ]
+    if s.kernel_load_time_s is not None:
+        lines.append(KernelLoad(s.kernel_load_time_s, s.kernels_compiled or 0).describe())
     if s.rms_reprojection_error_px is not None:
         lines.append(f"RMS reprojection error {s.rms_reprojection_error_px:.4f} px, "
                      f"chi2 {s.chi2:.6e}, dof {s.degrees_of_freedom}, outliers {s.num_outliers}")
@@ -70,7 +73,13 @@ def _solve(args: argparse.Namespace) -> int:
         from .backends.opencl import select_device
         select_device(options.device)  # a DeviceError before any output, not mid-table
     problem = read_bal(args.file)
+    from .backends.compiled import use_compiled
     from .bundle import solve
+
+    # Kernels load (or compile, on an empty cache) before the solve's clock starts; the
+    # summary reports it, so a cold start reads apart from a warm one.
+    load = (load_kernels(PRECISION_DTYPES[options.precision])
+            if options.device == "cpu" and use_compiled(options.cpu_kernels) else None)
 
     if args.report == "jsonl":
         def emit(r: IterationReport) -> None:
@@ -82,6 +91,9 @@ def _solve(args: argparse.Namespace) -> int:
             print(table_line(r), flush=True)
 
     summary = solve(problem, options, emit)
+    if load is not None:
+        summary = summary.model_copy(update={"kernel_load_time_s": load.seconds,
+                                             "kernels_compiled": load.compiled})
     if args.report == "jsonl":
         print(json.dumps(summary.record()), flush=True)
     else:

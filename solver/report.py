@@ -80,6 +80,13 @@ class SolveSummary(BaseModel):
         default=None, description="One record per precision phase (two for "
         "float32-then-float64): precision, linear_solver, status, iterations, "
         "first_iteration, initial_cost, final_cost, wall_time_s and its tolerances.")
+    kernel_load_time_s: float | None = Field(
+        default=None, description="Seconds spent before the solve loading the compiled CPU "
+        "kernels (compiling them where numba's disk cache was empty); None where the "
+        "caller did not load them ahead (the CLI does).")
+    kernels_compiled: int | None = Field(
+        default=None, description="Compilations numba ran during that load: 0 on a warm "
+        "start (every kernel from the disk cache), more on a cold one.")
     cameras: Any = Field(default=None, exclude=True, repr=False)
     points: Any = Field(default=None, exclude=True, repr=False)
 

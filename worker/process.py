@@ -127,12 +127,19 @@ def serve(settings: Settings) -> None:
 
 
 def preload_solver() -> None:
-    """Import the solver (numpy, scipy, CHOLMOD) now rather than inside the first job,
-    where it would add some 0.3 s to that job's time to its first iteration."""
+    """Import the solver (numpy, scipy, CHOLMOD) and load its compiled kernels now rather
+    than inside the first job, where they would add some 0.3 s (imports), 0.5 s (kernels
+    from numba's cache) or seconds (compiling them on an empty cache) to its time."""
     from solver import bundle  # noqa: F401
 
     with suppress(ImportError):  # a worker without CHOLMOD still runs the other solvers
         from solver.linear import cholmod  # noqa: F401
+    from solver.backends.kernel_load import load_kernels
+
+    # The compiled kernels load (or compile, on an empty cache) here, not in a first job.
+    load = load_kernels()
+    if load is not None:
+        log.info("%s", load.describe())
 
 
 def _await_redis(connection: Redis, worker: SimpleWorker, interval_s: float = 0.5) -> bool:

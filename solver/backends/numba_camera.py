@@ -284,15 +284,15 @@ class CameraKernels:
         return self._run(cameras, points, True, (r, jc, jp))
 
 
-def warm_up() -> None:
-    """Every kernel once in float64 and float32, so the disk cache holds each signature
-    (the loss and the weighting are run-time arguments: one signature serves all)."""
+def warm_up(dtypes: tuple[type, ...] = (np.float64, np.float32)) -> None:
+    """Every kernel once in each of `dtypes`, so the disk cache holds each signature (the
+    loss and the weighting are run-time arguments: one signature serves all)."""
     from ..loss import make_loss
 
     cameras = np.array([[0.1, -0.2, 0.05, 0.1, 0.2, -5.0, 500.0, 0.01, -0.001]])
     points = np.array([[0.1, 0.2, 0.3], [-0.2, 0.1, 0.0]])
     ci, pi = np.zeros(2, np.intp), np.arange(2, dtype=np.intp)
-    for dtype in (np.float64, np.float32):
+    for dtype in dtypes:
         obs = np.zeros((2, 2), dtype)
         r = np.empty((2, 2), dtype)
         jc, jp = np.empty((2, 2, 9), dtype), np.empty((2, 2, 3), dtype)

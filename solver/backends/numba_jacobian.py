@@ -149,11 +149,11 @@ class JacobianKernels:
                                                sc, sp, *rows), self.rows)
 
 
-def warm_up() -> None:
-    """Every kernel once in float64 and float32."""
+def warm_up(dtypes: tuple[type, ...] = (np.float64, np.float32)) -> None:
+    """Every kernel once in each of `dtypes`."""
     ci, pi = np.array([0, 0, 0], np.intp), np.array([1, 0, 1], np.intp)
     kernels = JacobianKernels(ci, pi, 1, 2, threads=2)
-    for dtype in (np.float64, np.float32):
+    for dtype in dtypes:
         jc, jp = np.ones((3, 2, 9), dtype), np.ones((3, 2, 3), dtype)
         kernels.matvec(jc, jp, np.ones(15, dtype))
         kernels.rmatvec(jc, jp, np.ones(6, dtype))
