@@ -21,6 +21,7 @@ from ..errors import SolverError
 KERNEL_MODULES: tuple[str, ...] = (
     "solver.backends.numba_camera",
     "solver.backends.numba_jacobian",
+    "solver.backends.numba_schur",
 )
 
 

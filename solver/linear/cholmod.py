@@ -17,6 +17,7 @@ import numpy as np
 import scipy.sparse as sp
 from sksparse.cholmod import CholmodError, CholmodNotPositiveDefiniteError, CholmodWarning, analyze
 
+from ..backends.compiled import use_compiled
 from ..errors import LinearSolverError
 from ..jacobian import BAJacobian
 from ..options import SolverOptions
@@ -69,9 +70,18 @@ class CholmodSchurSolver:
             raise LinearSolverError(f"ordering {options.ordering!r} is not supported by "
                                     f"cholmod; use one of {', '.join(ORDERINGS)}")
         self.options = options
+        compiled = use_compiled(options.cpu_kernels)
         self.structure = SchurStructure(camera_index, point_index, num_cameras, num_points,
+                                        pairs=not compiled,
                                         threads=resolve_threads(options.num_threads))
-        self.matrix, self._gather = block_pattern(self.structure)
+        self._layout = None
+        if compiled:
+            from .compiled_schur import CompiledSchurLayout
+
+            self._layout = CompiledSchurLayout(self.structure, pattern=True)
+            self.matrix, self._gather = block_pattern(self._layout.pattern())
+        else:
+            self.matrix, self._gather = block_pattern(self.structure)
         self.matrix.data[:] = 1.0
         try:
             self.factor = analyze(self.matrix, mode=CHOLMOD_MODE,
@@ -88,14 +98,20 @@ class CholmodSchurSolver:
         """Solve (J^T J + diag(diagonal)^2) d = -J^T residual through S (eta and
         deadline unused: the solve is exact)."""
         t0 = time.perf_counter()
-        step = SchurStep(self.structure, jacobian, residual, diagonal)
+        if self._layout is not None:
+            from .compiled_schur import CompiledSchurStep
+
+            step = CompiledSchurStep(self._layout, jacobian, residual, diagonal)
+        else:
+            step = SchurStep(self.structure, jacobian, residual, diagonal)
         if not step.points_ok:
             return StepResult(np.zeros(jacobian.shape[1], jacobian.dtype), success=False,
                               message=f"{step.num_bad_points} point blocks of J^T J + D^2 "
                               "are not positive definite")
         t_eliminated = time.perf_counter()
-        blocks = step.schur_blocks()
-        if blocks.dtype == np.float64:
+        if self._layout is not None:
+            step.write_values(self.matrix.data)
+        elif (blocks := step.schur_blocks()).dtype == np.float64:
             np.take(blocks.ravel(), self._gather, out=self.matrix.data, mode="wrap")
         else:
             self.matrix.data[:] = blocks.ravel()[self._gather]

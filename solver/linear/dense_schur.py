@@ -15,6 +15,7 @@ import time
 import numpy as np
 from scipy.linalg.lapack import dpotrf, dpotrs
 
+from ..backends.compiled import use_compiled
 from ..errors import LinearSolverError
 from ..jacobian import BAJacobian
 from ..options import SolverOptions
@@ -51,9 +52,17 @@ class DenseSchurSolver:
                 f"dense_schur holds S densely ({9 * num_cameras}^2 entries); {num_cameras} "
                 f"cameras is more than its limit of {MAX_DENSE_CAMERAS}: use cholmod or pcg")
         self.options = options
+        compiled = use_compiled(options.cpu_kernels)
         self.structure = SchurStructure(camera_index, point_index, num_cameras, num_points,
+                                        pairs=not compiled,
                                         threads=resolve_threads(options.num_threads))
-        self._positions = dense_positions(self.structure).ravel()
+        self._layout = None
+        if compiled:
+            from .compiled_schur import CompiledSchurLayout
+
+            self._layout = CompiledSchurLayout(self.structure)
+        else:
+            self._positions = dense_positions(self.structure).ravel()
         n = CAMERA_SIZE * self.structure.num_cameras
         self._dense = np.zeros((n, n))
         self._blas = factorization_blas(num_cameras)
@@ -68,15 +77,21 @@ class DenseSchurSolver:
         """Solve (J^T J + diag(diagonal)^2) d = -J^T residual through S (eta and
         deadline unused: the solve is exact)."""
         t0 = time.perf_counter()
-        step = SchurStep(self.structure, jacobian, residual, diagonal)
+        step = self._step(jacobian, residual, diagonal)
         if not step.points_ok:
             return self._failure(jacobian, f"{step.num_bad_points} point blocks of "
                                  "J^T J + D^2 are not positive definite")
-        blocks = step.schur_blocks()
-        # The factor overwrites the array, fill-in included: clear it, write S's lower half.
         dense = self._dense
-        dense.fill(0.0)
-        dense.ravel()[self._positions] = blocks.ravel()
+        if self._layout is not None:
+            # Every block of the lower block triangle is rewritten, those without a shared
+            # point included; the factor leaves the other triangle untouched.
+            step.write_dense(dense)
+        else:
+            blocks = step.schur_blocks()
+            # The factor overwrites the array, fill-in included: clear it, write S's lower
+            # half.
+            dense.fill(0.0)
+            dense.ravel()[self._positions] = blocks.ravel()
         t1 = time.perf_counter()
         # C-order lower triangle = Fortran-order upper triangle of the same symmetric S.
         with self._blas():
@@ -95,3 +110,11 @@ class DenseSchurSolver:
         self.timings = {"build_s": t1 - t0, "factorize": t2 - t1, "solve": t3 - t2,
                         "back_substitute": t4 - t3}
         return StepResult(full, iterations=1)
+
+    def _step(self, jacobian: BAJacobian, residual: np.ndarray, diagonal: np.ndarray):
+        """The step's point elimination: compiled kernels or the numpy `SchurStep`."""
+        if self._layout is not None:
+            from .compiled_schur import CompiledSchurStep
+
+            return CompiledSchurStep(self._layout, jacobian, residual, diagonal)
+        return SchurStep(self.structure, jacobian, residual, diagonal)

@@ -13,6 +13,7 @@ import time
 
 import numpy as np
 
+from ..backends.compiled import use_compiled
 from ..jacobian import BAJacobian
 from ..options import SolverOptions
 from ..parallel import resolve_threads
@@ -44,6 +45,11 @@ class ImplicitSchurPCGSolver:
         self.options = options
         self.structure = SchurStructure(camera_index, point_index, num_cameras, num_points,
                                         pairs=False, threads=resolve_threads(options.num_threads))
+        self._layout = None
+        if use_compiled(options.cpu_kernels):
+            from .compiled_schur import CompiledSchurLayout
+
+            self._layout = CompiledSchurLayout(self.structure)
         self.max_iterations = max(options.max_linear_iterations, options.min_linear_iterations)
         self.timings: dict[str, float] = {}
         self.relative_residual = float("nan")
@@ -76,14 +82,24 @@ class ImplicitSchurPCGSolver:
                  zero: np.ndarray, note: str = "", dtype: np.dtype | None = None
                  ) -> tuple[SchurStep, np.ndarray, ImplicitSchurOperator] | StepResult:
         """(Schur step, preconditioner, implicit S) for one LM step, or the failed result;
-        `dtype` is the step's (`SchurStep`), the Jacobian's by default."""
-        step = SchurStep(self.structure, jacobian, residual, diagonal, dtype)
+        `dtype` is the step's (`SchurStep`), the Jacobian's by default; with the compiled
+        kernels, a `compiled_schur.CompiledSchurStep` and its operator."""
+        if self._layout is not None:
+            from .compiled_schur import CompiledSchurStep
+
+            step = CompiledSchurStep(self._layout, jacobian, residual, diagonal, dtype)
+        else:
+            step = SchurStep(self.structure, jacobian, residual, diagonal, dtype)
         if not step.points_ok:
             return StepResult(zero, success=False, message=f"{step.num_bad_points} point "
                               f"blocks of J^T J + D^2 are not positive definite{note}")
-        with single_threaded_blas():  # per-camera BLAS calls (see `_cg`)
-            operator = step.reduced_operator(step.camera_hessian())
-            preconditioner = block_jacobi_inverse(operator.diagonal_blocks())
+        if self._layout is not None:
+            operator = step.reduced_operator()
+            preconditioner = operator.preconditioner()
+        else:
+            with single_threaded_blas():  # per-camera BLAS calls (see `_cg`)
+                operator = step.reduced_operator(step.camera_hessian())
+                preconditioner = block_jacobi_inverse(operator.diagonal_blocks())
         if preconditioner is not None:
             preconditioner = preconditioner.astype(step.dtype, copy=False)
         if preconditioner is None:

@@ -1,0 +1,530 @@
+"""Compiled (numba) kernels of the Schur step solvers on the CPU.
+
+The same algebra as `solver.linear.schur` (the numpy reference), fused per point and per
+camera: V_p = sum Jp^T Jp + D_p^2, L_p^-1 (closed-form 3x3 Cholesky), L_p^-1 g_p,
+Zt_k = L_p^-1 Jp_k^T Jc_k and the reduced right-hand side -g_c + W V^-1 g_p in one pass over
+each point's observations; S = U - sum Zt_a^T Zt_b written straight into the storage the
+solver factors (the dense lower triangle, or CHOLMOD's values array); the implicit product
+S x = U x - Zc (Zp x) in one pass over the points; back-substitution; the Schur-Jacobi
+blocks and their inverses.
+
+Work is cut into `parts` (ranges of points, cameras or block rows of about equal cost), run
+by `prange`. Writes are race-free: a part owns its points' rows, its cameras' blocks or its
+block rows of S, and sums over cameras made from points (the right-hand side, Zc y) go into
+one partial array per part, added at the end in part order, so results do not depend on
+scheduling. Arrays: jc nobs x 2 x 9, jp nobs x 2 x 3, r nobs x 2 in the Jacobian's order;
+zt nobs x 3 x 9 in point-major order (`order[k]` is the Jacobian row of point-major
+position k, `cam[k]`, `pt[k]` its camera and point); u cameras x 9 x 9. Per-point and
+per-camera sums accumulate in float64 whatever the storage type.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+_JIT = {"cache": True, "fastmath": False, "error_model": "numpy", "nogil": True}
+
+
+@njit(parallel=True, **_JIT)
+def eliminate_points(jc, jp, r, point_d2, order, point_ptr, cam, parts, zt, linv, sgp,
+                     rhs_parts):
+    """Per point: L^-1 (into linv, rounded to its type), L^-1 g_p (sgp), Zt (zt, formed
+    from the rounded L^-1) and the point's terms of -g_c + W V^-1 g_p, summed per camera
+    into rhs_parts[part] (float64). Returns how many V_p are not positive definite."""
+    nparts = len(parts) - 1
+    bad = np.zeros(nparts, np.int64)
+    for q in prange(nparts):
+        rhs = rhs_parts[q]
+        rhs[:, :] = 0.0
+        nbad = 0
+        for p in range(parts[q], parts[q + 1]):
+            s, e = point_ptr[p], point_ptr[p + 1]
+            v00 = v10 = v11 = v20 = v21 = v22 = 0.0
+            g0 = g1 = g2 = 0.0
+            for k in range(s, e):
+                o = order[k]
+                for a in range(2):
+                    x0 = np.float64(jp[o, a, 0])
+                    x1 = np.float64(jp[o, a, 1])
+                    x2 = np.float64(jp[o, a, 2])
+                    ra = np.float64(r[o, a])
+                    v00 += x0 * x0
+                    v10 += x1 * x0
+                    v11 += x1 * x1
+                    v20 += x2 * x0
+                    v21 += x2 * x1
+                    v22 += x2 * x2
+                    g0 += x0 * ra
+                    g1 += x1 * ra
+                    g2 += x2 * ra
+            v00 += point_d2[p, 0]
+            v11 += point_d2[p, 1]
+            v22 += point_d2[p, 2]
+            l00 = np.sqrt(v00)
+            l10 = v10 / l00
+            l20 = v20 / l00
+            l11 = np.sqrt(v11 - l10 * l10)
+            l21 = (v21 - l20 * l10) / l11
+            l22 = np.sqrt(v22 - l20 * l20 - l21 * l21)
+            i00 = 1.0 / l00
+            i11 = 1.0 / l11
+            i22 = 1.0 / l22
+            i10 = -l10 * i00 * i11
+            i21 = -l21 * i11 * i22
+            i20 = -(l20 * i00 + l21 * i10) * i22
+            if not (v00 > 0 and np.isfinite(i00) and np.isfinite(i11) and np.isfinite(i22)
+                    and np.isfinite(i10) and np.isfinite(i21) and np.isfinite(i20)):
+                nbad += 1
+            # L^-1 g_p and u = L^-T L^-1 g_p = V^-1 g_p, in float64.
+            s0 = i00 * g0
+            s1 = i10 * g0 + i11 * g1
+            s2 = i20 * g0 + i21 * g1 + i22 * g2
+            u0 = i00 * s0 + i10 * s1 + i20 * s2
+            u1 = i11 * s1 + i21 * s2
+            u2 = i22 * s2
+            lp = linv[p]
+            lp[0, 0] = i00
+            lp[0, 1] = 0.0
+            lp[0, 2] = 0.0
+            lp[1, 0] = i10
+            lp[1, 1] = i11
+            lp[1, 2] = 0.0
+            lp[2, 0] = i20
+            lp[2, 1] = i21
+            lp[2, 2] = i22
+            sgp[p, 0] = s0
+            sgp[p, 1] = s1
+            sgp[p, 2] = s2
+            # Zt from L^-1 as stored (rounded where the step is float32).
+            q00 = np.float64(lp[0, 0])
+            q10 = np.float64(lp[1, 0])
+            q11 = np.float64(lp[1, 1])
+            q20 = np.float64(lp[2, 0])
+            q21 = np.float64(lp[2, 1])
+            q22 = np.float64(lp[2, 2])
+            for k in range(s, e):
+                o = order[k]
+                c = cam[k]
+                # A = L^-1 Jp^T (3 x 2); Zt = A Jc.
+                a00 = q00 * jp[o, 0, 0]
+                a01 = q00 * jp[o, 1, 0]
+                a10 = q10 * jp[o, 0, 0] + q11 * jp[o, 0, 1]
+                a11 = q10 * jp[o, 1, 0] + q11 * jp[o, 1, 1]
+                a20 = q20 * jp[o, 0, 0] + q21 * jp[o, 0, 1] + q22 * jp[o, 0, 2]
+                a21 = q20 * jp[o, 1, 0] + q21 * jp[o, 1, 1] + q22 * jp[o, 1, 2]
+                y0 = (jp[o, 0, 0] * u0 + jp[o, 0, 1] * u1 + jp[o, 0, 2] * u2) - r[o, 0]
+                y1 = (jp[o, 1, 0] * u0 + jp[o, 1, 1] * u1 + jp[o, 1, 2] * u2) - r[o, 1]
+                z = zt[k]
+                for j in range(9):
+                    c0 = np.float64(jc[o, 0, j])
+                    c1 = np.float64(jc[o, 1, j])
+                    z[0, j] = a00 * c0 + a01 * c1
+                    z[1, j] = a10 * c0 + a11 * c1
+                    z[2, j] = a20 * c0 + a21 * c1
+                    rhs[c, j] += c0 * y0 + c1 * y1
+        bad[q] = nbad
+    return bad.sum()
+
+
+@njit(parallel=True, **_JIT)
+def camera_hessian(jc, camera_obs, camera_ptr, camera_d2, parts, u):
+    """u[c] = sum over camera c's observations of Jc^T Jc, plus D_c^2 on its diagonal
+    (float64); camera_obs lists Jacobian rows camera by camera."""
+    for q in prange(len(parts) - 1):
+        for c in range(parts[q], parts[q + 1]):
+            uc = u[c]
+            uc[:, :] = 0.0
+            for t in range(camera_ptr[c], camera_ptr[c + 1]):
+                o = camera_obs[t]
+                c00 = np.float64(jc[o, 0, 0])
+                c01 = np.float64(jc[o, 0, 1])
+                c02 = np.float64(jc[o, 0, 2])
+                c03 = np.float64(jc[o, 0, 3])
+                c04 = np.float64(jc[o, 0, 4])
+                c05 = np.float64(jc[o, 0, 5])
+                c06 = np.float64(jc[o, 0, 6])
+                c07 = np.float64(jc[o, 0, 7])
+                c08 = np.float64(jc[o, 0, 8])
+                c10 = np.float64(jc[o, 1, 0])
+                c11 = np.float64(jc[o, 1, 1])
+                c12 = np.float64(jc[o, 1, 2])
+                c13 = np.float64(jc[o, 1, 3])
+                c14 = np.float64(jc[o, 1, 4])
+                c15 = np.float64(jc[o, 1, 5])
+                c16 = np.float64(jc[o, 1, 6])
+                c17 = np.float64(jc[o, 1, 7])
+                c18 = np.float64(jc[o, 1, 8])
+                r = uc[0]
+                r[0] += c00 * c00 + c10 * c10
+                r = uc[1]
+                r[0] += c01 * c00 + c11 * c10
+                r[1] += c01 * c01 + c11 * c11
+                r = uc[2]
+                r[0] += c02 * c00 + c12 * c10
+                r[1] += c02 * c01 + c12 * c11
+                r[2] += c02 * c02 + c12 * c12
+                r = uc[3]
+                r[0] += c03 * c00 + c13 * c10
+                r[1] += c03 * c01 + c13 * c11
+                r[2] += c03 * c02 + c13 * c12
+                r[3] += c03 * c03 + c13 * c13
+                r = uc[4]
+                r[0] += c04 * c00 + c14 * c10
+                r[1] += c04 * c01 + c14 * c11
+                r[2] += c04 * c02 + c14 * c12
+                r[3] += c04 * c03 + c14 * c13
+                r[4] += c04 * c04 + c14 * c14
+                r = uc[5]
+                r[0] += c05 * c00 + c15 * c10
+                r[1] += c05 * c01 + c15 * c11
+                r[2] += c05 * c02 + c15 * c12
+                r[3] += c05 * c03 + c15 * c13
+                r[4] += c05 * c04 + c15 * c14
+                r[5] += c05 * c05 + c15 * c15
+                r = uc[6]
+                r[0] += c06 * c00 + c16 * c10
+                r[1] += c06 * c01 + c16 * c11
+                r[2] += c06 * c02 + c16 * c12
+                r[3] += c06 * c03 + c16 * c13
+                r[4] += c06 * c04 + c16 * c14
+                r[5] += c06 * c05 + c16 * c15
+                r[6] += c06 * c06 + c16 * c16
+                r = uc[7]
+                r[0] += c07 * c00 + c17 * c10
+                r[1] += c07 * c01 + c17 * c11
+                r[2] += c07 * c02 + c17 * c12
+                r[3] += c07 * c03 + c17 * c13
+                r[4] += c07 * c04 + c17 * c14
+                r[5] += c07 * c05 + c17 * c15
+                r[6] += c07 * c06 + c17 * c16
+                r[7] += c07 * c07 + c17 * c17
+                r = uc[8]
+                r[0] += c08 * c00 + c18 * c10
+                r[1] += c08 * c01 + c18 * c11
+                r[2] += c08 * c02 + c18 * c12
+                r[3] += c08 * c03 + c18 * c13
+                r[4] += c08 * c04 + c18 * c14
+                r[5] += c08 * c05 + c18 * c15
+                r[6] += c08 * c06 + c18 * c16
+                r[7] += c08 * c07 + c18 * c17
+                r[8] += c08 * c08 + c18 * c18
+            for i in range(9):
+                uc[i, i] += camera_d2[c, i]
+                for j in range(i):
+                    uc[j, i] = uc[i, j]
+
+
+@njit(inline="always", **_JIT)
+def _subtract_product(zt, x, y, out, off, stride):
+    """out[off + a*stride + b] -= sum_m zt[x, m, a] zt[y, m, b] (a 9x9 block).
+
+    On views indexed by constants (no negative-index checks); scalar code: numba leaves
+    LLVM's SLP vectorizer off, and a runtime-length loop over b that the loop vectorizer
+    takes measured no faster."""
+    za = zt[x]
+    zb = zt[y]
+    b00 = np.float64(zb[0, 0])
+    b01 = np.float64(zb[0, 1])
+    b02 = np.float64(zb[0, 2])
+    b03 = np.float64(zb[0, 3])
+    b04 = np.float64(zb[0, 4])
+    b05 = np.float64(zb[0, 5])
+    b06 = np.float64(zb[0, 6])
+    b07 = np.float64(zb[0, 7])
+    b08 = np.float64(zb[0, 8])
+    b10 = np.float64(zb[1, 0])
+    b11 = np.float64(zb[1, 1])
+    b12 = np.float64(zb[1, 2])
+    b13 = np.float64(zb[1, 3])
+    b14 = np.float64(zb[1, 4])
+    b15 = np.float64(zb[1, 5])
+    b16 = np.float64(zb[1, 6])
+    b17 = np.float64(zb[1, 7])
+    b18 = np.float64(zb[1, 8])
+    b20 = np.float64(zb[2, 0])
+    b21 = np.float64(zb[2, 1])
+    b22 = np.float64(zb[2, 2])
+    b23 = np.float64(zb[2, 3])
+    b24 = np.float64(zb[2, 4])
+    b25 = np.float64(zb[2, 5])
+    b26 = np.float64(zb[2, 6])
+    b27 = np.float64(zb[2, 7])
+    b28 = np.float64(zb[2, 8])
+    for a in range(9):
+        s0 = np.float64(za[0, a])
+        s1 = np.float64(za[1, a])
+        s2 = np.float64(za[2, a])
+        row = out[off + a * stride:off + a * stride + 9]
+        row[0] -= s0 * b00 + s1 * b10 + s2 * b20
+        row[1] -= s0 * b01 + s1 * b11 + s2 * b21
+        row[2] -= s0 * b02 + s1 * b12 + s2 * b22
+        row[3] -= s0 * b03 + s1 * b13 + s2 * b23
+        row[4] -= s0 * b04 + s1 * b14 + s2 * b24
+        row[5] -= s0 * b05 + s1 * b15 + s2 * b25
+        row[6] -= s0 * b06 + s1 * b16 + s2 * b26
+        row[7] -= s0 * b07 + s1 * b17 + s2 * b27
+        row[8] -= s0 * b08 + s1 * b18 + s2 * b28
+
+
+@njit(parallel=True, **_JIT)
+def assemble_schur(zt, u, camera_ptr, camera_major, point_ptr, cam, pt, row_parts, row_ptr,
+                   row_cols, row_offset, row_stride, lookup, dense_n, out):
+    """Write S's lower block triangle into the flat float64 array `out`, block row by block
+    row: block (i, j) = [i == j] u[i] - sum over pairs (a, b) of observations of one point
+    with camera[a] = i, camera[b] = j <= i of Zt_a^T Zt_b.
+
+    dense_n > 0: `out` is a C-ordered dense_n x dense_n array (entry (r, c) of block (i, j)
+    at (9i + r) dense_n + 9j + c); row i's blocks, every j <= i, are cleared first. Else
+    `out` is the values array of S's CSC lower half: row i's stored blocks are the row CSR
+    entries t in row_ptr[i]..row_ptr[i+1] (column row_cols[t]), entry (r, c) at
+    row_offset[t] + r + c row_stride[t]; lookup[part] maps a column to its entry.
+    camera_major lists point-major positions camera by camera.
+    """
+    for q in prange(len(row_parts) - 1):
+        look = lookup[q]
+        for i in range(row_parts[q], row_parts[q + 1]):
+            if dense_n > 0:
+                for r in range(9):
+                    base = (9 * i + r) * dense_n
+                    for col in range(9 * i):
+                        out[base + col] = 0.0
+                    for c in range(9):
+                        out[base + 9 * i + c] = u[i, r, c]
+            else:
+                for t in range(row_ptr[i], row_ptr[i + 1]):
+                    look[row_cols[t]] = t
+                    off, st = row_offset[t], row_stride[t]
+                    for c in range(9):
+                        for r in range(9):
+                            out[off + c * st + r] = 0.0
+                t = look[i]
+                off, st = row_offset[t], row_stride[t]
+                for c in range(9):
+                    for r in range(9):
+                        out[off + c * st + r] = u[i, r, c]
+            for t in range(camera_ptr[i], camera_ptr[i + 1]):
+                ka = camera_major[t]
+                p = pt[ka]
+                for kb in range(point_ptr[p], point_ptr[p + 1]):
+                    j = cam[kb]
+                    if j > i:
+                        continue
+                    if dense_n > 0:
+                        _subtract_product(zt, ka, kb, out, 9 * i * dense_n + 9 * j, dense_n)
+                    else:
+                        e = look[j]
+                        _subtract_product(zt, kb, ka, out, row_offset[e], row_stride[e])
+
+
+@njit(**_JIT)
+def row_pattern(camera_ptr, camera_major, point_ptr, cam, pt, num_cameras):
+    """(row_ptr, row_cols, pairs per row): for each camera i the sorted cameras j <= i that
+    share a point with it (i itself always), and how many observation pairs row i sums."""
+    mark = np.full(num_cameras, -1, np.int64)
+    counts = np.zeros(num_cameras, np.int64)
+    work = np.zeros(num_cameras, np.int64)
+    for i in range(num_cameras):
+        mark[i] = i
+        counts[i] = 1
+        for t in range(camera_ptr[i], camera_ptr[i + 1]):
+            p = pt[camera_major[t]]
+            for kb in range(point_ptr[p], point_ptr[p + 1]):
+                j = cam[kb]
+                if j <= i:
+                    work[i] += 1
+                    if mark[j] != i:
+                        mark[j] = i
+                        counts[i] += 1
+    row_ptr = np.zeros(num_cameras + 1, np.int64)
+    for i in range(num_cameras):
+        row_ptr[i + 1] = row_ptr[i] + counts[i]
+    cols = np.empty(row_ptr[-1], np.int64)
+    mark[:] = -1
+    for i in range(num_cameras):
+        n = row_ptr[i]
+        mark[i] = i
+        cols[n] = i
+        n += 1
+        for t in range(camera_ptr[i], camera_ptr[i + 1]):
+            p = pt[camera_major[t]]
+            for kb in range(point_ptr[p], point_ptr[p + 1]):
+                j = cam[kb]
+                if j <= i and mark[j] != i:
+                    mark[j] = i
+                    cols[n] = j
+                    n += 1
+        cols[row_ptr[i]:row_ptr[i + 1]].sort()
+    return row_ptr, cols, work
+
+
+@njit(parallel=True, **_JIT)
+def schur_product(zt, u, x, point_ptr, cam, parts, partial, out):
+    """out = U x - sum_p sum_{k of p} Zt_k^T (sum_{k' of p} Zt_k' x[camera k']): S x in one
+    pass over the points, the camera sums per part into partial[part] (float64)."""
+    nparts = len(parts) - 1
+    for q in prange(nparts):
+        acc = partial[q]
+        acc[:, :] = 0.0
+        for p in range(parts[q], parts[q + 1]):
+            s, e = point_ptr[p], point_ptr[p + 1]
+            y0 = y1 = y2 = 0.0
+            for k in range(s, e):
+                b = 9 * cam[k]
+                for j in range(9):
+                    xj = np.float64(x[b + j])
+                    y0 += zt[k, 0, j] * xj
+                    y1 += zt[k, 1, j] * xj
+                    y2 += zt[k, 2, j] * xj
+            for k in range(s, e):
+                c = cam[k]
+                for j in range(9):
+                    acc[c, j] += zt[k, 0, j] * y0 + zt[k, 1, j] * y1 + zt[k, 2, j] * y2
+    for c in prange(u.shape[0]):
+        for i in range(9):
+            v = 0.0
+            for j in range(9):
+                v += u[c, i, j] * x[9 * c + j]
+            for q in range(nparts):
+                v -= partial[q, c, i]
+            out[9 * c + i] = v
+
+
+@njit(parallel=True, **_JIT)
+def point_sums(zt, x, point_ptr, cam, out):
+    """out[p] = sum over point p's observations of Zt_k x[camera k] (Zp x)."""
+    for p in prange(len(point_ptr) - 1):
+        y0 = y1 = y2 = 0.0
+        for k in range(point_ptr[p], point_ptr[p + 1]):
+            b = 9 * cam[k]
+            for j in range(9):
+                xj = np.float64(x[b + j])
+                y0 += zt[k, 0, j] * xj
+                y1 += zt[k, 1, j] * xj
+                y2 += zt[k, 2, j] * xj
+        out[p, 0] = y0
+        out[p, 1] = y1
+        out[p, 2] = y2
+
+
+@njit(parallel=True, **_JIT)
+def camera_sums(zt, y, point_ptr, cam, parts, partial, out):
+    """out[c] = sum over camera c's observations k of Zt_k^T y[point k] (Zc y)."""
+    nparts = len(parts) - 1
+    for q in prange(nparts):
+        acc = partial[q]
+        acc[:, :] = 0.0
+        for p in range(parts[q], parts[q + 1]):
+            y0 = np.float64(y[3 * p])
+            y1 = np.float64(y[3 * p + 1])
+            y2 = np.float64(y[3 * p + 2])
+            for k in range(point_ptr[p], point_ptr[p + 1]):
+                c = cam[k]
+                for j in range(9):
+                    acc[c, j] += zt[k, 0, j] * y0 + zt[k, 1, j] * y1 + zt[k, 2, j] * y2
+    for c in prange(out.shape[0]):
+        for i in range(9):
+            v = 0.0
+            for q in range(nparts):
+                v += partial[q, c, i]
+            out[c, i] = v
+
+
+@njit(parallel=True, **_JIT)
+def back_substitute(zt, x, linv, sgp, point_ptr, cam, out):
+    """out[p] = -L_p^-T (sum_k Zt_k x[camera k] + L_p^-1 g_p): d_p = V^-1 (-g_p - W^T x)."""
+    for p in prange(len(point_ptr) - 1):
+        y0 = np.float64(sgp[p, 0])
+        y1 = np.float64(sgp[p, 1])
+        y2 = np.float64(sgp[p, 2])
+        for k in range(point_ptr[p], point_ptr[p + 1]):
+            b = 9 * cam[k]
+            for j in range(9):
+                xj = np.float64(x[b + j])
+                y0 += zt[k, 0, j] * xj
+                y1 += zt[k, 1, j] * xj
+                y2 += zt[k, 2, j] * xj
+        lp = linv[p]
+        out[p, 0] = -(lp[0, 0] * y0 + lp[1, 0] * y1 + lp[2, 0] * y2)
+        out[p, 1] = -(lp[1, 1] * y1 + lp[2, 1] * y2)
+        out[p, 2] = -(lp[2, 2] * y2)
+
+
+@njit(parallel=True, **_JIT)
+def schur_jacobi(zt, u, camera_ptr, camera_major, point_ptr, cam, pt, parts, blocks, work,
+                 inverse):
+    """The diagonal blocks of S (blocks, float64: u[c] - sum over pairs of observations of
+    one point both by camera c of Zt_a^T Zt_b) and their inverses (inverse, by Cholesky in
+    `work`). Returns how many blocks are not positive definite (their inverses are then
+    not finite)."""
+    nparts = len(parts) - 1
+    bad = np.zeros(nparts, np.int64)
+    flat = blocks.reshape(-1)
+    for q in prange(nparts):
+        nbad = 0
+        for c in range(parts[q], parts[q + 1]):
+            m = blocks[c]
+            m[:, :] = u[c]
+            for t in range(camera_ptr[c], camera_ptr[c + 1]):
+                ka = camera_major[t]
+                p = pt[ka]
+                for kb in range(point_ptr[p], point_ptr[p + 1]):
+                    if cam[kb] == c:
+                        _subtract_product(zt, ka, kb, flat, 81 * c, 9)
+            w = work[c]
+            w[:, :] = m
+            if not _cholesky_inverse(w, inverse[c]):
+                nbad += 1
+        bad[q] = nbad
+    return bad.sum()
+
+
+@njit(**_JIT)
+def _cholesky_inverse(m, out):
+    """out = m^-1 for a symmetric positive definite 9x9 m (its lower triangle is read and
+    overwritten by L^-1 with m = L L^T); False where m is not positive definite."""
+    n = 9
+    for j in range(n):
+        d = m[j, j]
+        for k in range(j):
+            d -= m[j, k] * m[j, k]
+        if not d > 0:
+            out[:, :] = np.nan
+            return False
+        d = np.sqrt(d)
+        m[j, j] = d
+        for i in range(j + 1, n):
+            v = m[i, j]
+            for k in range(j):
+                v -= m[i, k] * m[j, k]
+            m[i, j] = v / d
+    # L^-1 in place (lower triangle), column by column.
+    for j in range(n):
+        m[j, j] = 1.0 / m[j, j]
+        for i in range(j + 1, n):
+            v = 0.0
+            for k in range(j, i):
+                v -= m[i, k] * m[k, j]
+            m[i, j] = v / m[i, i]
+    # m^-1 = L^-T L^-1.
+    for i in range(n):
+        for j in range(i + 1):
+            v = 0.0
+            for k in range(i, n):
+                v += m[k, i] * m[k, j]
+            out[i, j] = v
+            out[j, i] = v
+    ok = True
+    for i in range(n):
+        for j in range(n):
+            if not np.isfinite(out[i, j]):
+                ok = False
+    return ok
+
+
+def warm_up() -> None:
+    """Call every kernel once on a tiny problem in float64 and float32 (the dtypes the step
+    solvers use), so numba compiles them into its cache or loads them from it."""
+    from ..linear.compiled_schur import warm_up_problem
+
+    warm_up_problem()

@@ -1,0 +1,256 @@
+"""The Schur step on the compiled CPU kernels (`solver.backends.numba_schur`).
+
+`CompiledSchurLayout` holds, once per solve, the index arrays the kernels read (built from
+a `SchurStructure`: point-major order, camera-major lists, the work split into parts) and
+every buffer they write, so a step allocates nothing per observation. `CompiledSchurStep`
+and `CompiledSchurOperator` have the interface of `schur.SchurStep` and
+`schur.ImplicitSchurOperator` that the step solvers use, and compute the same quantities
+(the numpy classes are the reference the tests compare them with).
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+
+from ..backends import numba_schur as kernels
+from ..jacobian import CAMERA_SIZE, POINT_SIZE, BAJacobian
+from ..parallel import balanced_ranges
+from .schur import SchurStructure
+
+# Parts per thread: more parts than threads let prange's threads share a late one's work
+# only through scheduling; equal-cost parts, one per thread, measured as fast.
+PARTS_PER_THREAD = 1
+
+
+def _bounds(indptr: np.ndarray, parts: int) -> np.ndarray:
+    """Part boundaries (parts + 1 ascending item indices) of about equal weight."""
+    ranges = balanced_ranges(np.asarray(indptr), parts)
+    return np.array([a for a, _ in ranges] + [ranges[-1][1]], dtype=np.int64)
+
+
+class CompiledSchurLayout:
+    """Index arrays and buffers of the compiled Schur step for one problem structure.
+
+    `pattern=True` also computes S's block pattern (`block_rows`, `block_cols`,
+    `num_blocks` in CHOLMOD's column-major order, as `SchurStructure` with pairs) and where
+    each block's entries lie in the values array of `cholmod.block_pattern`.
+    """
+
+    def __init__(self, structure: SchurStructure, pattern: bool = False) -> None:
+        st = self.structure = structure
+        self.num_cameras, self.num_points = st.num_cameras, st.num_points
+        self.num_observations = st.num_observations
+        nobs = st.num_observations
+        self.order = (np.arange(nobs, dtype=np.int64) if st.point_order is None
+                      else st.point_order.astype(np.int64))
+        self.point_ptr = st.point_indptr.astype(np.int64)
+        self.camera_ptr = st.camera_indptr.astype(np.int64)
+        self.cam = st.sorted_camera.astype(np.int64)
+        self.pt = st.sorted_point.astype(np.int64)
+        self.camera_major = st.camera_major.astype(np.int64)
+        self.camera_obs = st.camera_observations.astype(np.int64)
+        parts = max(1, st.threads * PARTS_PER_THREAD)
+        self.parts = parts
+        self.point_parts = _bounds(self.point_ptr, parts)
+        self.camera_parts = _bounds(self.camera_ptr, parts)
+        row_ptr, row_cols, work = kernels.row_pattern(
+            self.camera_ptr, self.camera_major, self.point_ptr, self.cam, self.pt,
+            self.num_cameras)
+        self.row_parts = _bounds(np.r_[0, np.cumsum(work)], parts)
+        self.row_ptr, self.row_cols = row_ptr, row_cols
+        if pattern:
+            self._set_pattern()
+        self._buffers: dict[tuple[str, np.dtype], np.ndarray] = {}
+
+    def _set_pattern(self) -> None:
+        nc = self.num_cameras
+        rows = np.repeat(np.arange(nc), np.diff(self.row_ptr))
+        cols = self.row_cols
+        order = np.argsort(cols * nc + rows, kind="stable")
+        self.block_rows, self.block_cols = rows[order], cols[order]
+        self.num_blocks = len(order)
+        per_col = np.bincount(cols, minlength=nc)
+        first = np.cumsum(per_col) - per_col
+        rank = np.empty(self.num_blocks, np.int64)      # block's place within its column
+        rank[order] = np.arange(self.num_blocks) - first[self.block_cols]
+        # Entry (r, c) of row entry t at offset[t] + r + c * stride[t] (`block_pattern`).
+        self.row_offset = (CAMERA_SIZE * CAMERA_SIZE * first[cols]
+                           + CAMERA_SIZE * rank).astype(np.int64)
+        self.row_stride = (CAMERA_SIZE * per_col[cols]).astype(np.int64)
+        self.lookup = np.zeros((self.parts, nc), np.int64)
+
+    def pattern(self) -> SimpleNamespace:
+        """The block pattern as `cholmod.block_pattern` reads it from a structure."""
+        return SimpleNamespace(block_rows=self.block_rows, block_cols=self.block_cols,
+                               num_blocks=self.num_blocks, num_cameras=self.num_cameras)
+
+    def buffer(self, name: str, shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
+        """A buffer reused by every step (contents valid until the next step writes it)."""
+        key = (name, np.dtype(dtype))
+        buf = self._buffers.get(key)
+        if buf is None or buf.shape != shape:
+            buf = self._buffers[key] = np.empty(shape, dtype)
+        return buf
+
+    def partial(self) -> np.ndarray:
+        """Per-part float64 camera sums (parts x cameras x 9)."""
+        return self.buffer("partial", (self.parts, self.num_cameras, CAMERA_SIZE), np.float64)
+
+
+class CompiledSchurStep:
+    """One LM step's Schur elimination on the compiled kernels (`schur.SchurStep`'s
+    interface). V_p, L_p^-1, L_p^-1 g_p and the reduced right-hand side are computed in
+    float64; L^-1, L^-1 g_p and Zt are stored in the step's `dtype`, U + D_c^2 in float64."""
+
+    def __init__(self, layout: CompiledSchurLayout, jacobian: BAJacobian,
+                 residual: np.ndarray, diagonal: np.ndarray, dtype: np.dtype | None = None
+                 ) -> None:
+        self.layout = lay = layout
+        self.structure = layout.structure
+        self.jacobian = jacobian
+        self.dtype = dtype = np.dtype(jacobian.dtype if dtype is None else dtype)
+        nc, npt = lay.num_cameras, lay.num_points
+        d2 = np.square(np.asarray(diagonal, dtype=jacobian.dtype)).astype(np.float64)
+        self.camera_d2 = d2[:CAMERA_SIZE * nc].reshape(nc, CAMERA_SIZE)
+        point_d2 = d2[CAMERA_SIZE * nc:].reshape(npt, POINT_SIZE)
+        self.zt = lay.buffer("zt", (lay.num_observations, POINT_SIZE, CAMERA_SIZE), dtype)
+        self.point_inverse = np.empty((npt, POINT_SIZE, POINT_SIZE), dtype)
+        self.scaled_gp = np.empty((npt, POINT_SIZE), dtype)
+        r2 = np.asarray(residual, dtype=jacobian.dtype).reshape(-1, 2)
+        rhs_parts = lay.partial()
+        self.num_bad_points = int(kernels.eliminate_points(
+            jacobian.camera_blocks, jacobian.point_blocks, r2, point_d2, lay.order,
+            lay.point_ptr, lay.cam, lay.point_parts, self.zt, self.point_inverse,
+            self.scaled_gp, rhs_parts))
+        self.points_ok = self.num_bad_points == 0
+        self.rhs = rhs_parts.sum(axis=0).ravel().astype(dtype, copy=False)
+        self._hessian: np.ndarray | None = None
+
+    def camera_hessian(self) -> np.ndarray:
+        """U + D_c^2 as cameras x 9 x 9, float64 (computed once per step)."""
+        if self._hessian is None:
+            lay = self.layout
+            self._hessian = lay.buffer("u", (lay.num_cameras, CAMERA_SIZE, CAMERA_SIZE),
+                                       np.float64)
+            kernels.camera_hessian(self.jacobian.camera_blocks, lay.camera_obs,
+                                   lay.camera_ptr, self.camera_d2, lay.camera_parts,
+                                   self._hessian)
+        return self._hessian
+
+    def _assemble(self, out: np.ndarray, dense_n: int) -> None:
+        lay = self.layout
+        dummy = np.zeros(1, np.int64)
+        kernels.assemble_schur(
+            self.zt, self.camera_hessian(), lay.camera_ptr, lay.camera_major, lay.point_ptr,
+            lay.cam, lay.pt, lay.row_parts, lay.row_ptr, lay.row_cols,
+            getattr(lay, "row_offset", dummy), getattr(lay, "row_stride", dummy),
+            getattr(lay, "lookup", np.zeros((lay.parts, 1), np.int64)), dense_n, out)
+
+    def write_dense(self, dense: np.ndarray) -> None:
+        """Write S's lower block triangle into the C-ordered float64 9n x 9n `dense` (the
+        blocks above the diagonal blocks are not touched)."""
+        self._assemble(dense.reshape(-1), dense.shape[0])
+
+    def write_values(self, data: np.ndarray) -> None:
+        """Write S into the float64 values array of `cholmod.block_pattern`'s matrix (the
+        layout needs `pattern=True`)."""
+        self._assemble(data, 0)
+
+    def reduced_operator(self, camera_hessian: np.ndarray | None = None
+                         ) -> CompiledSchurOperator:
+        """S as an operator that never forms S (for CG)."""
+        return CompiledSchurOperator(self)
+
+    def back_substitute(self, camera_step: np.ndarray, operator: object | None = None
+                        ) -> np.ndarray:
+        """Full step [d_c, d_p] with d_p = V^-1 (-g_p - W^T d_c), in the step's dtype."""
+        lay = self.layout
+        x = np.ascontiguousarray(camera_step, dtype=self.dtype).ravel()
+        full = np.empty(len(x) + POINT_SIZE * lay.num_points, self.dtype)
+        full[:len(x)] = x
+        kernels.back_substitute(self.zt, x, self.point_inverse,
+                                np.ascontiguousarray(self.scaled_gp, self.dtype),
+                                lay.point_ptr, lay.cam,
+                                full[len(x):].reshape(-1, POINT_SIZE))
+        return full
+
+
+class CompiledSchurOperator:
+    """x -> S x = (U + D_c^2) x - Zc (Zp x) on the step's Zt (valid until the next step of
+    its layout); `schur.ImplicitSchurOperator`'s interface."""
+
+    def __init__(self, step: CompiledSchurStep) -> None:
+        self.step = step
+        self.layout = step.layout
+        self.dtype = step.dtype
+        self.hessian = step.camera_hessian()
+
+    def matvec(self, x: np.ndarray) -> np.ndarray:
+        lay = self.layout
+        x = np.ascontiguousarray(x, self.dtype)
+        out = np.empty(CAMERA_SIZE * lay.num_cameras, self.dtype)
+        kernels.schur_product(self.step.zt, self.hessian, x, lay.point_ptr, lay.cam,
+                              lay.point_parts, lay.partial(), out)
+        return out
+
+    def point_sums(self, x: np.ndarray) -> np.ndarray:
+        """Zp x (3 per point) for a camera vector x."""
+        lay = self.layout
+        out = np.empty((lay.num_points, POINT_SIZE), self.dtype)
+        kernels.point_sums(self.step.zt, np.ascontiguousarray(x, self.dtype), lay.point_ptr,
+                           lay.cam, out)
+        return out.ravel()
+
+    def camera_sums(self, y: np.ndarray) -> np.ndarray:
+        """Zc y (9 per camera) for a point vector y."""
+        lay = self.layout
+        out = np.empty((lay.num_cameras, CAMERA_SIZE), self.dtype)
+        kernels.camera_sums(self.step.zt, np.ascontiguousarray(y, self.dtype).ravel(),
+                            lay.point_ptr, lay.cam, lay.point_parts, lay.partial(), out)
+        return out.ravel()
+
+    def diagonal_blocks(self) -> np.ndarray:
+        """The 9x9 diagonal blocks of S, cameras x 81, float64."""
+        return self._schur_jacobi()[0].reshape(self.layout.num_cameras, -1)
+
+    def preconditioner(self) -> np.ndarray | None:
+        """Inverses of the diagonal blocks of S (cameras x 9 x 9, the step's dtype), or
+        None when one is not positive definite."""
+        _, inverse, bad = self._schur_jacobi()
+        return None if bad else inverse.astype(self.dtype, copy=False)
+
+    def _schur_jacobi(self) -> tuple[np.ndarray, np.ndarray, int]:
+        lay = self.layout
+        shape = (lay.num_cameras, CAMERA_SIZE, CAMERA_SIZE)
+        blocks, inverse = np.empty(shape), np.empty(shape)
+        bad = kernels.schur_jacobi(self.step.zt, self.hessian, lay.camera_ptr,
+                                   lay.camera_major, lay.point_ptr, lay.cam, lay.pt,
+                                   lay.camera_parts, blocks,
+                                   lay.buffer("factor", shape, np.float64), inverse)
+        return blocks, inverse, int(bad)
+
+
+def warm_up_problem() -> None:
+    """Run every compiled kernel once on a tiny random problem in float64 and float32."""
+    rng = np.random.default_rng(0)
+    camera_index = np.array([0, 1, 0, 1, 1, 0])
+    point_index = np.array([0, 0, 1, 1, 2, 2])
+    structure = SchurStructure(camera_index, point_index, 2, 3, pairs=False)
+    layout = CompiledSchurLayout(structure, pattern=True)
+    for dtype, step_dtype in ((np.float64, np.float64), (np.float32, np.float32),
+                              (np.float64, np.float32)):
+        jac = BAJacobian(rng.standard_normal((6, 2, 9)).astype(dtype),
+                         rng.standard_normal((6, 2, 3)).astype(dtype),
+                         camera_index, point_index, 2, 3)
+        residual = rng.standard_normal(12).astype(dtype)
+        diagonal = np.ones(27, dtype)
+        step = CompiledSchurStep(layout, jac, residual, diagonal, step_dtype)
+        step.write_dense(np.zeros((18, 18)))
+        step.write_values(np.zeros(layout.num_blocks * CAMERA_SIZE * CAMERA_SIZE))
+        operator = step.reduced_operator()
+        x = operator.matvec(step.rhs)
+        operator.preconditioner()
+        operator.camera_sums(operator.point_sums(x))
+        step.back_substitute(x)
