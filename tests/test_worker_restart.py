@@ -199,3 +199,52 @@ def test_sigkilled_worker_restarts_under_its_name_and_its_job_is_recovered(redis
         for proc in procs:
             stop_process(proc)
         stop_process(service)
+
+
+@pytest.mark.integration
+def test_a_stopped_worker_whose_name_was_taken_over_steps_aside(redis_url, tmp_path):
+    """SIGSTOP a worker until its presence expires, start another under its name, SIGCONT
+    the first: it exits and leaves the successor's RQ registration and presence alone
+    (its RQ teardown would mark the successor dead); the successor runs the next job."""
+    from worker.queue import enqueue, rq_queue
+    from worker.settings import Settings
+
+    queue = f"faisceau-wr-{uuid.uuid4().hex[:6]}"
+    env = base_env(FAISCEAU_REDIS_URL=redis_url, FAISCEAU_QUEUE=queue)
+    store = JobStore(redis.Redis.from_url(redis_url), queue)
+    name = f"{queue}-w1"
+    rq_key = SimpleWorker.redis_worker_namespace_prefix + name
+    first = start_worker(env, name, tmp_path / "first.log")
+    second = None
+    try:
+        wait_until(lambda: presence_of(store, name), 60, 0.05, "the first worker to beat")
+        wait_until(lambda: store.redis.hget(rq_key, "state") == b"idle", 60, 0.05,
+                   "its RQ worker to wait for runs (its signal handlers set)")
+        first.send_signal(signal.SIGSTOP)
+        second = start_worker(env, name, tmp_path / "second.log")
+        wait_until(lambda: (presence_of(store, name) or {}).get("pid") == second.pid, 60, 0.05,
+                   "the second worker to take the name over")
+        first.send_signal(signal.SIGCONT)
+        wait_until(lambda: first.poll() is not None, 20, 0.1, "the displaced worker to exit")
+        assert first.returncode == 0
+        assert "another worker took this name over" in (tmp_path / "first.log").read_text()
+        time.sleep(1.0)  # beats of the second worker, none of the first
+        assert second.poll() is None
+        assert not store.redis.hexists(rq_key, "death")
+        assert presence_of(store, name)["pid"] == second.pid
+
+        settings = Settings(queue=queue, redis_url=redis_url)
+        job_id = store.new_id()
+        data = (ROOT / "tests" / "data" / "fixture-gtsam-dubrovnik-3-7-pre.txt.bz2").read_bytes()
+        store.append_input(job_id, data)
+        store.create_job(job_id, {}, fixed_iterations(3), len(data))
+        enqueue(rq_queue(store.redis, settings), store, job_id, settings)
+        wait_until(lambda: store.get_job(job_id)["status"] == "succeeded", 60, 0.1,
+                   "the successor to run a job")
+        assert store.get_job(job_id)["worker"] == name
+    finally:
+        if first.poll() is None:
+            first.send_signal(signal.SIGCONT)
+        stop_process(first)
+        if second is not None:
+            stop_process(second)

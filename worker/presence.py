@@ -1,5 +1,6 @@
 """Worker presence: each worker beats a short-lived record, so `/v1/health` counts only
-workers alive now (RQ's own registration outlives a SIGKILLed worker by minutes)."""
+workers alive now (RQ's own registration outlives a SIGKILLed worker by minutes). A worker
+whose name a successor took over stops beating and leaves the successor's record."""
 
 from __future__ import annotations
 
@@ -18,14 +19,17 @@ from .keys import Keys
 
 class Presence:
     """Beats `name`'s presence every `interval_s` until stopped; `describe` gives the
-    worker's current state and job."""
+    worker's current state and job; `displaced`, checked before each later beat, says
+    that another worker holds the name now (then the beats end)."""
 
     def __init__(self, redis: Redis, keys: Keys, name: str, interval_s: float,
                  describe: Callable[[], dict[str, Any]]) -> None:
         self.redis, self.keys, self.name = redis, keys, name
         self.interval_s = interval_s
         self.describe = describe
+        self.displaced: Callable[[], bool] = lambda: False
         self._stop = threading.Event()
+        self._gone = False
         self._thread = threading.Thread(target=self._run, name=f"presence-{name}", daemon=True)
 
     def start(self) -> Presence:
@@ -35,6 +39,8 @@ class Presence:
 
     def stop(self) -> None:
         self._stop.set()
+        if self._gone:
+            return
         self.redis.delete(self.keys.worker(self.name))
         self.redis.zrem(self.keys.workers, self.name)
 
@@ -50,6 +56,9 @@ class Presence:
     def _run(self) -> None:
         while not self._stop.wait(self.interval_s):
             try:
+                if self.displaced():
+                    self._gone = True
+                    return
                 self.beat()
             except Exception:  # a Redis hiccup must not stop the beats
                 continue

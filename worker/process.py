@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
 import socket
 import time
 from contextlib import suppress
@@ -16,6 +17,7 @@ from redis.exceptions import ConnectionError as RedisConnectionError
 from redis.exceptions import TimeoutError as RedisTimeoutError
 from rq import Queue, SimpleWorker
 from rq.timeouts import TimerDeathPenalty
+from rq.utils import as_text, utcformat
 
 from .devices import local_devices, worker_queues
 from .presence import Presence
@@ -31,7 +33,9 @@ log = logging.getLogger(__name__)
 class FaisceauWorker(SimpleWorker):
     """SimpleWorker that can also run in a thread (embedded mode): timer-based time limits
     and no signal handlers there. On several queues it pops runs into their intermediate
-    lists (`ClaimingQueue`) and so takes them out again when it starts one."""
+    lists (`ClaimingQueue`) and so takes them out again when it starts one. A worker whose
+    name another worker took over (it was stopped long enough to look dead) is
+    `displaced`: it stops, and leaves the successor's registration alone."""
 
     in_thread = False
     command_poll_s = 1.0
@@ -45,6 +49,18 @@ class FaisceauWorker(SimpleWorker):
     def prepare_job_execution(self, job: Any, remove_from_intermediate_queue: bool = False
                               ) -> None:
         super().prepare_job_execution(job, remove_from_intermediate_queue=True)
+
+    def displaced(self) -> bool:
+        """Whether RQ's registration under this name is another worker's now (a later
+        birth: `registration.take_name` in a worker started under this name)."""
+        if self.birth_date is None:
+            return False
+        birth = self.connection.hget(self.key, "birth")
+        return birth is not None and as_text(birth) != utcformat(self.birth_date)
+
+    def register_death(self) -> None:
+        if not self.displaced():
+            super().register_death()
 
     def _install_signal_handlers(self) -> None:
         if not self.in_thread:
@@ -93,6 +109,7 @@ def build(connection: Redis, settings: Settings, *, name: str | None = None,
                  name=name or settings.worker_name or default_name())
     presence = Presence(connection, JobStore(connection, settings.queue).keys, worker.name,
                         settings.heartbeat_s, lambda: describe(worker))
+    presence.displaced = lambda: _displaced(worker)
     watchdog = Watchdog(JobStore(connection, settings.queue), queue, settings)
     return worker, presence, watchdog
 
@@ -120,6 +137,7 @@ def serve(settings: Settings) -> None:
                 break
             worker = _rebuilt(connection, settings, worker)
             presence.describe = lambda w=worker: describe(w)
+            presence.displaced = lambda w=worker: _displaced(w)
     finally:
         watchdog.stop()
         with suppress(RedisConnectionError, RedisTimeoutError):
@@ -152,6 +170,19 @@ def _await_redis(connection: Redis, worker: SimpleWorker, interval_s: float = 0.
         except (RedisConnectionError, RedisTimeoutError):
             time.sleep(interval_s)
     return False
+
+
+def _displaced(worker: FaisceauWorker) -> bool:
+    """Whether another worker took `worker`'s name over; if so, this process stops as on
+    SIGTERM: at once when idle, else after its current run (which, fenced, stops at its
+    next write); before RQ set its handlers, SIGTERM's default action ends it, which
+    writes nothing either."""
+    if not worker.displaced():
+        return False
+    log.warning("worker %s: another worker took this name over; stopping", worker.name)
+    if not worker.in_thread:
+        os.kill(os.getpid(), signal.SIGTERM)
+    return True
 
 
 def _stopping(worker: SimpleWorker) -> bool:
