@@ -12,6 +12,7 @@ import pytest
 import redis
 from conftest import DUBROVNIK, accepted_id, submit_raw, wait_terminal, wait_until, ws_messages
 
+import client as faisceau
 from worker.store import JobStore
 
 pytestmark = pytest.mark.integration
@@ -51,6 +52,13 @@ def test_non_finite_query_option_is_422(api, workers, value):
                                   '{"function_tolerance": 1e999}'])
 def test_non_finite_multipart_option_is_422(api, workers, text):
     assert_422(submit_options_text(api, text), "function_tolerance", "finite")
+
+
+@pytest.mark.parametrize("value", [float("inf"), float("nan")])
+def test_client_submit_of_a_non_finite_option_is_invalid_options(service_url, workers, value):
+    with faisceau.Client(service_url) as client, pytest.raises(faisceau.InvalidOptions) as err:
+        client.submit(DATA, eta=0.5, max_wall_time_s=value)
+    assert [e["field"] for e in err.value.errors] == ["max_wall_time_s"]
 
 
 def test_oversized_integer_and_deep_nesting_are_422(api, workers):
