@@ -9,7 +9,7 @@ from fastapi.responses import Response
 
 from worker.store import JobStore
 
-from .encoding import SafeJSONResponse
+from .encoding import SafeJSONResponse, json_safe
 
 ResultFormat = Literal["json", "bal", "ply", "npz"]
 
@@ -19,7 +19,8 @@ def result_response(store: JobStore, record: dict[str, Any], cameras: np.ndarray
     job_id = record["id"]
     if fmt == "json":
         return SafeJSONResponse({"id": job_id, "cameras": cameras.tolist(),
-                                 "points": points.tolist(), "summary": record.get("summary")})
+                                 "points": points.tolist(),
+                                 "summary": json_safe(record.get("summary"))})
     if fmt == "bal":
         return Response(_bal_text(store, job_id, cameras, points), media_type="text/plain",
                         headers=_attachment(job_id, "bal.txt"))

@@ -8,6 +8,7 @@ import bz2
 import json
 
 import httpx
+import numpy as np
 import pytest
 import redis
 from conftest import DUBROVNIK, accepted_id, submit_raw, wait_terminal, wait_until, ws_messages
@@ -138,3 +139,23 @@ def test_a_record_with_non_finite_options_reads_back(api, service_url, integrati
     assert job["progress"] == {"type": "iteration", "iteration": 0, "cost": None}
     events = strict_json(api.get(f"/v1/jobs/{job_id}/events").text)["events"]
     assert [e["cost"] for e in events] == [None]
+
+
+def test_a_succeeded_record_with_a_non_finite_summary_serves_its_result(
+        api, service_url, integration_env):
+    """The result of a stored success whose summary holds `inf` and `NaN`, in every
+    format, as strict JSON where it is JSON."""
+    store = JobStore(redis.Redis.from_url(integration_env["FAISCEAU_REDIS_URL"]),
+                     integration_env["FAISCEAU_QUEUE"])
+    job_id = store.new_id()
+    store.append_input(job_id, DATA)
+    store.create_job(job_id, {"num_cameras": 3, "num_points": 7, "num_observations": 19},
+                     {"max_iterations": 3}, len(DATA))
+    cameras, points = np.ones((3, 9)), np.arange(21.0).reshape(7, 3)
+    store.finish(job_id, "succeeded", summary={"final_cost": 1.0, "chi2": float("nan"),
+                                               "initial_cost": float("inf")},
+                 cameras=cameras, points=points, ttl_s=600)
+    read_every_endpoint(api, service_url, job_id)
+    result = strict_json(api.get(f"/v1/jobs/{job_id}/result").text)
+    assert result["points"] == points.tolist() and result["cameras"] == cameras.tolist()
+    assert result["summary"] == {"final_cost": 1.0, "chi2": None, "initial_cost": None}
