@@ -21,6 +21,29 @@ def device_info(device: str) -> dict[str, str]:
     return {"device_name": context.name, "device_type": opencl.device_type(context.device)}
 
 
+def load_kernels(cpu_kernels: str | None) -> float | None:
+    """Load the compiled kernels from numba's cache (compiling them if it is empty) before
+    a timed solve, as pycolmap's import is not timed for Ceres; the seconds it took, None
+    where the numpy kernels run. The whole-process benchmark counts this load."""
+    from solver import SolverOptions
+    from solver.backends import compiled
+
+    if "cpu_kernels" not in SolverOptions.model_fields:
+        return None
+    kernels = cpu_kernels or SolverOptions().cpu_kernels
+    return compiled.warm_up() if compiled.use_compiled(kernels) else None
+
+
+def _kernels_used(options: Any) -> str | None:
+    """`compiled` or `numpy`: what the CPU hot loops ran with these options."""
+    kernels = getattr(options, "cpu_kernels", None)
+    if kernels is None:
+        return None
+    from solver.backends.compiled import use_compiled
+
+    return "compiled" if use_compiled(kernels) else "numpy"
+
+
 def run(problem: object, linear_solver: str, precision: str, max_iterations: int = 100,
         time_limit_s: float = 1e9, device: str = "cpu",
         cpu_kernels: str | None = None) -> dict[str, Any]:
@@ -57,6 +80,7 @@ def run(problem: object, linear_solver: str, precision: str, max_iterations: int
         },
         "phases": [f"{p['precision']}:{p['iterations']}" for p in summary.phases or ()],
         "cpu_kernels": getattr(options, "cpu_kernels", None),
+        "cpu_kernels_used": _kernels_used(options),
         "trace": trace,
     }
     if summary.cameras is not None and summary.points is not None:

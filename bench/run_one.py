@@ -35,7 +35,7 @@ def run(solver: str, spec: str, front_only: bool, max_iterations: int, time_limi
     """Load the problem (not timed as solving), run the solver, add memory and load time."""
     from bench import problems
 
-    info: dict[str, str] = {}
+    info: dict[str, Any] = {}
     if solver == "ceres":  # heavy imports before the baseline RSS is taken
         importlib.import_module("pycolmap")
     elif solver.startswith("faisceau:"):
@@ -44,7 +44,7 @@ def run(solver: str, spec: str, front_only: bool, max_iterations: int, time_limi
         importlib.import_module("solver.bundle")
         _, linear_solver, precision, *device = solver.split(":", 3)
         device = device[0] if device else "cpu"
-        info = ours_ref.device_info(device)
+        info = ours_ref.device_info(device) | {"jit_load_s": ours_ref.load_kernels(cpu_kernels)}
     baseline = current_rss_mb()
     start = time.perf_counter()
     if solver.startswith("faisceau:"):

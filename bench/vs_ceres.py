@@ -54,10 +54,11 @@ POINTS_PER_CAMERA = 200
 def expand_rows(spec: str, builds: list[bundle_adjuster.Build]) -> list[str]:
     """Row specs from a comma list; `ba` stands for every build found."""
     rows: list[str] = []
+    kernels = whole_process.has_cpu_kernels_flag()
     for item in (s.strip() for s in spec.split(",")):
         if item == "ba":
             rows += [f"ba:{b.name}" for b in builds]
-        elif item:
+        elif item and (kernels or "@" not in item):
             rows.append(item)
     return list(dict.fromkeys(rows))
 
@@ -140,7 +141,10 @@ def warm_jit() -> str:
     code = ("from solver.backends import compiled\n"
             "print(compiled.warm_up() if hasattr(compiled, 'warm_up') else 'n/a')")
     proc = run_measured([sys.executable, "-c", code], cwd=ROOT, timeout_s=900)
-    return proc.stdout.strip() or proc.stderr.strip()[-200:]
+    try:
+        return f"{float(proc.stdout):.3g} s"
+    except ValueError:
+        return proc.stdout.strip() or proc.stderr.strip()[-200:]
 
 
 def rows_for(problem: dict[str, Any], args: argparse.Namespace,
@@ -192,6 +196,14 @@ def _versions(results: dict[str, Any]) -> None:
                             None)
 
 
+def _kernels_used(results: dict[str, Any]) -> str:
+    """Which CPU kernels the default-options row ran, and the @-suffixed rows' own."""
+    used = sorted({str(rec.get("cpu_kernels_used")) for p in results["problems"]
+                   for rec in p["records"] if rec.get("row") == report.DEFAULT_ROW})
+    return (f"auto → {', '.join(used) or '?'} in the default-options rows, as named in "
+            "the others")
+
+
 def render(results: dict[str, Any], doc: Path, img_dir: Path) -> tuple[str, str | None]:
     """The two markdown blocks (the CLI one None when it did not run); draws the pictures."""
     _versions(results)
@@ -218,7 +230,9 @@ def render(results: dict[str, Any], doc: Path, img_dir: Path) -> tuple[str, str 
     cli_rows = whole_process.summarize(results["cli"]["records"]) if results["cli"] else []
     parts = [f"Command: `{command}` (run {results['when']})", "", results["machine"],
              report.builds_text(results["builds"]),
-             f"- numba warm-up before the timed runs: {results['jit_warm_up']} s", "",
+             f"- numba warm-up before the timed runs (`solver.backends.compiled.warm_up`): "
+             f"{results['jit_warm_up']}; Faisceau's rows ran with cpu_kernels "
+             f"{_kernels_used(results)}", "",
              f"Where issue 17's targets stand (row `{report.DEFAULT_ROW}`, default options; "
              "medians of interleaved rounds):", "",
              *report.targets(results["problems"], cli_rows), "",
