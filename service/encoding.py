@@ -4,6 +4,7 @@ escape) is written as null or as escaped text, so no read of a job can fail on i
 
 from __future__ import annotations
 
+import json
 import math
 from typing import Any
 
@@ -21,6 +22,18 @@ def json_safe(value: Any) -> Any:
     if isinstance(value, (list, tuple)):
         return [json_safe(v) for v in value]
     return value
+
+
+def dumps_safe(value: Any) -> str:
+    """Strict JSON text of `value` (as a websocket message), through `json_safe` only when
+    the plain encoding fails: a solution's points cost no extra walk."""
+    try:
+        text = json.dumps(value, allow_nan=False, separators=(",", ":"), ensure_ascii=False)
+        text.encode("utf-8")
+        return text
+    except (ValueError, UnicodeEncodeError):
+        return json.dumps(json_safe(value), allow_nan=False, separators=(",", ":"),
+                          ensure_ascii=False)
 
 
 def _text(text: str) -> str:

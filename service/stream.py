@@ -24,6 +24,7 @@ from worker.store import TERMINAL, decode_event
 from .auth import Caller, caller_of
 from .backend import Backend
 from .deps import is_job_id
+from .encoding import dumps_safe
 from .problems import Problem
 from .quotas import stream_holder
 from .tail import RECHECK_S
@@ -145,6 +146,10 @@ class _Streamer:
         if entries:
             self.cursor = entries[-1][0]
 
+    async def _send(self, message: dict[str, Any]) -> None:
+        """One message as strict JSON (no NaN/Infinity, which browsers' JSON.parse refuse)."""
+        await self.ws.send_text(dumps_safe(message))
+
     async def _status(self) -> str:
         raw = await self.backend.aredis.hget(self.keys.job(self.job_id), "status")
         return raw.decode() if raw else "failed"
@@ -152,12 +157,12 @@ class _Streamer:
     async def _send_event(self, event: dict[str, Any]) -> None:
         if event.get("type") == "restart":
             self.last_iteration, self.last_points = -1, -(10**9)
-            await self.ws.send_json(event)
+            await self._send(event)
             return
         if event.get("type") != "iteration" or event["iteration"] <= self.last_iteration:
             return
         self.last_iteration = event["iteration"]
-        await self.ws.send_json(event)
+        await self._send(event)
         if self.points_every and event["iteration"] - self.last_points >= self.points_every:
             await self._send_points()
 
@@ -167,24 +172,24 @@ class _Streamer:
             return
         iteration, points = snapshot
         self.last_points = iteration
-        await self.ws.send_json({"type": "points", "iteration": iteration,
+        await self._send({"type": "points", "iteration": iteration,
                                  "points": points.tolist()})
 
     async def _finish(self, status: str) -> None:
         store = self.backend.store
         record = await run_in_threadpool(store.get_job, self.job_id) or {}
         if status == "succeeded":
-            await self.ws.send_json({**(record.get("summary") or {}), "type": "summary"})
+            await self._send({**(record.get("summary") or {}), "type": "summary"})
             solution = await run_in_threadpool(store.load_result, self.job_id)
             if solution is not None:
                 for message in solution_parts(*solution):
-                    await self.ws.send_json(message)
-            await self.ws.send_json({"type": "end", "status": "succeeded"})
+                    await self._send(message)
+            await self._send({"type": "end", "status": "succeeded"})
         elif status == "failed":
-            await self.ws.send_json({"type": "end", "status": "failed",
+            await self._send({"type": "end", "status": "failed",
                                      "error": record.get("error") or "the job failed"})
         else:
-            await self.ws.send_json({"type": "end", "status": status})
+            await self._send({"type": "end", "status": status})
         await self.ws.close(code=1000)
 
 

@@ -304,10 +304,15 @@ def ws_url(base_url: str, job_id: str, **params) -> str:
         f"?{query}" if query else "")
 
 
+def _refuse_constant(name: str):
+    raise AssertionError(f"{name} in a websocket message")
+
+
 def ws_messages(base_url: str, job_id: str, stop_after_iteration: int | None = None,
-                **params) -> tuple[list[dict], int | None]:
+                *, strict: bool = False, **params) -> tuple[list[dict], int | None]:
     """Messages of one websocket session (until it closes, or until the iteration
-    `stop_after_iteration` arrived), and the close code."""
+    `stop_after_iteration` arrived), and the close code; `strict`: fail on NaN or
+    Infinity in a message, as a browser's JSON.parse does."""
     import json
 
     from websockets.exceptions import ConnectionClosed
@@ -318,7 +323,8 @@ def ws_messages(base_url: str, job_id: str, stop_after_iteration: int | None = N
                  max_size=None) as ws:
         try:
             while True:
-                message = json.loads(ws.recv(timeout=60))
+                message = json.loads(ws.recv(timeout=60),
+                                     parse_constant=_refuse_constant if strict else None)
                 messages.append(message)
                 if (stop_after_iteration is not None and message.get("type") == "iteration"
                         and message["iteration"] >= stop_after_iteration):

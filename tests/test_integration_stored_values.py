@@ -90,7 +90,7 @@ def read_every_endpoint(api: httpx.Client, base_url: str, job_id: str) -> dict:
         assert result.status_code in (200, 409), result.text
         if result.headers["content-type"].startswith("application/problem+json") or fmt == "json":
             strict_json(result.text)
-    messages, code = ws_messages(base_url, job_id)
+    messages, code = ws_messages(base_url, job_id, strict=True)
     assert messages and messages[-1]["type"] in ("end", "error") and code in (1000, None)
     return job
 
