@@ -5,9 +5,15 @@ per observation; then 9 values per camera (angle-axis rx ry rz, tx ty tz, f, k1,
 per point, whitespace separated (one per line in the published files). Blank lines are
 allowed anywhere. Input may be plain text, bzip2 or gzip, told apart by magic bytes.
 
-Why it is fast: the text is converted to numbers in one C call (``np.fromstring``) and the
-layout is checked on byte masks (token starts, newlines) in cache-sized blocks. Only when a
-check fails is the offending token looked up, to name its line and the reason.
+Reading streams: the decompressed text is parsed block by block as it arrives, so memory
+and work follow the sizes the header declares, not the length of the text. A body longer
+than its header allows is refused at its first token past the declared end; a number may
+have at most MAX_TOKEN_BYTES characters, and the text at most MAX_BYTES_PER_VALUE bytes
+per declared value (plus TEXT_SLACK_BYTES), whitespace included.
+
+Why it is fast: each block is converted to numbers in one C call (``np.fromstring``) and its
+layout is checked on byte masks (token starts, newlines). Only when a check fails is the
+offending token looked up, to name its line and the reason.
 """
 
 from __future__ import annotations
@@ -20,7 +26,6 @@ import re
 import zlib
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
-from functools import cached_property
 from pathlib import Path
 from typing import Any, BinaryIO, Literal, NoReturn
 
@@ -31,11 +36,13 @@ from .errors import BALFormatError
 __all__ = [
     "BALFormatError",
     "BALProblem",
+    "BALReader",
     "bal_bytes",
     "detect_compression",
     "iter_decompressed",
     "parse_header",
     "read_bal",
+    "text_budget",
     "write_bal",
 ]
 
@@ -50,16 +57,20 @@ _HEADER = (("num_cameras", MAX_CAMERAS), ("num_points", MAX_POINTS),
            ("num_observations", MAX_OBSERVATIONS))
 _HEADER_TEXT = "'num_cameras num_points num_observations'"
 
-_READ_CHUNK = 1 << 22  # bytes read per call from a file that cannot seek
+MAX_TOKEN_BYTES = 1024  # longest number accepted (17 significant digits need about 25)
+MAX_BYTES_PER_VALUE = 64  # text allowed per declared value, whitespace included (BAL: ~25)
+TEXT_SLACK_BYTES = 1 << 20  # text allowed on top of that (blank lines, a long header line)
+_HEADER_MAX = 4096  # longest header line, its newline not yet seen
+_READ_CHUNK = 1 << 22  # bytes read per call from a file
 _OUT_STEP = 1 << 22  # most decompressed bytes produced per decompressor call
-_SCAN_BLOCK = 1 << 20  # bytes per block of the vectorized layout scan
+_BLOCK = 1 << 20  # bytes of text per block of the parser (about; cut at a line end)
 _PARSE_BLOCK = 4096  # tokens per block when looking for an unparsable one
 _WRITE_BLOCK = 1 << 16  # rows formatted per %-operation
 _NOT_SPACE = re.compile(rb"[^ \t\r\n]")
 _TOKEN = re.compile(rb"[^ \t\r\n]+")
 _INTEGER = re.compile(rb"[+-]?[0-9]+")
 
-Source = str | os.PathLike | bytes | bytearray | memoryview | BinaryIO
+Source = str | os.PathLike | bytes | bytearray | memoryview | BinaryIO | Iterable[bytes]
 
 
 @dataclass(eq=False)
@@ -232,39 +243,39 @@ def _inflate(chunks: Iterator[bytes], kind: str) -> Iterator[bytes]:
 
 
 def read_bal(source: Source, *, max_decompressed_bytes: int | None = None) -> BALProblem:
-    """Read and validate a BAL problem from a path, bytes, or a binary file object.
+    """Read and validate a BAL problem from a path, bytes, a binary file object or an
+    iterable of byte chunks (the raw, possibly compressed, stream).
 
-    Compression (bz2, gzip, none) is detected from the content. Raises BALFormatError with
-    the 1-based line and the reason for anything that is not a well-formed BAL problem.
+    Compression (bz2, gzip, none) is detected from the content. The text is parsed as it
+    is decompressed (see BALReader). Raises BALFormatError with the 1-based line and the
+    reason for anything that is not a well-formed BAL problem.
     """
+    reader = BALReader()
+    for piece in iter_decompressed(_chunks(source), max_decompressed_bytes):
+        reader.feed(piece)
+    reader.finish()
+    return reader.problem()
+
+
+def _chunks(source: Source) -> Iterable[bytes]:
     if isinstance(source, (bytes, bytearray, memoryview)):
-        text = b"".join(iter_decompressed([bytes(source)], max_decompressed_bytes))
-    elif isinstance(source, (str, os.PathLike)):
-        with open(source, "rb") as f:
-            text = _file_text(f, max_decompressed_bytes)
-    elif hasattr(source, "read"):
-        text = _file_text(source, max_decompressed_bytes)
-    else:
-        raise TypeError(f"read_bal needs a path, bytes or a binary file, not {type(source)}")
-    return _parse(text)
+        return [bytes(source)]
+    if isinstance(source, (str, os.PathLike)):
+        return _file_chunks(source)
+    if hasattr(source, "read"):
+        return map(_binary, iter(lambda: source.read(_READ_CHUNK), b""))
+    if isinstance(source, Iterable):
+        return map(_binary, source)
+    raise TypeError(f"read_bal needs a path, bytes or a binary file, not {type(source)}")
 
 
-def _file_text(f: BinaryIO, max_decompressed_bytes: int | None) -> bytes:
-    """A file's decompressed text. A seekable file is read in one piece, so plain text is
-    never copied (a join of one item is that item); a stream is read in chunks."""
-    if f.seekable():
-        head = _binary(f.read(3))
-        f.seek(-len(head), io.SEEK_CUR)
-        plain = detect_compression(head) == "plain"
-        capped = plain and max_decompressed_bytes is not None
-        chunks: Iterable[bytes] = [f.read(max_decompressed_bytes + 1 if capped else -1)]
-    else:
-        chunks = iter(lambda: f.read(_READ_CHUNK), b"")
-    return b"".join(iter_decompressed(map(_binary, chunks), max_decompressed_bytes))
+def _file_chunks(path: str | os.PathLike) -> Iterator[bytes]:
+    with open(path, "rb") as f:
+        yield from iter(lambda: f.read(_READ_CHUNK), b"")
 
 
 def _binary(chunk: bytes) -> bytes:
-    if not isinstance(chunk, bytes | bytearray):
+    if not isinstance(chunk, bytes | bytearray | memoryview):
         raise TypeError("read_bal needs a binary file object (open it with 'rb')")
     return bytes(chunk)
 
@@ -275,29 +286,38 @@ def parse_header(text_prefix: bytes) -> tuple[int, int, int]:
     `text_prefix` must hold at least the whole header line (or be the whole text). Raises
     the same BALFormatError as read_bal, so an upload can be refused before it is stored.
     """
-    _check_bytes(np.frombuffer(text_prefix, dtype=np.uint8), text_prefix, 0)
+    _check_bytes(np.frombuffer(text_prefix, dtype=np.uint8), text_prefix, 0, 0)
     counts, _ = _header(text_prefix)
     return counts
 
 
-def _check_bytes(block: np.ndarray, text: bytes, offset: int) -> None:
+def text_budget(num_values: int) -> int:
+    """Most bytes of decompressed text a BAL file declaring `num_values` values may have
+    (whitespace included): beyond it the file is refused as padding, so the work of
+    reading a file follows its header, not its length."""
+    return MAX_BYTES_PER_VALUE * num_values + TEXT_SLACK_BYTES
+
+
+def _check_bytes(block: np.ndarray, text: bytes, line_base: int, offset_base: int) -> None:
     """Refuse anything but printable ASCII, space, tab, CR and LF (binary data)."""
     bad = (block > 126) | ((block < 32) & (block != 9) & (block != 10) & (block != 13))
     if bad.any():
-        pos = offset + int(np.argmax(bad))
-        line = text.count(b"\n", 0, pos) + 1
+        pos = int(np.argmax(bad))
+        line = line_base + text.count(b"\n", 0, pos) + 1
         raise BALFormatError(
-            line, f"binary data (byte 0x{text[pos]:02x} at offset {pos}): not a BAL text file"
+            line, f"binary data (byte 0x{text[pos]:02x} at offset {offset_base + pos}): "
+            "not a BAL text file"
         )
 
 
-def _header(text: bytes) -> tuple[tuple[int, int, int], int]:
-    """Validated header counts and the 1-based header line."""
+def _header(text: bytes, line_base: int = 0) -> tuple[tuple[int, int, int], int]:
+    """Validated header counts and the 1-based header line (`line_base` lines precede
+    `text`)."""
     first = _NOT_SPACE.search(text)
     if first is None:
         raise BALFormatError(1, f"empty input: expected the header {_HEADER_TEXT}")
     start = first.start()
-    line = text.count(b"\n", 0, start) + 1
+    line = line_base + text.count(b"\n", 0, start) + 1
     end = text.find(b"\n", start)
     fields = text[start : end if end >= 0 else len(text)].split()
     if len(fields) != 3:
@@ -325,210 +345,403 @@ def _show(token: bytes, limit: int = 40) -> str:
     return f"'{text}...'" if len(token) > limit else f"'{text}'"
 
 
-class _Layout:
-    """Token starts and newline positions of a text, scanned blockwise on byte masks.
+def _cut(buf: bytes) -> int:
+    """Where a block of `buf` ends: after its last newline (whole lines, unless a line is
+    longer than a block), else after its last whitespace; all of `buf` when its last token
+    is already too long (the block's checks then refuse it)."""
+    newline = buf.rfind(b"\n")
+    if newline >= 0 and len(buf) - newline - 1 <= _BLOCK:
+        return newline + 1
+    end = len(buf)
+    while end > 0 and buf[end - 1] > 32:
+        end -= 1
+        if len(buf) - end > MAX_TOKEN_BYTES:
+            return len(buf)
+    return end
 
-    The arrays (8 bytes per token) are computed on first use and can be released while the
-    numbers are converted; an error message after that recomputes them.
-    """
 
-    def __init__(self, text: bytes) -> None:
-        self.text = text
+class _Block:
+    """One block of text: token starts, newline positions, and the lookups that name a
+    token's line in a message (`line_base` lines precede the block)."""
 
-    @cached_property
-    def _scan(self) -> tuple[np.ndarray, np.ndarray]:
-        buf = np.frombuffer(self.text, dtype=np.uint8)
-        starts, newlines = [], []
-        previous = False
-        for a in range(0, len(buf), _SCAN_BLOCK):
-            block = buf[a : a + _SCAN_BLOCK]
-            newline = np.flatnonzero(block == 10)
-            # uint8 wrap-around: control bytes and bytes > 126 all land above 94
-            unprintable = np.count_nonzero((block - np.uint8(32)) > 94)
-            if unprintable != len(newline) + np.count_nonzero(block == 9) + np.count_nonzero(
-                block == 13
-            ):
-                _check_bytes(block, self.text, a)
-            word = block > 32
-            start = np.empty_like(word)
-            start[0] = word[0] and not previous
-            np.greater(word[1:], word[:-1], out=start[1:])
-            previous = bool(word[-1])
-            starts.append(np.flatnonzero(start) + a)
-            newlines.append(newline + a)
-        empty = [np.empty(0, dtype=np.intp)]
-        return np.concatenate(starts or empty), np.concatenate(newlines or empty)
+    def __init__(self, text: bytes, end: int, starts: np.ndarray, newlines: np.ndarray,
+                 line_base: int) -> None:
+        self.text, self.end = text, end
+        self.starts, self.newlines, self.line_base = starts, newlines, line_base
 
-    @property
-    def starts(self) -> np.ndarray:
-        return self._scan[0]
+    def line_of(self, position: int) -> int:
+        return self.line_base + int(np.searchsorted(self.newlines, position)) + 1
 
-    @property
-    def newlines(self) -> np.ndarray:
-        return self._scan[1]
-
-    def release(self) -> None:
-        self.__dict__.pop("_scan", None)
-
-    def line_of(self, positions: np.ndarray | int) -> np.ndarray | int:
-        """1-based line numbers of byte positions."""
-        return np.searchsorted(self.newlines, positions) + 1
-
-    def token(self, k: int) -> bytes:
-        match = _TOKEN.match(self.text, int(self.starts[k]))
+    def token(self, t: int) -> bytes:
+        match = _TOKEN.match(self.text, int(self.starts[t]), self.end)
         return match.group() if match else b""
 
-    def token_line(self, k: int) -> int:
-        return int(self.line_of(self.starts[k]))
+    def token_line(self, t: int) -> int:
+        return self.line_of(int(self.starts[t]))
 
     def line_text(self, line: int) -> bytes:
-        begin = int(self.newlines[line - 2]) + 1 if line >= 2 else 0
-        end = int(self.newlines[line - 1]) if line - 1 < len(self.newlines) else len(self.text)
+        """The text of a line (the part of it in this block)."""
+        i = line - self.line_base
+        begin = int(self.newlines[i - 2]) + 1 if i >= 2 else 0
+        end = int(self.newlines[i - 1]) if i - 1 < len(self.newlines) else self.end
         return self.text[begin:end]
 
 
-class _Parser:
-    """One parse of a whole decompressed BAL text: layout checks, conversion, value checks."""
+class _Growing:
+    """An array filled from the front and grown by doubling, never past `length` (a count
+    the header declares): memory follows the values read and stays within the header's."""
 
-    def __init__(self, text: bytes) -> None:
-        self.text = text
-        self.layout = _Layout(text)
-        self.num_tokens = len(self.layout.starts)  # scans, and refuses binary data, first
-        (self.n_cameras, self.n_points, self.n_obs), self.header_line = _header(text)
-        self.expected = 4 * self.n_obs + 9 * self.n_cameras + 3 * self.n_points
+    def __init__(self, dtype: type, length: int, width: int | None = None) -> None:
+        self.length, self.tail = length, () if width is None else (width,)
+        self.array = np.empty((0, *self.tail), dtype=dtype)
 
-    def parse(self) -> BALProblem:
-        found = len(self.layout.starts) - 3
-        self._check_observation_lines()
-        if found < self.expected:
-            self._truncated(found)
-        if found > self.expected:
-            k = 3 + self.expected
+    def reserve(self, rows: int) -> np.ndarray:
+        capacity = len(self.array)
+        if rows > capacity:
+            grown = np.empty((min(self.length, max(rows, 2 * capacity)), *self.tail),
+                             dtype=self.array.dtype)
+            grown[:capacity] = self.array
+            self.array = grown
+        return self.array
+
+
+class BALReader:
+    """An incremental BAL parser: `feed` decompressed text in pieces of any size, then
+    `finish` (and `problem()` for the arrays).
+
+    The text is checked and converted block by block (about 1 MiB each, cut at line ends),
+    so at most a block of text is held, and the arrays grow as values arrive up to the
+    sizes the header declares. Every error is raised at the first block that shows it,
+    with its line: a body longer than the header allows ("extra data after the last
+    point") before any more is read. keep=False checks without storing values;
+    convert=False (or `stop_converting()`) checks the layout only (header, printable text,
+    4 fields per observation line, integer indices, token length and count, text size),
+    not the numbers.
+    """
+
+    def __init__(self, *, keep: bool = True, convert: bool = True) -> None:
+        if keep and not convert:
+            raise ValueError("a reader that keeps the values must convert them")
+        self.keep, self.convert = keep, convert
+        self.header: tuple[int, int, int] | None = None
+        self._pieces: list[bytes] = []
+        self._pending = 0
+        self._line = 0  # newlines before the text not yet processed
+        self._offset = 0  # bytes before it
+        self._count = 0  # body tokens read
+        self._newline_after_last = False  # whether a newline follows the last token read
+        self._last_line = 0  # line of the last token read (the header's at first)
+        self._prev_line = (0, b"")  # that line's number and text, while in observations
+        self._finished = False
+
+    def stop_converting(self) -> None:
+        """From now on check the layout only (the numbers are left to a later reader)."""
+        if self.keep:
+            raise ValueError("a reader that keeps the values must convert them")
+        self.convert = False
+
+    def feed(self, data: bytes) -> None:
+        """Take the next piece of decompressed text; raises BALFormatError at the first
+        block with a defect."""
+        view = memoryview(data)
+        for a in range(0, len(view), _BLOCK):
+            piece = bytes(view[a : a + _BLOCK])
+            self._pieces.append(piece)
+            self._pending += len(piece)
+            if self._pending >= _BLOCK:
+                rest = self._process(b"".join(self._pieces), final=False)
+                self._pieces, self._pending = ([rest] if rest else []), len(rest)
+
+    def finish(self) -> None:
+        """The end of the text: the last block, then the check that nothing is missing."""
+        buf = b"".join(self._pieces)
+        self._pieces, self._pending = [], 0
+        self._process(buf, final=True)
+        if self._count < self._expected:
+            self._truncated()
+        self._finished = True
+
+    def problem(self) -> BALProblem:
+        """The parsed problem, after `finish` (keep=True only)."""
+        if not (self.keep and self._finished):
+            raise ValueError("problem() needs a finished reader that keeps the values")
+        n = self._num_cameras
+        params = self._params.array
+        return BALProblem(
+            cameras=params[: 9 * n].reshape(n, 9),
+            points=params[9 * n :].reshape(self._num_points, 3),
+            camera_index=self._camera_index.array,
+            point_index=self._point_index.array,
+            observations=self._observations.array,
+        )
+
+    # -- blocks ------------------------------------------------------------------------
+
+    def _process(self, buf: bytes, final: bool) -> bytes:
+        """Process what `buf` holds of whole tokens; returns the rest to carry over."""
+        if self.header is None:
+            buf = self._read_header(buf, final)
+            if self.header is None or not buf:
+                return buf
+        cut = len(buf) if final else _cut(buf)
+        if cut:
+            self._block(buf, cut)
+        return buf[cut:]
+
+    def _read_header(self, buf: bytes, final: bool) -> bytes:
+        """Skip leading blank lines and read the header line; returns the text after it
+        (or, before its newline has arrived, the header line so far)."""
+        first = _NOT_SPACE.search(buf)
+        if first is None:
+            if final:
+                raise BALFormatError(1, f"empty input: expected the header {_HEADER_TEXT}")
+            self._line += buf.count(b"\n")
+            self._offset += len(buf)
+            return b""
+        start = first.start()
+        self._line += buf.count(b"\n", 0, start)
+        self._offset += start
+        end = buf.find(b"\n", start)
+        if end < 0 and not final:
+            if len(buf) - start > _HEADER_MAX:
+                raise BALFormatError(self._line + 1, f"the header line is longer than "
+                                     f"{_HEADER_MAX} bytes: expected {_HEADER_TEXT}")
+            return buf[start:]
+        line = buf[start : end if end >= 0 else len(buf)]
+        _check_bytes(np.frombuffer(line, dtype=np.uint8), line, self._line, self._offset)
+        self.header, self._last_line = _header(line, self._line)
+        self._offset += len(line)
+        n, m, k = self.header
+        self._num_cameras, self._num_points, self._num_obs = n, m, k
+        self._expected = 4 * k + 9 * n + 3 * m
+        self._budget = text_budget(self._expected)
+        if self.keep:
+            self._camera_index = _Growing(np.int64, k)
+            self._point_index = _Growing(np.int64, k)
+            self._observations = _Growing(np.float64, k, 2)
+            self._params = _Growing(np.float64, 9 * n + 3 * m)
+        return buf[start + len(line) :]
+
+    def _block(self, buf: bytes, cut: int) -> None:
+        """Check (and convert, and store) the tokens of buf[:cut], which ends between
+        tokens."""
+        arr = np.frombuffer(buf, dtype=np.uint8, count=cut)
+        newlines = np.flatnonzero(arr == 10)
+        # uint8 wrap-around: control bytes and bytes > 126 all land above 94
+        unprintable = np.count_nonzero((arr - np.uint8(32)) > 94)
+        if unprintable != len(newlines) + np.count_nonzero(arr == 9) + np.count_nonzero(
+            arr == 13
+        ):
+            _check_bytes(arr, buf, self._line, self._offset)
+        word = arr > 32
+        start = np.empty_like(word)
+        start[0] = word[0]
+        np.greater(word[1:], word[:-1], out=start[1:])
+        starts = np.flatnonzero(start)
+        block = _Block(buf, cut, starts, newlines, self._line)
+        ntok = len(starts)
+        if ntok:
+            self._check_observation_lines(block)
+            if self._count + ntok > self._expected:
+                self._extra(block)
+            gaps = np.diff(starts, append=cut)  # token length plus the whitespace after it
+            self._check_token_lengths(block, gaps)
+        if self._offset + cut > self._budget:
             raise BALFormatError(
-                self.layout.token_line(k),
-                f"extra data after the last point (the header declares {self.n_cameras} "
-                f"cameras, {self.n_points} points, {self.n_obs} observations): "
-                f"{_show(self.layout.token(k))}",
+                block.line_of(self._budget - self._offset),
+                f"the text is longer than its header allows: {self._expected} values may "
+                f"take at most {self._budget} bytes (whitespace included)",
             )
-        self.layout.release()
-        values = self._numbers()[3:]
+        if ntok:
+            values = self._numbers(block) if self.convert else None
+            self._check_indices(block, arr, values)
+            if self.keep and values is not None:
+                self._store(values)
+            if self._count < 4 * self._num_obs + 1:
+                line = block.token_line(ntok - 1)
+                self._prev_line = (line, block.line_text(line)[:_HEADER_MAX])
+            self._last_line = block.token_line(ntok - 1)
+            self._newline_after_last = bool(len(newlines)) and newlines[-1] > starts[-1]
+            self._count += ntok
+        else:
+            self._newline_after_last |= bool(len(newlines))
+        self._line += len(newlines)
+        self._offset += cut
+
+    def _check_observation_lines(self, block: _Block) -> None:
+        """The first num_observations non-blank lines after the header hold 4 fields each:
+        body token k starts a line exactly when k % 4 == 0, up to the token after the
+        last observation. A short last line of the file is left to `_truncated`."""
+        j = min(len(block.starts), 4 * self._num_obs + 1 - self._count)
+        if j <= 0:
+            return
+        starts, newlines = block.starts[:j], block.newlines
+        upto = np.searchsorted(newlines, starts[-1])
+        first = np.zeros(j, dtype=bool)
+        first[np.searchsorted(starts, newlines[:upto])] = True
+        first[0] |= self._newline_after_last
+        want = np.zeros(j, dtype=bool)
+        want[(-self._count) % 4 :: 4] = True
+        if np.array_equal(first, want):
+            return
+        t = int(np.argmax(first != want))
+        k = self._count + t
+        if first[t]:  # the line of token k - 1 ended early
+            line, text = ((block.token_line(t - 1), None) if t else self._prev_line)
+            fields = f"{k % 4}"
+        else:  # the line of tokens k - 4 .. k goes on
+            line, text = block.token_line(t), None
+            after = np.searchsorted(newlines, block.starts[t])
+            if after < len(newlines):
+                fields = f"{int(np.searchsorted(block.starts, newlines[after])) - t + 4}"
+            else:
+                fields = f"at least {len(block.starts) - t + 4}"
+        if text is None:
+            text = block.line_text(line)
+        raise BALFormatError(line, "an observation line must have 4 fields 'camera point x y',"
+                             f" found {fields}: {_show(text.strip())}")
+
+    def _extra(self, block: _Block) -> NoReturn:
+        t = self._expected - self._count
+        raise BALFormatError(
+            block.token_line(t),
+            f"extra data after the last point (the header declares {self._num_cameras} "
+            f"cameras, {self._num_points} points, {self._num_obs} observations): "
+            f"{_show(block.token(t))}",
+        )
+
+    def _check_token_lengths(self, block: _Block, gaps: np.ndarray) -> None:
+        """No token longer than MAX_TOKEN_BYTES (a number never needs that many characters)."""
+        for t in np.flatnonzero(gaps > MAX_TOKEN_BYTES):
+            token = block.token(int(t))
+            if len(token) > MAX_TOKEN_BYTES:
+                self._fail(block, int(t), f"{self._describe(self._count + int(t))} is longer "
+                           f"than {MAX_TOKEN_BYTES} characters")
+
+    def _numbers(self, block: _Block) -> np.ndarray:
+        text = block.text[int(block.starts[0]) : block.end]
+        try:
+            values = np.fromstring(text, dtype=np.float64, sep=" ")
+        except ValueError:
+            values = None
+        if values is None or len(values) != len(block.starts):
+            t = self._first_unparsable(block)
+            self._fail(block, t, f"{self._describe(self._count + t)} is not a number")
         finite = np.isfinite(values)
         if not finite.all():
-            k = int(np.argmin(finite))
-            self._fail(k, f"{self._describe(k)} is not finite")
-        obs = values[: 4 * self.n_obs].reshape(self.n_obs, 4)
-        camera_index = self._indices(obs[:, 0], 0, self.n_cameras, "camera")
-        point_index = self._indices(obs[:, 1], 1, self.n_points, "point")
-        cam_end = 4 * self.n_obs + 9 * self.n_cameras
-        return BALProblem(
-            cameras=values[4 * self.n_obs : cam_end].reshape(self.n_cameras, 9).copy(),
-            points=values[cam_end:].reshape(self.n_points, 3).copy(),
-            camera_index=camera_index,
-            point_index=point_index,
-            observations=np.ascontiguousarray(obs[:, 2:]),
-        )
+            t = int(np.argmin(finite))
+            self._fail(block, t, f"{self._describe(self._count + t)} is not finite")
+        return values
 
-    def _check_observation_lines(self) -> None:
-        """The first num_observations non-blank lines after the header hold 4 fields each.
+    def _first_unparsable(self, block: _Block) -> int:
+        """Index of the first token that is not exactly one number to np.fromstring
+        (blockwise, then one by one)."""
+        starts = block.starts
+        for a in range(0, len(starts), _PARSE_BLOCK):
+            b = min(a + _PARSE_BLOCK, len(starts))
+            end = int(starts[b - 1]) + len(block.token(b - 1))
+            if _count_numbers(block.text[int(starts[a]) : end]) != b - a:
+                for t in range(a, b):
+                    if _count_numbers(block.token(t)) != 1:
+                        return t
+        raise BALFormatError(0, "could not convert the text to numbers")
 
-        Counting tokens per line (a search of each newline among the token starts) finds the
-        first bad line at once. A short last line of the file is left to `_truncated`.
-        """
-        layout = self.layout
-        before = np.searchsorted(layout.starts, layout.newlines)
-        per_line = np.diff(before, prepend=0, append=len(layout.starts))
-        filled = np.flatnonzero(per_line)  # 0-based indices of non-blank lines
-        obs_lines = filled[1 : 1 + self.n_obs]
-        bad = np.flatnonzero(per_line[obs_lines] != 4)
-        if not bad.size:
+    def _check_indices(self, block: _Block, arr: np.ndarray, values: np.ndarray | None) -> None:
+        """Camera and point indices are integers ([+-]digits, as in the header) and, when
+        converted, within the header's counts."""
+        starts, count = block.starts, self._count
+        j = min(len(starts), 4 * self._num_obs - count)
+        if j <= 0:
             return
-        line = int(obs_lines[bad[0]])
-        if line == filled[-1] and per_line[line] < 4:
+        first = (-count) % 4  # the block's first camera index (token 0 is a point's if 3)
+        cameras = np.arange(first, j, 4)
+        tokens = np.stack([cameras, cameras + 1], axis=1).ravel()
+        if first == 3:
+            tokens = np.append(0, tokens)
+        tokens = tokens[tokens < j]
+        is_camera = (tokens - first) % 4 == 0
+        end = int(starts[j]) if j < len(starts) else block.end
+        padded = np.concatenate([arr[:end], np.zeros(8, np.uint8)])
+        bad = _not_integers(padded, starts[tokens])
+        if values is not None:
+            column = values[tokens]
+            bad |= (column < 0) | (column >= np.where(is_camera, self._num_cameras,
+                                                      self._num_points))
+        if not bad.any():
             return
-        raise BALFormatError(
-            line + 1, "an observation line must have 4 fields 'camera point x y', found "
-            f"{per_line[line]}: {_show(layout.line_text(line + 1).strip())}"
-        )
+        i = int(np.argmax(bad))
+        t = int(tokens[i])
+        what, limit = (("camera", self._num_cameras) if is_camera[i]
+                       else ("point", self._num_points))
+        if not _INTEGER.fullmatch(block.token(t)):
+            reason = f"{what} index must be an integer"
+        else:
+            index = int(values[t]) if values is not None else 0
+            reason = (f"{what} index {index} is out of range: the header declares "
+                      f"{limit} {what}s (indices 0 to {limit - 1})")
+        self._fail(block, t, reason)
 
-    def _truncated(self, found: int) -> NoReturn:
-        last_line = self.layout.token_line(len(self.layout.starts) - 1)  # header at least
-        if found < 4 * self.n_obs:
+    def _store(self, values: np.ndarray) -> None:
+        """Put a block's values in place: fields of observations, then parameters."""
+        count, nobs = self._count, self._num_obs
+        j = max(0, min(len(values), 4 * nobs - count))
+        if j:
+            rows = (count + j + 3) // 4
+            columns = (self._camera_index.reserve(rows), self._point_index.reserve(rows),
+                       self._observations.reserve(rows)[:, 0],
+                       self._observations.array[:, 1])
+            for field, column in enumerate(columns):
+                t0 = (field - count) % 4
+                part = values[t0:j:4]
+                r0 = (count + t0) // 4
+                column[r0 : r0 + len(part)] = part
+        if j < len(values):
+            p0 = count + j - 4 * nobs
+            self._params.reserve(p0 + len(values) - j)[p0 : p0 + len(values) - j] = values[j:]
+
+    def _truncated(self) -> NoReturn:
+        found, nobs, last_line = self._count, self._num_obs, self._last_line
+        if found < 4 * nobs:
             rows, partial = divmod(found, 4)
             raise BALFormatError(
                 last_line if partial else last_line + 1,
-                f"truncated file: the header declares {self.n_obs} observations, the file ends "
+                f"truncated file: the header declares {nobs} observations, the file ends "
                 f"after {rows}" + (f" and {partial} field(s) of the next" if partial else ""),
             )
-        found_cams = found - 4 * self.n_obs
-        if found_cams < 9 * self.n_cameras:
+        found_cams = found - 4 * nobs
+        ncam, npts = self._num_cameras, self._num_points
+        if found_cams < 9 * ncam:
             raise BALFormatError(
-                last_line + 1, f"truncated file: expected {9 * self.n_cameras} camera values "
-                f"({self.n_cameras} cameras x 9), found {found_cams}"
+                last_line + 1, f"truncated file: expected {9 * ncam} camera values "
+                f"({ncam} cameras x 9), found {found_cams}"
             )
         raise BALFormatError(
-            last_line + 1, f"truncated file: expected {3 * self.n_points} point values "
-            f"({self.n_points} points x 3), found {found_cams - 9 * self.n_cameras}"
+            last_line + 1, f"truncated file: expected {3 * npts} point values "
+            f"({npts} points x 3), found {found_cams - 9 * ncam}"
         )
-
-    def _numbers(self) -> np.ndarray:
-        try:
-            values = np.fromstring(self.text, dtype=np.float64, sep=" ")
-        except ValueError:
-            k = self._first_unparsable()
-            self._fail(k - 3, f"{self._describe(k - 3)} is not a number")
-        if len(values) != self.num_tokens:
-            raise BALFormatError(0, "could not split the text into numbers consistently")
-        return values
-
-    def _first_unparsable(self) -> int:
-        """Index of the first token np.fromstring rejects (blockwise, then one by one)."""
-        starts = self.layout.starts
-        for a in range(0, len(starts), _PARSE_BLOCK):
-            b = min(a + _PARSE_BLOCK, len(starts))
-            end = int(starts[b - 1]) + len(self.layout.token(b - 1))
-            try:
-                np.fromstring(self.text[int(starts[a]) : end], dtype=np.float64, sep=" ")
-            except ValueError:
-                for k in range(a, b):
-                    try:
-                        np.fromstring(self.layout.token(k), dtype=np.float64, sep=" ")
-                    except ValueError:
-                        return k
-        raise BALFormatError(0, "could not convert the text to numbers")
-
-    def _indices(self, column: np.ndarray, field: int, limit: int, what: str) -> np.ndarray:
-        with np.errstate(invalid="ignore"):
-            index = column.astype(np.int64)
-        ok = (index == column) & (index >= 0) & (index < limit)
-        if not ok.all():
-            i = int(np.argmin(ok))
-            if index[i] != column[i]:
-                reason = f"{what} index must be an integer"
-            else:
-                reason = (f"{what} index {index[i]} is out of range: the header declares "
-                          f"{limit} {what}s (indices 0 to {limit - 1})")
-            self._fail(4 * i + field, reason)
-        return index
 
     def _describe(self, k: int) -> str:
         """What body token k is, in words: 'observation 3 (x)', 'camera 0 value 6 (f)'."""
-        if k < 4 * self.n_obs:
+        if k < 4 * self._num_obs:
             i, j = divmod(k, 4)
             return f"observation {i} {OBSERVATION_FIELDS[j]}"
-        k -= 4 * self.n_obs
-        if k < 9 * self.n_cameras:
+        k -= 4 * self._num_obs
+        if k < 9 * self._num_cameras:
             i, j = divmod(k, 9)
             return f"camera {i} value {j} ({CAMERA_FIELDS[j]})"
-        i, j = divmod(k - 9 * self.n_cameras, 3)
+        i, j = divmod(k - 9 * self._num_cameras, 3)
         return f"point {i} {POINT_FIELDS[j]}"
 
-    def _fail(self, k: int, reason: str) -> NoReturn:
-        raise BALFormatError(self.layout.token_line(k + 3),
-                             f"{reason}: {_show(self.layout.token(k + 3))}")
+    def _fail(self, block: _Block, t: int, reason: str) -> NoReturn:
+        raise BALFormatError(block.token_line(t), f"{reason}: {_show(block.token(t))}")
 
 
-def _parse(text: bytes) -> BALProblem:
-    return _Parser(text).parse()
+def _count_numbers(text: bytes) -> int:
+    """How many numbers np.fromstring reads from `text` (-1 when it stops early)."""
+    try:
+        return len(np.fromstring(text, dtype=np.float64, sep=" "))
+    except ValueError:
+        return -1
 
 
 # ---------------------------------------------------------------- writing
@@ -572,3 +785,24 @@ def write_bal(problem: BALProblem, dest: str | os.PathLike | BinaryIO | io.TextI
 def _open_for_writing(path: Path) -> BinaryIO:
     openers: dict[str, Callable[..., Any]] = {".bz2": bz2.open, ".gz": gzip.open}
     return openers.get(path.suffix.lower(), open)(path, "wb")
+
+
+def _not_integers(padded: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """Per token start: whether the token is not an integer ([+-]digits).
+
+    Fast path: the 8 bytes from each start (`padded` ends in 8 zeros, and holds ASCII only)
+    are read as one little-endian uint64 and tested bytewise in its bits: every byte before
+    the first whitespace must be a digit. A token it cannot pass (a sign, 8 digits or more)
+    is matched on its own."""
+    words = np.ndarray((len(padded) - 7,), dtype="<u8", buffer=padded, strides=(1,))[starts]
+    high = np.uint64(0x8080808080808080)
+    space = ~(words + np.uint64(0x5F5F5F5F5F5F5F5F)) & high  # bytes <= 32
+    before = (space & (~space + np.uint64(1))) - np.uint64(1)  # bits below the first one
+    below_0 = ~(words + np.uint64(0x5050505050505050)) & high  # bytes < 48
+    above_9 = (words + np.uint64(0x4646464646464646)) & high  # bytes >= 58
+    suspect = np.flatnonzero(((below_0 | above_9) & before) | (space == 0))
+    bad = np.zeros(len(starts), dtype=bool)
+    for i in suspect:
+        a = int(starts[i])
+        bad[i] = not _INTEGER.fullmatch(padded[a : a + MAX_TOKEN_BYTES + 1].tobytes().split()[0])
+    return bad
