@@ -162,21 +162,55 @@ def parse_summary(text: str) -> dict[str, Any]:
     return out
 
 
-def record_from_output(text: str) -> dict[str, Any]:
-    """A benchmark record (the shape `bench.metrics` reads) from the binary's stdout."""
+class FunctionTolerance:
+    """Ceres' default stopping test, applied to the progress lines as they come:
+    |cost change| <= tolerance · cost before the step. `bundle_adjuster` sets its own
+    function tolerance to 1e-16; the harness stops it where Ceres' default (1e-6, Faisceau's
+    too) would, instead of letting it run to the iteration cap."""
+
+    def __init__(self, tolerance: float) -> None:
+        self.tolerance = tolerance
+        self.cost: float | None = None
+
+    def __call__(self, line: str) -> bool:
+        parsed = parse_progress(line)
+        if not parsed:
+            return False
+        it = parsed[0]
+        if self.cost is None or it.iteration == 0:
+            self.cost = it.cost
+            return False
+        if it.step_norm == 0.0:  # an invalid step: Ceres does not test tolerances on it
+            return False
+        if abs(it.cost_change) <= self.tolerance * self.cost:
+            return True
+        if it.accepted:
+            self.cost = it.cost
+        return False
+
+
+def record_from_output(text: str, complete: bool = True) -> dict[str, Any]:
+    """A benchmark record (the shape `bench.metrics` reads) from the binary's stdout.
+    `complete=False`: a run the harness stopped at its last line, without a summary. Ceres
+    stopping on that test would not have taken that line's step, so the line is dropped;
+    costs, iterations and times come from the lines before it."""
     iterations = parse_progress(text)
     summary = parse_summary(text)
-    if not iterations or "final_cost" not in summary:
+    if not complete:
+        iterations = iterations[:-1]
+    if not iterations or (complete and "final_cost" not in summary):
         raise ValueError("no progress lines or no summary in bundle_adjuster's output")
+    trace = accepted_trace(iterations)
     times = summary["times"]
     return {
-        "status": summary.get("termination", "?").lower(),
+        "status": summary.get("termination", "function_tolerance (stopped by the harness)")
+        .lower(),
         "message": summary.get("message"),
-        "initial_cost": summary["initial_cost"],
-        "final_cost": summary["final_cost"],
+        "initial_cost": summary.get("initial_cost", iterations[0].cost),
+        "final_cost": summary.get("final_cost", trace[-1][0]),
         "iterations": iterations[-1].iteration,
         "successful_iterations": sum(it.accepted for it in iterations[1:]),
-        "wall_time_s": times.get("Total"),
+        "wall_time_s": times.get("Total", trace[-1][1]),
         "stages": {
             "preprocessing": times.get("Preprocessor"),
             "residual": times.get("Residual only evaluation"),
@@ -186,26 +220,36 @@ def record_from_output(text: str) -> dict[str, Any]:
         "threads_used": summary.get("threads_used"),
         "linear_solver_used": summary.get("linear_solver_used"),
         "ceres_version": summary.get("version"),
-        "trace": accepted_trace(iterations),
+        "trace": trace,
     }
 
 
 def run(build: Build, plain: Path, num_iterations: int = 100, num_threads: int = 2,
-        time_limit_s: float | None = None, extra: tuple[str, ...] = ()) -> dict[str, Any]:
+        time_limit_s: float | None = None, extra: tuple[str, ...] = (),
+        function_tolerance: float | None = None) -> dict[str, Any]:
     """Run one build on a plain-text BAL file; its record plus whole-process wall time,
-    CPU time and peak RSS. A failed run gives {"error": ...}."""
+    CPU time and peak RSS. `function_tolerance`: stop it as `FunctionTolerance` says (its
+    process time is then not a whole run's and is left out). A failed run: {"error": ...}."""
     cmd = command(build, plain, num_iterations, num_threads, time_limit_s, extra)
     limit = None if time_limit_s is None else 2 * time_limit_s + 60
-    proc: ProcessRun = run_measured(cmd, timeout_s=limit)
+    stop = FunctionTolerance(function_tolerance) if function_tolerance else None
+    proc: ProcessRun = run_measured(cmd, timeout_s=limit, stop_when=stop)
     base = {"solver": f"bundle_adjuster {build.name}", "build": build.name,
             "binary": str(build.path), "command": cmd}
-    if proc.returncode != 0:
+    if proc.returncode != 0 and not proc.stopped:
         tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
         why = "killed after the time limit" if proc.timed_out else f"exit {proc.returncode}"
         return {**base, "error": f"{why}: {tail[0][:160]}"}
     try:
-        record = record_from_output(proc.stdout)
+        record = record_from_output(proc.stdout, complete=not proc.stopped)
     except ValueError as err:
         return {**base, "error": str(err)}
-    return {**base, **record, "process_wall_s": proc.wall_s, "peak_rss_mb": proc.peak_rss_mb,
-            "cpu_s": proc.user_s + proc.sys_s}
+    return {**base, **record, "process_wall_s": None if proc.stopped else proc.wall_s,
+            "peak_rss_mb": proc.peak_rss_mb, "cpu_s": proc.user_s + proc.sys_s,
+            "stopped_by_harness": proc.stopped}
+
+
+def version(build: Build, plain: Path) -> str | None:
+    """The version string a build's summary prints (one iteration on a small problem)."""
+    proc = run_measured(command(build, plain, 1, 1), timeout_s=120)
+    return parse_summary(proc.stdout).get("version")

@@ -18,12 +18,12 @@ import subprocess
 import sys
 import tempfile
 import threading
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 _LAUNCHER = r"""
-import json, os, sys, time
+import json, os, signal, sys, time
 out, cmd = sys.argv[1], sys.argv[2:]
 start = time.perf_counter()
 pid = os.fork()
@@ -33,6 +33,7 @@ if pid == 0:
     except OSError as err:
         sys.stderr.write(f"cannot run {cmd[0]}: {err}\n")
     os._exit(127)
+signal.signal(signal.SIGTERM, lambda *_: os.kill(pid, signal.SIGKILL))
 _, status, ru = os.wait4(pid, 0)
 wall = time.perf_counter() - start
 with open(out, "w") as f:
@@ -43,7 +44,8 @@ with open(out, "w") as f:
 
 @dataclass(frozen=True)
 class ProcessRun:
-    """Outcome of one child process. `timed_out`: killed after the time limit."""
+    """Outcome of one child process. `timed_out`: killed after the time limit; `stopped`:
+    killed because `stop_when` said so (its usage up to then is still measured)."""
 
     returncode: int
     stdout: str
@@ -53,42 +55,56 @@ class ProcessRun:
     user_s: float
     sys_s: float
     timed_out: bool = False
+    stopped: bool = False
 
 
 def run_measured(cmd: Sequence[str], *, env: Mapping[str, str] | None = None,
-                 cwd: str | Path | None = None, timeout_s: float | None = None) -> ProcessRun:
-    """Run `cmd` to completion (its process group killed after `timeout_s`); its output
-    goes to temporary files, not pipes, so a chatty child never blocks on them."""
-    with (tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err,
-          tempfile.TemporaryDirectory() as tmp):
+                 cwd: str | Path | None = None, timeout_s: float | None = None,
+                 stop_when: Callable[[str], bool] | None = None) -> ProcessRun:
+    """Run `cmd` to completion, or until `timeout_s` or until `stop_when(line)` is true for
+    a line of its stdout; then the command is killed (the launcher still reports it)."""
+    with tempfile.TemporaryFile() as err, tempfile.TemporaryDirectory() as tmp:
         usage_file = Path(tmp) / "usage.json"
         proc = subprocess.Popen([sys.executable, "-S", "-c", _LAUNCHER, str(usage_file),
-                                 *cmd], stdout=out, stderr=err, cwd=cwd,
+                                 *cmd], stdout=subprocess.PIPE, stderr=err, cwd=cwd,
                                 env=None if env is None else dict(env),
                                 start_new_session=True)
-        killed = threading.Event()
+        timed_out, stopped = threading.Event(), False
 
-        def kill() -> None:
-            killed.set()
-            os.killpg(proc.pid, signal.SIGKILL)
+        def time_up() -> None:
+            timed_out.set()
+            proc.terminate()
 
-        timer = threading.Timer(timeout_s, kill) if timeout_s else None
+        timer = threading.Timer(timeout_s, time_up) if timeout_s else None
         if timer:
             timer.start()
+        lines: list[bytes] = []
         try:
-            proc.wait()
+            assert proc.stdout is not None
+            for line in proc.stdout:
+                if stopped:
+                    continue  # drained, not kept: the output ends at the line that stopped it
+                lines.append(line)
+                if stop_when and stop_when(line.decode(errors="replace")):
+                    stopped = True
+                    proc.terminate()
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
         finally:
             if timer:
                 timer.cancel()
-        out.seek(0)
         err.seek(0)
-        stdout, stderr = (f.read().decode(errors="replace") for f in (out, err))
+        stdout = b"".join(lines).decode(errors="replace")
+        stderr = err.read().decode(errors="replace")
         if not usage_file.exists():
             return ProcessRun(returncode=proc.returncode or -9, stdout=stdout, stderr=stderr,
                               wall_s=float("nan"), peak_rss_mb=float("nan"), user_s=0.0,
-                              sys_s=0.0, timed_out=killed.is_set())
+                              sys_s=0.0, timed_out=timed_out.is_set(), stopped=stopped)
         usage = json.loads(usage_file.read_text())
         return ProcessRun(returncode=usage["returncode"], stdout=stdout, stderr=stderr,
                           wall_s=usage["wall_s"], peak_rss_mb=usage["maxrss_kib"] / 1024,
                           user_s=usage["user_s"], sys_s=usage["sys_s"],
-                          timed_out=killed.is_set())
+                          timed_out=timed_out.is_set(), stopped=stopped)

@@ -49,6 +49,7 @@ SCALING_ROWS = ("ba", "ceres", "faisceau:auto:float64", "faisceau:auto:float64@n
                 "faisceau:pcg:float64", "faisceau:auto:mixed")
 DEFAULT_SIZES = "500,1000,2000,3000"
 POINTS_PER_CAMERA = 200
+VERSION_PROBLEM = "tests/data/fixture-gtsam-dubrovnik-3-7-pre.txt.bz2"
 
 
 def expand_rows(spec: str, builds: list[bundle_adjuster.Build]) -> list[str]:
@@ -132,7 +133,8 @@ def run_row(row: str, problem: dict[str, Any], builds: dict[str, bundle_adjuster
     """One run of one row on one problem."""
     if row.startswith(rounds.BA_PREFIX):
         return bundle_adjuster.run(builds[row[len(rounds.BA_PREFIX):]], Path(problem["plain"]),
-                                   args.max_iterations, args.threads, args.time_limit)
+                                   args.max_iterations, args.threads, args.time_limit,
+                                   function_tolerance=args.ba_function_tolerance or None)
     return run_python_row(row, problem["plain"], args)
 
 
@@ -183,17 +185,10 @@ def run_all(args: argparse.Namespace, builds: list[bundle_adjuster.Build]) -> di
                           "iterations": args.cli_iterations,
                           "records": whole_process.run_section(
                               plain, builds, args.rounds, args.cli_iterations, args.threads)}
-    results["builds"] = [{"name": b.name, "path": str(b.path)} for b in builds]
+    fixture = bundle_adjuster.plain_text(ROOT / VERSION_PROBLEM, folder)
+    results["builds"] = [{"name": b.name, "path": str(b.path),
+                          "version": bundle_adjuster.version(b, fixture)} for b in builds]
     return results
-
-
-def _versions(results: dict[str, Any]) -> None:
-    """Each build's Ceres version string, from the first of its runs that printed one."""
-    for b in results["builds"]:
-        b["version"] = next((rec.get("ceres_version") for p in results["problems"]
-                             for rec in p["records"]
-                             if rec.get("build") == b["name"] and rec.get("ceres_version")),
-                            None)
 
 
 def _kernels_used(results: dict[str, Any]) -> str:
@@ -206,7 +201,6 @@ def _kernels_used(results: dict[str, Any]) -> str:
 
 def render(results: dict[str, Any], doc: Path, img_dir: Path) -> tuple[str, str | None]:
     """The two markdown blocks (the CLI one None when it did not run); draws the pictures."""
-    _versions(results)
     command = "python -m bench.vs_ceres " + " ".join(shlex.quote(a) for a in results["argv"])
     command = command.strip()
     n = results["rounds"]
@@ -273,6 +267,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--max-iterations", type=int, default=100)
     parser.add_argument("--time-limit", type=float, default=300.0, help="seconds per run")
     parser.add_argument("--threads", type=int, default=2, help="Ceres threads")
+    parser.add_argument("--ba-function-tolerance", type=float, default=1e-6,
+                        help="stop bundle_adjuster where Ceres' default function tolerance "
+                             "would (0: let it run to its iteration cap)")
     parser.add_argument("--no-front-only", dest="front_only", action="store_false")
     parser.add_argument("--cli-file", default=REAL_FILES[0])
     parser.add_argument("--cli-iterations", type=int, default=20)

@@ -126,3 +126,35 @@ def test_command_line() -> None:
     assert bundle_adjuster.command(build, Path("/d/p.txt"), 20, 2, 30.0) == [
         "/opt/ba", "--input=/d/p.txt", "--linear_solver=sparse_schur", "--num_threads=2",
         "--num_iterations=20", "--nonmonotonic_steps=false", "--max_solver_time=30.0"]
+
+
+def _first_stop(text: str, tolerance: float) -> int | None:
+    stop = bundle_adjuster.FunctionTolerance(tolerance)
+    for number, line in enumerate(text.splitlines()):
+        if stop(line):
+            return number
+    return None
+
+
+def test_function_tolerance_stops_where_ceres_default_would() -> None:
+    lines = TRAFALGAR_LOG.read_text().splitlines()
+    # Line 9 is iteration 8: |8.06e-03| <= 1e-6 * 3.037864e4 (iteration 7's 6.96e-01 is not).
+    assert _first_stop("\n".join(lines), 1e-6) == 9
+    stopped = bundle_adjuster.record_from_output("\n".join(lines[:10]), complete=False)
+    assert stopped["iterations"] == 7 and stopped["final_cost"] == 3.037864e4
+    assert stopped["wall_time_s"] == 0.730 and stopped["status"].startswith("function_tol")
+    assert stopped["initial_cost"] == 4.413239e6 and len(stopped["trace"]) == 8
+    # At 1e-3: iteration 5 (3.37e1 > 3.04e1) goes on, iteration 6 (5.54 <= 3.04e1) stops.
+    assert _first_stop("\n".join(lines), 1e-3) == 7
+    assert _first_stop(DUBROVNIK_LOG.read_text(), 1e-6) is None  # rejected steps never stop it
+
+
+def test_function_tolerance_skips_invalid_steps() -> None:
+    stop = bundle_adjuster.FunctionTolerance(1e-6)
+    head = "   0  1.000000e+02    0.00e+00    1.00e+01   0.00e+00   0.00e+00  1.00e+04        0" \
+           "    1.00e-03    1.00e-02"
+    invalid = "   1  1.000000e+02    0.00e+00    1.00e+01   0.00e+00   0.00e+00  5.00e+03" \
+              "        0    1.00e-03    2.00e-02"
+    tiny = "   2  9.999999e+01    1.00e-05    1.00e+01   1.00e-01   1.00e+00  1.00e+04" \
+           "        1    1.00e-03    3.00e-02"
+    assert [stop(line) for line in (head, invalid, tiny)] == [False, False, True]
