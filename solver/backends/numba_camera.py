@@ -8,9 +8,9 @@ last bits. Arithmetic is float64 throughout; float32 inputs are read as float64 
 outputs rounded once on store (at least as accurate as the float32 reference).
 
 Threading: the kernels are serial, compiled with `nogil`, and run on disjoint ranges of
-observations at once from `solver.parallel` threads (measured against `parallel=True`
-with `prange`: as fast on these sizes, and a third of the compile time; see the
-"Compiled CPU kernels" section of docs/architecture.md). The cost is summed per fixed
+observations at once from `solver.parallel` threads. `parallel=True` with `prange` was
+tried first: the same kernels took 2.4x the compile time (30 s against 13 s of CPU for
+every signature, on the 2-core VM), which a cold start pays. The cost is summed per fixed
 chunk of `CHUNK` observations and the chunks in order, so it does not depend on the
 thread count. The per-camera table (R, Jl, t, f, k1, k2) is computed first, once per
 camera per call, into a buffer the caller owns.
