@@ -59,6 +59,7 @@ class FaisceauWorker(SimpleWorker):
         return birth is not None and as_text(birth) != utcformat(self.birth_date)
 
     def register_death(self) -> None:
+        """RQ's death mark, on this worker's own registration only (never a successor's)."""
         if not self.displaced():
             super().register_death()
 
