@@ -1,35 +1,80 @@
 """Uploads: the body streams into the job's input blob in chunks under the upload cap
-(nothing is held whole), then is checked through the solver's decompressor: decompressed
-size under its cap (bz2/gzip bombs), the header at once, and, for inputs up to
-`validate_max_bytes`, the whole file with the solver's parser."""
+(nothing is held whole), and each chunk is checked before it is stored (`UploadCheck`):
+decompressed under its cap (bz2/gzip bombs) and read by the solver's incremental BAL reader,
+which stores no values: the header and the problem size at once, then the whole body's
+layout (fields per line, integer indices, nothing past the declared end, text no longer
+than the header allows) and, for the first `validate_max_bytes` of text, its numbers. A
+bad body is refused at the chunk that shows it: nothing more is decompressed, parsed or
+stored, and the rest of the request is drained (bounded) so the client reads the answer."""
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Iterator
+from contextlib import asynccontextmanager, contextmanager
 from typing import Any
 
 from python_multipart.multipart import MultipartParser, parse_options_header
 from redis.asyncio import Redis as AsyncRedis
+from starlette.concurrency import run_in_threadpool
 
 from solver import BALFormatError
+from solver.bal import BALReader, Decompressor
 from worker.settings import Settings
-from worker.store import JobStore
 
 from .problems import Problem
 from .quotas import check_problem_size
 
 MAX_OPTIONS_BYTES = 64 * 1024
-HEADER_PROBE_BYTES = 4096
 DRAIN_LIMIT_BYTES = 64 * 1024 * 1024
 
 
-class UploadSink:
-    """Counts the upload and appends it to the input blob in chunks of the configured size."""
+class UploadCheck:
+    """The BAL check of an upload as it arrives, one stored chunk at a time (CPU work: call
+    it from a worker thread). Raises the 400/413 problem of the first defect."""
 
-    def __init__(self, aredis: AsyncRedis, key: str, settings: Settings) -> None:
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self.decompressor = Decompressor(settings.max_decompressed_bytes)
+        self.reader = BALReader(keep=False)
+        self.sized = False
+
+    def feed(self, data: bytes) -> None:
+        with _as_problem(self.settings.max_decompressed_bytes):
+            for piece in self.decompressor.feed(data):
+                self._read(piece)
+
+    def finish(self) -> dict[str, int]:
+        """The end of the upload: the last checks; returns the problem's size."""
+        with _as_problem(self.settings.max_decompressed_bytes):
+            for piece in self.decompressor.close():
+                self._read(piece)
+            self.reader.finish()
+        self._check_size()
+        ncam, npts, nobs = self.reader.header or (0, 0, 0)
+        return {"num_cameras": ncam, "num_points": npts, "num_observations": nobs}
+
+    def _read(self, piece: bytes) -> None:
+        if self.reader.convert and self.decompressor.total > self.settings.validate_max_bytes:
+            self.reader.stop_converting()
+        self.reader.feed(piece)
+        self._check_size()
+
+    def _check_size(self) -> None:
+        if not self.sized and self.reader.header is not None:
+            check_problem_size(*self.reader.header, self.settings)
+            self.sized = True
+
+
+class UploadSink:
+    """Counts the upload and appends it to the input blob in chunks of the configured size,
+    each checked first by `check` (if given)."""
+
+    def __init__(self, aredis: AsyncRedis, key: str, settings: Settings,
+                 check: UploadCheck | None = None) -> None:
         self.aredis, self.key = aredis, key
         self.limit = settings.max_upload_bytes
         self.chunk_bytes = settings.upload_chunk_bytes
+        self.check = check
         self.buffer = bytearray()
         self.total = 0
 
@@ -41,20 +86,32 @@ class UploadSink:
                           limit=self.limit)
         self.buffer += data
         while len(self.buffer) >= self.chunk_bytes:
-            await self.aredis.rpush(self.key, bytes(self.buffer[: self.chunk_bytes]))
+            await self._store(bytes(self.buffer[: self.chunk_bytes]))
             del self.buffer[: self.chunk_bytes]
 
     async def close(self) -> None:
         if self.buffer:
-            await self.aredis.rpush(self.key, bytes(self.buffer))
+            await self._store(bytes(self.buffer))
             self.buffer.clear()
+
+    async def inspect(self) -> dict[str, int]:
+        """After `close`: the check's verdict on the whole upload; the problem's size."""
+        if self.check is None:
+            raise RuntimeError("inspect() needs an UploadSink with a check")
+        return await run_in_threadpool(self.check.finish)
+
+    async def _store(self, chunk: bytes) -> None:
+        if self.check is not None:
+            await run_in_threadpool(self.check.feed, chunk)
+        await self.aredis.rpush(self.key, chunk)
 
 
 async def receive_raw(chunks: AsyncIterator[bytes], sink: UploadSink) -> None:
     """Store a raw body (application/octet-stream)."""
-    async for chunk in _capped(chunks, sink):
-        await sink.write(chunk)
-    await sink.close()
+    async with _drained_on_problem(chunks):
+        async for chunk in _capped(chunks, sink):
+            await sink.write(chunk)
+        await sink.close()
 
 
 async def receive_multipart(chunks: AsyncIterator[bytes], content_type: str,
@@ -67,20 +124,21 @@ async def receive_multipart(chunks: AsyncIterator[bytes], content_type: str,
                       slug="bad-multipart", title="Malformed multipart body")
     parts = _Parts()
     parser = MultipartParser(boundary, parts.callbacks())
-    try:
-        async for chunk in _capped(chunks, sink):
-            parser.write(chunk)
-            for piece in parts.take_file_data():
-                await sink.write(piece)
-        parser.finalize()
-    except Problem:
-        raise
-    except Exception as exc:
-        raise Problem(400, f"The multipart body is malformed: {exc}.", slug="bad-multipart",
-                      title="Malformed multipart body") from None
-    for piece in parts.take_file_data():
-        await sink.write(piece)
-    await sink.close()
+    async with _drained_on_problem(chunks):
+        try:
+            async for chunk in _capped(chunks, sink):
+                parser.write(chunk)
+                for piece in parts.take_file_data():
+                    await sink.write(piece)
+            parser.finalize()
+        except Problem:
+            raise
+        except Exception as exc:
+            raise Problem(400, f"The multipart body is malformed: {exc}.", slug="bad-multipart",
+                          title="Malformed multipart body") from None
+        for piece in parts.take_file_data():
+            await sink.write(piece)
+        await sink.close()
     if parts.file_parts == 0:
         raise Problem(400, "The multipart body has no `file` part; send the BAL file as "
                       "`file`.", slug="missing-file", title="No file")
@@ -91,19 +149,30 @@ async def receive_multipart(chunks: AsyncIterator[bytes], content_type: str,
 
 
 async def _capped(chunks: AsyncIterator[bytes], sink: UploadSink) -> AsyncIterator[bytes]:
-    """The body's chunks; past the cap, drain (bounded) and answer 413 with the body read,
-    so clients see the problem rather than a reset connection."""
+    """The body's chunks; 413 past the cap."""
     seen = 0
     async for chunk in chunks:
         seen += len(chunk)
         if seen > sink.limit:
-            async for rest in chunks:
-                seen += len(rest)
-                if seen > sink.limit + DRAIN_LIMIT_BYTES:
-                    break
             raise Problem(413, f"The upload is larger than the limit of {sink.limit} bytes.",
                           slug="upload-too-large", title="Upload too large", limit=sink.limit)
         yield chunk
+
+
+@asynccontextmanager
+async def _drained_on_problem(chunks: AsyncIterator[bytes]) -> AsyncIterator[None]:
+    """On a problem raised before the body is read (a cap, a bad BAL chunk), read on
+    (bounded, storing nothing) before answering, so clients see the problem rather than a
+    reset connection."""
+    try:
+        yield
+    except Problem:
+        drained = 0
+        async for rest in chunks:
+            drained += len(rest)
+            if drained > DRAIN_LIMIT_BYTES:
+                break
+        raise
 
 
 class _Parts:
@@ -156,55 +225,20 @@ class _Parts:
             self.options += data[start:end]
 
 
-def inspect_input(store: JobStore, job_id: str, settings: Settings) -> dict[str, int]:
-    """Check a stored upload; returns its problem size or raises a 400/413 problem."""
-    from solver import read_bal
-    from solver.bal import iter_decompressed, parse_header
-
-    cap = settings.max_decompressed_bytes
-    keep: list[bytes] | None = []
-    probe, header, total = b"", None, 0
+@contextmanager
+def _as_problem(cap: int) -> Iterator[None]:
+    """The solver's format errors as 400 problems, its size errors as 413."""
     try:
-        for piece in iter_decompressed(store.iter_input(job_id), cap):
-            total += len(piece)
-            if total > cap:
-                raise _too_large(cap)
-            if header is None:
-                probe += piece
-                if _has_first_line(probe) or len(probe) >= HEADER_PROBE_BYTES:
-                    header = parse_header(probe[:HEADER_PROBE_BYTES])
-                    check_problem_size(*header, settings)
-            if keep is not None:
-                keep.append(piece)
-                if total > settings.validate_max_bytes:
-                    keep = None
-        if header is None:
-            header = parse_header(probe)
-            check_problem_size(*header, settings)
-        if keep is not None:
-            problem = read_bal(b"".join(keep))
-            header = (len(problem.cameras), len(problem.points), len(problem.observations))
+        yield
     except BALFormatError as exc:
-        if _is_over_cap(exc):
-            raise _too_large(cap) from None
+        if exc.line == 0 and "exceeds the limit" in exc.reason:  # Decompressor's cap
+            raise Problem(413, f"The decompressed file is larger than the limit of {cap} "
+                          "bytes.", slug="decompressed-too-large",
+                          title="Decompressed file too large", limit=cap) from None
+        if "longer than its header allows" in exc.reason:  # solver.bal.text_budget
+            raise Problem(413, f"The decompressed file is too large: {exc}.",
+                          slug="decompressed-too-large",
+                          title="Decompressed file too large", line=exc.line) from None
         where = {"line": exc.line} if exc.line > 0 else {}
         raise Problem(400, f"The file is not a valid BAL problem: {exc}.", slug="bal-format",
                       title="Invalid BAL file", **where) from None
-    ncam, npts, nobs = header
-    return {"num_cameras": int(ncam), "num_points": int(npts), "num_observations": int(nobs)}
-
-
-def _has_first_line(probe: bytes) -> bool:
-    stripped = probe.lstrip()
-    return b"\n" in stripped
-
-
-def _is_over_cap(exc: BALFormatError) -> bool:
-    """The decompressor's own cap error (solver.bal.iter_decompressed)."""
-    return exc.line == 0 and "exceeds the limit" in exc.reason
-
-
-def _too_large(cap: int) -> Problem:
-    return Problem(413, f"The decompressed file is larger than the limit of {cap} bytes.",
-                   slug="decompressed-too-large", title="Decompressed file too large",
-                   limit=cap)

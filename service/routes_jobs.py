@@ -17,7 +17,7 @@ from . import quotas
 from .auth import CallerDep
 from .backend import Backend
 from .deps import BackendDep, StoreDep, require_job, require_job_async
-from .ingest import UploadSink, inspect_input, receive_multipart, receive_raw
+from .ingest import UploadCheck, UploadSink, receive_multipart, receive_raw
 from .option_parsing import parse_options, parse_options_json
 from .problems import Problem
 from .results import ResultFormat, result_response
@@ -35,14 +35,14 @@ MAX_WAIT_S = 30.0
              responses={202: {"description": "Accepted; poll the `self` link."}})
 async def submit(request: Request, backend: BackendDep, caller: CallerDep) -> JSONResponse:
     """Multipart (`file`, optional `options` JSON) or a raw body with options as query
-    parameters. The key's quotas are checked first; the body streams to storage; the
-    header is checked before acceptance."""
+    parameters. The key's quotas are checked first; the body is checked as it streams to
+    storage (ingest.UploadCheck), and refused at its first defect."""
     content_type = request.headers.get("content-type", "")
     media = content_type.split(";")[0].strip().lower()
     store, settings = backend.store, backend.settings
     job_id = store.new_id()
     await run_in_threadpool(quotas.admit, store, settings, caller.owner, job_id)
-    sink = UploadSink(backend.aredis, store.keys.input(job_id), settings)
+    sink = UploadSink(backend.aredis, store.keys.input(job_id), settings, UploadCheck(settings))
     try:
         if media == "multipart/form-data":
             if request.query_params:
@@ -60,7 +60,7 @@ async def submit(request: Request, backend: BackendDep, caller: CallerDep) -> JS
         if sink.total == 0:
             raise Problem(400, "The uploaded file is empty.", slug="empty-file",
                           title="Empty file")
-        problem = await run_in_threadpool(inspect_input, store, job_id, settings)
+        problem = await sink.inspect()
     except BaseException:
         await backend.aredis.delete(store.keys.input(job_id))
         await run_in_threadpool(quotas.release_slot, store, caller.owner, job_id)

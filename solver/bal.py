@@ -37,6 +37,7 @@ __all__ = [
     "BALFormatError",
     "BALProblem",
     "BALReader",
+    "Decompressor",
     "bal_bytes",
     "detect_compression",
     "iter_decompressed",
@@ -178,65 +179,84 @@ def iter_decompressed(
     guard against bz2/gzip bombs: no call ever produces more than a few MiB), and for corrupt
     or truncated compressed streams.
     """
-    stream = iter(chunks)
-    head = b""
-    for chunk in stream:
-        head += chunk
-        if len(head) >= 3:
-            break
-    kind = detect_compression(head)
-    rest = _prepend(head, stream)
-    produced = _plain(rest) if kind == "plain" else _inflate(rest, kind)
-    what = "input" if kind == "plain" else f"decompressed {kind} data"
-    total = 0
-    for out in produced:
-        total += len(out)
-        if max_decompressed_bytes is not None and total > max_decompressed_bytes:
-            raise BALFormatError(0, f"{what} exceeds the limit of {max_decompressed_bytes} bytes")
-        yield out
-
-
-def _prepend(head: bytes, stream: Iterator[bytes]) -> Iterator[bytes]:
-    if head:
-        yield head
-    yield from stream
-
-
-def _plain(chunks: Iterator[bytes]) -> Iterator[bytes]:
+    decompressor = Decompressor(max_decompressed_bytes)
     for chunk in chunks:
-        if chunk:
-            yield chunk
+        yield from decompressor.feed(chunk)
+    yield from decompressor.close()
 
 
-def _new_decompressor(kind: str) -> Any:
-    return bz2.BZ2Decompressor() if kind == "bz2" else zlib.decompressobj(16 + zlib.MAX_WBITS)
+class Decompressor:
+    """Push-style decompression for a stream that arrives in pieces (an upload): `feed` each
+    piece and iterate the text it releases, then `close`. The kind (bz2, gzip, plain) is
+    sniffed from the first 3 bytes; concatenated streams (multi-stream bz2, multi-member
+    gzip) are read through; no call produces more than _OUT_STEP bytes, and the output is
+    refused (BALFormatError(0, ...)) as soon as it passes `max_bytes`."""
 
+    def __init__(self, max_bytes: int | None) -> None:
+        self.max_bytes = max_bytes
+        self.kind: Literal["bz2", "gzip", "plain"] | None = None
+        self.total = 0  # bytes of text produced
+        self._head = b""
+        self._d: Any = None
+        self._fed = False  # whether the current compressed stream has had input
 
-def _inflate(chunks: Iterator[bytes], kind: str) -> Iterator[bytes]:
-    """Concatenated streams (multi-stream bz2, multi-member gzip), bounded output per call."""
-    d = _new_decompressor(kind)
-    fed = False
-    try:
-        for data in chunks:
-            more = True  # whether d may hold output or input not yet processed
+    def feed(self, data: bytes) -> Iterator[bytes]:
+        """The text that `data` releases (iterate it before the next feed)."""
+        if self.kind is None:
+            self._head += data
+            if len(self._head) < 3:
+                return
+            self.kind = detect_compression(self._head)
+            data, self._head = self._head, b""
+            if self.kind != "plain":
+                self._d = self._new()
+        yield from self._capped(self._inflate(data) if self._d is not None else [data])
+
+    def close(self) -> Iterator[bytes]:
+        """The end of the input: a stream shorter than 3 bytes is plain text; a compressed
+        stream must have reached its end-of-stream mark."""
+        if self.kind is None:
+            self.kind = "plain"
+            yield from self._capped([self._head])
+        if self._d is not None and self._fed and not self._d.eof:
+            raise BALFormatError(
+                0, f"truncated {self.kind} stream: it ends before its end-of-stream mark")
+
+    def _new(self) -> Any:
+        if self.kind == "bz2":
+            return bz2.BZ2Decompressor()
+        return zlib.decompressobj(16 + zlib.MAX_WBITS)
+
+    def _capped(self, pieces: Iterable[bytes]) -> Iterator[bytes]:
+        what = "input" if self.kind == "plain" else f"decompressed {self.kind} data"
+        for out in pieces:
+            if not out:
+                continue
+            self.total += len(out)
+            if self.max_bytes is not None and self.total > self.max_bytes:
+                raise BALFormatError(0, f"{what} exceeds the limit of {self.max_bytes} bytes")
+            yield out
+
+    def _inflate(self, data: bytes) -> Iterator[bytes]:
+        d = self._d
+        more = True  # whether d may hold output or input not yet processed
+        try:
             while True:
                 if d.eof:
                     data = d.unused_data + data
                     if not data:
                         break
-                    d, fed = _new_decompressor(kind), False
+                    d = self._d = self._new()
+                    self._fed = False
                 elif not (data or more):
                     break
-                fed = fed or bool(data)
+                self._fed = self._fed or bool(data)
                 out = d.decompress(data, _OUT_STEP)
                 data = getattr(d, "unconsumed_tail", b"")
                 more = len(out) == _OUT_STEP
-                if out:
-                    yield out
-    except (OSError, EOFError, zlib.error) as exc:
-        raise BALFormatError(0, f"corrupt {kind} stream: {exc}") from None
-    if fed and not d.eof:
-        raise BALFormatError(0, f"truncated {kind} stream: it ends before its end-of-stream mark")
+                yield out
+        except (OSError, EOFError, zlib.error) as exc:
+            raise BALFormatError(0, f"corrupt {self.kind} stream: {exc}") from None
 
 
 # ---------------------------------------------------------------- reading

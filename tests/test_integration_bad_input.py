@@ -38,9 +38,14 @@ BAD_RAW = {
     "index out of range": (replace_line(FIRST_OBSERVATION, "9 0 -3.8599e+02 3.8712e+02"),
                            400, f"line {FIRST_OBSERVATION + 1}"),
     "nan": (replace_line(last_value_line(), "nan"), 400, f"line {last_value_line() + 1}"),
-    "over the upload cap": (np.random.default_rng(1).bytes(5 * 1024 * 1024), 413, "limit"),
-    "bz2 bomb": (bz2.compress(b"1 1 1\n" + b" " * (40 * 1024 * 1024)), 413, "decompressed"),
-    "gzip bomb": (gzip.compress(b"1 1 1\n" + b"0" * (40 * 1024 * 1024)), 413, "decompressed"),
+    # valid BAL as far as it goes (700000 points declared), so only the cap refuses it
+    "over the upload cap": (b"1 700000 1\n0 0 1.0 2.0\n" + b"0.5\n" * 1_400_000, 413, "limit"),
+    # blank space past what 16 declared values may take
+    "bz2 bomb": (bz2.compress(b"1 1 1\n" + b" " * (40 * 1024 * 1024)), 413, "header allows"),
+    # blank space within what 3000013 declared values may take, past the decompressed cap
+    "gzip bomb": (gzip.compress(b"1 1000000 1\n0 0 1 2\n" + b"\n" * (40 * 1024 * 1024)),
+                  413, "decompressed"),
+    "one huge token": (gzip.compress(b"1 1 1\n" + b"0" * (40 * 1024 * 1024)), 400, "line 2"),
     "corrupt bz2": (DUBROVNIK.read_bytes()[:-40], 400, "bz2"),
 }
 

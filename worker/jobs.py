@@ -108,7 +108,7 @@ class JobRun:
 
         record = self.store.get_job(self.job_id) or {}
         options = SolverOptions(**(record.get("options") or {}))
-        problem = read_bal(self.store.input_bytes(self.job_id),
+        problem = read_bal(self.store.iter_input(self.job_id),
                            max_decompressed_bytes=self.settings.max_decompressed_bytes)
         options, resume_from, resume_precision = self._resume(problem, options)
         options = within_budget(options, self.settings.job_timeout_s - self._elapsed())
