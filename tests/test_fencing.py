@@ -80,17 +80,19 @@ def test_a_run_that_lost_its_job_stops_at_its_next_write(fake_stack):
     job_id = submit_fake(fake_stack, DUBROVNIK.read_bytes(), **fixed_iterations(10))
     run = JobRun(store, settings, job_id, "stopped-worker")
     owned_write = store.owned_write
-    seen: list[int] = []
+    requeued: list[bool] = []
 
-    def requeue_at_iteration_3(jid, attempt, commands):
+    def requeue_after_iteration_3(jid, attempt, commands):
+        """The write, then (once its progress says iteration 3) the watchdog's re-queue;
+        the heartbeat thread writes through here too."""
         replies = owned_write(jid, attempt, commands)
-        seen.append(run.iterations)
-        if run.iterations == 3:
+        if not requeued and (store.get_job(jid)["progress"] or {}).get("iteration") == 3:
+            requeued.append(True)
             store.redis.delete(store.keys.heartbeat(job_id))
             assert reap_lost_jobs(store, queue, settings) == [(job_id, "queued")]
         return replies
 
-    store.owned_write = requeue_at_iteration_3
+    store.owned_write = requeue_after_iteration_3
     assert run.run() == "superseded"
     events = store.raw_events(job_id)
     assert [e.get("iteration", e["type"]) for e in events] == [0, 1, 2, 3, "restart"]
@@ -101,7 +103,7 @@ def test_a_run_that_lost_its_job_stops_at_its_next_write(fake_stack):
     assert not store.heartbeat_alive(job_id)
     assert store.load_result(job_id) is None
     assert store.stats() == {}
-    assert max(seen) == 3
+    assert requeued == [True]
 
 
 # -- end to end: SIGSTOP a real worker past its heartbeat, SIGCONT it after the re-queue -----
