@@ -28,7 +28,8 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     FAISCEAU_HOST=0.0.0.0 \
-    FAISCEAU_PORT=8000
+    FAISCEAU_PORT=8000 \
+    NUMBA_CACHE_DIR=/opt/faisceau/numba-cache
 # Debian's PoCL: an OpenCL CPU device whose LLVM knows newer CPUs than the wheel's PoCL.
 RUN apt-get update \
     && apt-get install -y --no-install-recommends libcholmod3 libopenblas0-pthread \
@@ -37,6 +38,9 @@ RUN apt-get update \
     && rm -rf /var/lib/apt/lists/*
 RUN --mount=type=bind,from=builder,source=/wheels,target=/wheels \
     pip install --no-index --find-links=/wheels "faisceau${EXTRAS:+[$EXTRAS]}"
+# The CPU kernels compiled into the image: containers start without compiling (numba
+# recompiles by itself where the host's CPU differs from the build's).
+RUN python -m solver kernels && chmod -R a+rwX /opt/faisceau/numba-cache
 RUN groupadd --gid 10001 faisceau \
     && useradd --create-home --uid 10001 --gid 10001 --shell /usr/sbin/nologin faisceau
 USER 10001:10001

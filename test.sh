@@ -5,4 +5,7 @@ set -euo pipefail
 cd "$(dirname "$0")"
 . scripts/bootstrap.sh
 .venv/bin/ruff check .
+# Fill numba's cache once, so the many worker processes the tests start load the kernels
+# rather than each compiling them.
+.venv/bin/python -m solver kernels
 exec .venv/bin/python -m pytest -q -p no:cacheprovider "$@"

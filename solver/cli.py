@@ -110,6 +110,16 @@ def _info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _kernels(args: argparse.Namespace) -> int:
+    """Load the compiled CPU kernels into numba's disk cache, compiling what is missing."""
+    load = load_kernels()
+    if load is None:
+        print("numba is not installed: the CPU runs the numpy kernels (pip install numba)")
+        return 0
+    print(load.describe())
+    return 0
+
+
 def _devices(args: argparse.Namespace) -> int:
     from .backends.opencl import devices, unusable_devices
 
@@ -143,6 +153,10 @@ def build_parser() -> argparse.ArgumentParser:
     p_info.add_argument("file")
     p_info.add_argument("--json", action="store_true")
     p_info.set_defaults(run=_info)
+    p_kernels = sub.add_parser(
+        "kernels", help="compile the CPU kernels into numba's cache now (an image build, "
+        "a CI step), so that no solve or worker start pays for it")
+    p_kernels.set_defaults(run=_kernels)
     p_devices = sub.add_parser("devices", help="OpenCL platforms and devices (for --device)")
     p_devices.add_argument("--json", action="store_true")
     p_devices.set_defaults(run=_devices)
