@@ -8,36 +8,38 @@ solver factors (the dense lower triangle, or CHOLMOD's values array); the implic
 S x = U x - Zc (Zp x) in one pass over the points; back-substitution; the Schur-Jacobi
 blocks and their inverses.
 
-Work is cut into `parts` (ranges of points, cameras or block rows of about equal cost), run
-by `prange`. Writes are race-free: a part owns its points' rows, its cameras' blocks or its
-block rows of S, and sums over cameras made from points (the right-hand side, Zc y) go into
-one partial array per part, added at the end in part order, so results do not depend on
-scheduling. Arrays: jc nobs x 2 x 9, jp nobs x 2 x 3, r nobs x 2 in the Jacobian's order;
-zt nobs x 3 x 9 in point-major order (`order[k]` is the Jacobian row of point-major
-position k, `cam[k]`, `pt[k]` its camera and point); u cameras x 9 x 9. Per-point and
-per-camera sums accumulate in float64 whatever the storage type.
+Work is cut into `parts` (ranges of points, cameras or block rows of about equal cost); a
+kernel call does parts first..last-1 and releases the GIL, so the caller runs the parts on
+threads (`solver.parallel.run_parts`, which lets the free threads take a late one's parts:
+numba's own `prange` waits for every thread, and on a busy 2-core machine that made steps
+several times slower than numpy's). Writes are race-free: a part owns its points' rows, its
+cameras' blocks or its block rows of S, and sums over cameras made from points (the
+right-hand side, S x, Zc y) go into one partial array per part, added at the end in part
+order, so results do not depend on scheduling. Arrays: jc nobs x 2 x 9, jp nobs x 2 x 3,
+r nobs x 2 in the Jacobian's order; zt nobs x 3 x 9 in point-major order (`order[k]` is
+the Jacobian row of point-major position k, `cam[k]`, `pt[k]` its camera and point);
+u cameras x 9 x 9. Per-point and per-camera sums accumulate in float64 whatever the
+storage type.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 _JIT = {"cache": True, "fastmath": False, "error_model": "numpy", "nogil": True}
 
 
-@njit(parallel=True, **_JIT)
+@njit(**_JIT)
 def eliminate_points(jc, jp, r, point_d2, order, point_ptr, cam, parts, zt, linv, sgp,
-                     rhs_parts):
+                     rhs_parts, first, last):
     """Per point: L^-1 (into linv, rounded to its type), L^-1 g_p (sgp), Zt (zt, formed
     from the rounded L^-1) and the point's terms of -g_c + W V^-1 g_p, summed per camera
     into rhs_parts[part] (float64). Returns how many V_p are not positive definite."""
-    nparts = len(parts) - 1
-    bad = np.zeros(nparts, np.int64)
-    for q in prange(nparts):
+    nbad = 0
+    for q in range(first, last):
         rhs = rhs_parts[q]
         rhs[:, :] = 0.0
-        nbad = 0
         for p in range(parts[q], parts[q + 1]):
             s, e = point_ptr[p], point_ptr[p + 1]
             v00 = v10 = v11 = v20 = v21 = v22 = 0.0
@@ -123,15 +125,14 @@ def eliminate_points(jc, jp, r, point_d2, order, point_ptr, cam, parts, zt, linv
                     z[1, j] = a10 * c0 + a11 * c1
                     z[2, j] = a20 * c0 + a21 * c1
                     rhs[c, j] += c0 * y0 + c1 * y1
-        bad[q] = nbad
-    return bad.sum()
+    return nbad
 
 
-@njit(parallel=True, **_JIT)
-def camera_hessian(jc, camera_obs, camera_ptr, camera_d2, parts, u):
+@njit(**_JIT)
+def camera_hessian(jc, camera_obs, camera_ptr, camera_d2, parts, u, first, last):
     """u[c] = sum over camera c's observations of Jc^T Jc, plus D_c^2 on its diagonal
     (float64); camera_obs lists Jacobian rows camera by camera."""
-    for q in prange(len(parts) - 1):
+    for q in range(first, last):
         for c in range(parts[q], parts[q + 1]):
             uc = u[c]
             uc[:, :] = 0.0
@@ -216,105 +217,106 @@ def camera_hessian(jc, camera_obs, camera_ptr, camera_d2, parts, u):
 
 
 @njit(inline="always", **_JIT)
-def _subtract_product(zt, x, y, out, off, stride):
-    """out[off + a*stride + b] -= sum_m zt[x, m, a] zt[y, m, b] (a 9x9 block).
-
-    On views indexed by constants (no negative-index checks); scalar code: numba leaves
-    LLVM's SLP vectorizer off, and a runtime-length loop over b that the loop vectorizer
-    takes measured no faster."""
-    za = zt[x]
-    zb = zt[y]
-    b00 = np.float64(zb[0, 0])
-    b01 = np.float64(zb[0, 1])
-    b02 = np.float64(zb[0, 2])
-    b03 = np.float64(zb[0, 3])
-    b04 = np.float64(zb[0, 4])
-    b05 = np.float64(zb[0, 5])
-    b06 = np.float64(zb[0, 6])
-    b07 = np.float64(zb[0, 7])
-    b08 = np.float64(zb[0, 8])
-    b10 = np.float64(zb[1, 0])
-    b11 = np.float64(zb[1, 1])
-    b12 = np.float64(zb[1, 2])
-    b13 = np.float64(zb[1, 3])
-    b14 = np.float64(zb[1, 4])
-    b15 = np.float64(zb[1, 5])
-    b16 = np.float64(zb[1, 6])
-    b17 = np.float64(zb[1, 7])
-    b18 = np.float64(zb[1, 8])
-    b20 = np.float64(zb[2, 0])
-    b21 = np.float64(zb[2, 1])
-    b22 = np.float64(zb[2, 2])
-    b23 = np.float64(zb[2, 3])
-    b24 = np.float64(zb[2, 4])
-    b25 = np.float64(zb[2, 5])
-    b26 = np.float64(zb[2, 6])
-    b27 = np.float64(zb[2, 7])
-    b28 = np.float64(zb[2, 8])
-    for a in range(9):
-        s0 = np.float64(za[0, a])
-        s1 = np.float64(za[1, a])
-        s2 = np.float64(za[2, a])
-        row = out[off + a * stride:off + a * stride + 9]
-        row[0] -= s0 * b00 + s1 * b10 + s2 * b20
-        row[1] -= s0 * b01 + s1 * b11 + s2 * b21
-        row[2] -= s0 * b02 + s1 * b12 + s2 * b22
-        row[3] -= s0 * b03 + s1 * b13 + s2 * b23
-        row[4] -= s0 * b04 + s1 * b14 + s2 * b24
-        row[5] -= s0 * b05 + s1 * b15 + s2 * b25
-        row[6] -= s0 * b06 + s1 * b16 + s2 * b26
-        row[7] -= s0 * b07 + s1 * b17 + s2 * b27
-        row[8] -= s0 * b08 + s1 * b18 + s2 * b28
+def _target_sum(zt, pair_a, pair_b, start, end, left, right, tile):
+    """tile = sum over pairs e in start..end-1 of Zt_{pair_a[e]}^T Zt_{pair_b[e]} (9x9,
+    float64): the pairs' blocks gathered into left and right (3 rows each), one BLAS
+    product. numba leaves LLVM's SLP vectorizer off and strict floating point keeps its
+    loop vectorizer from sums, so scalar 9x9 block products ran at ~1 GFLOP/s; BLAS does the
+    arithmetic here, the kernel only the gathers."""
+    n = 0
+    for e in range(start, end):
+        za = zt[pair_a[e]]
+        zb = zt[pair_b[e]]
+        for m in range(3):
+            la = left[n + m]
+            rb = right[n + m]
+            for c in range(9):
+                la[c] = za[m, c]
+                rb[c] = zb[m, c]
+        n += 3
+    if n == 0:
+        tile[:, :] = 0.0
+    else:
+        np.dot(left[:n].T, right[:n], tile)
 
 
-@njit(parallel=True, **_JIT)
-def assemble_schur(zt, u, camera_ptr, camera_major, point_ptr, cam, pt, row_parts, row_ptr,
-                   row_cols, row_offset, row_stride, lookup, dense_n, out):
+@njit(**_JIT)
+def assemble_schur(zt, u, row_parts, row_ptr, row_cols, pair_ptr, pair_a, pair_b,
+                   row_offset, row_stride, lefts, rights, tiles, dense_n, out, first, last):
     """Write S's lower block triangle into the flat float64 array `out`, block row by block
-    row: block (i, j) = [i == j] u[i] - sum over pairs (a, b) of observations of one point
-    with camera[a] = i, camera[b] = j <= i of Zt_a^T Zt_b.
+    row: block t = (i, row_cols[t]) of row i is [diagonal] u[i] - sum over its observation
+    pairs e in pair_ptr[t]..pair_ptr[t+1] of Zt_{pair_a[e]}^T Zt_{pair_b[e]}.
 
     dense_n > 0: `out` is a C-ordered dense_n x dense_n array (entry (r, c) of block (i, j)
     at (9i + r) dense_n + 9j + c); row i's blocks, every j <= i, are cleared first. Else
-    `out` is the values array of S's CSC lower half: row i's stored blocks are the row CSR
-    entries t in row_ptr[i]..row_ptr[i+1] (column row_cols[t]), entry (r, c) at
-    row_offset[t] + r + c row_stride[t]; lookup[part] maps a column to its entry.
-    camera_major lists point-major positions camera by camera.
+    `out` is the values array of S's CSC lower half, entry (r, c) of block t at
+    row_offset[t] + r + c row_stride[t]. lefts, rights, tiles: each part's buffers.
     """
-    for q in prange(len(row_parts) - 1):
-        look = lookup[q]
+    for q in range(first, last):
+        left, right, tile = lefts[q], rights[q], tiles[q]
         for i in range(row_parts[q], row_parts[q + 1]):
             if dense_n > 0:
                 for r in range(9):
-                    base = (9 * i + r) * dense_n
-                    for col in range(9 * i):
-                        out[base + col] = 0.0
-                    for c in range(9):
-                        out[base + 9 * i + c] = u[i, r, c]
-            else:
-                for t in range(row_ptr[i], row_ptr[i + 1]):
-                    look[row_cols[t]] = t
+                    out[(9 * i + r) * dense_n:(9 * i + r) * dense_n + 9 * i] = 0.0
+            for t in range(row_ptr[i], row_ptr[i + 1]):
+                j = row_cols[t]
+                _target_sum(zt, pair_a, pair_b, pair_ptr[t], pair_ptr[t + 1], left, right,
+                            tile)
+                if i == j:
+                    for r in range(9):
+                        for c in range(9):
+                            tile[r, c] = u[i, r, c] - tile[r, c]
+                else:
+                    for r in range(9):
+                        for c in range(9):
+                            tile[r, c] = -tile[r, c]
+                if dense_n > 0:
+                    off = 9 * i * dense_n + 9 * j
+                    for r in range(9):
+                        for c in range(9):
+                            out[off + r * dense_n + c] = tile[r, c]
+                else:
                     off, st = row_offset[t], row_stride[t]
                     for c in range(9):
                         for r in range(9):
-                            out[off + c * st + r] = 0.0
-                t = look[i]
-                off, st = row_offset[t], row_stride[t]
-                for c in range(9):
-                    for r in range(9):
-                        out[off + c * st + r] = u[i, r, c]
+                            out[off + c * st + r] = tile[r, c]
+
+
+@njit(**_JIT)
+def target_pairs(camera_ptr, camera_major, point_ptr, cam, pt, row_ptr, row_cols, diagonal):
+    """(pair_ptr, pair_a, pair_b): the observation pairs (a, b) of one point with
+    camera[a] = i, camera[b] = j <= i grouped by block (i, j), in the order of the row
+    pattern (row_ptr, row_cols); with `diagonal`, only those of blocks (i, i), by camera."""
+    num_cameras = len(camera_ptr) - 1
+    targets = num_cameras if diagonal else len(row_cols)
+    look = np.zeros(num_cameras, np.int64)
+    ptr = np.zeros(targets + 1, np.int64)
+    for sweep in range(2):
+        if sweep == 1:
+            for t in range(targets):
+                ptr[t + 1] += ptr[t]
+            fill = ptr[:-1].copy()
+            pair_a = np.empty(ptr[-1], np.int32)
+            pair_b = np.empty(ptr[-1], np.int32)
+        for i in range(num_cameras):
+            if not diagonal:
+                for t in range(row_ptr[i], row_ptr[i + 1]):
+                    look[row_cols[t]] = t
             for t in range(camera_ptr[i], camera_ptr[i + 1]):
                 ka = camera_major[t]
                 p = pt[ka]
                 for kb in range(point_ptr[p], point_ptr[p + 1]):
                     j = cam[kb]
-                    if j > i:
+                    if j > i or (diagonal and j != i):
                         continue
-                    if dense_n > 0:
-                        _subtract_product(zt, ka, kb, out, 9 * i * dense_n + 9 * j, dense_n)
+                    target = i if diagonal else look[j]
+                    if sweep == 0:
+                        ptr[target + 1] += 1
                     else:
-                        e = look[j]
-                        _subtract_product(zt, kb, ka, out, row_offset[e], row_stride[e])
+                        pair_a[fill[target]] = ka
+                        pair_b[fill[target]] = kb
+                        fill[target] += 1
+    return ptr, pair_a, pair_b
 
 
 @njit(**_JIT)
@@ -358,12 +360,11 @@ def row_pattern(camera_ptr, camera_major, point_ptr, cam, pt, num_cameras):
     return row_ptr, cols, work
 
 
-@njit(parallel=True, **_JIT)
-def schur_product(zt, u, x, point_ptr, cam, parts, partial, out):
-    """out = U x - sum_p sum_{k of p} Zt_k^T (sum_{k' of p} Zt_k' x[camera k']): S x in one
-    pass over the points, the camera sums per part into partial[part] (float64)."""
-    nparts = len(parts) - 1
-    for q in prange(nparts):
+@njit(**_JIT)
+def schur_product_terms(zt, x, point_ptr, cam, parts, partial, first, last):
+    """partial[part] = sum over the part's points p and their observations k of
+    Zt_k^T (sum_{k' of p} Zt_k' x[camera k']): the Zc (Zp x) half of S x, per camera."""
+    for q in range(first, last):
         acc = partial[q]
         acc[:, :] = 0.0
         for p in range(parts[q], parts[q + 1]):
@@ -380,20 +381,46 @@ def schur_product(zt, u, x, point_ptr, cam, parts, partial, out):
                 c = cam[k]
                 for j in range(9):
                     acc[c, j] += zt[k, 0, j] * y0 + zt[k, 1, j] * y1 + zt[k, 2, j] * y2
-    for c in prange(u.shape[0]):
+
+
+@njit(**_JIT)
+def camera_sum_terms(zt, y, point_ptr, cam, parts, partial, first, last):
+    """partial[part] = sum over the part's points' observations k of Zt_k^T y[point k]."""
+    for q in range(first, last):
+        acc = partial[q]
+        acc[:, :] = 0.0
+        for p in range(parts[q], parts[q + 1]):
+            y0 = np.float64(y[3 * p])
+            y1 = np.float64(y[3 * p + 1])
+            y2 = np.float64(y[3 * p + 2])
+            for k in range(point_ptr[p], point_ptr[p + 1]):
+                c = cam[k]
+                for j in range(9):
+                    acc[c, j] += zt[k, 0, j] * y0 + zt[k, 1, j] * y1 + zt[k, 2, j] * y2
+
+
+@njit(**_JIT)
+def combine_parts(partial, u, x, out):
+    """out[c] = u[c] x[c] - sum of partial[:, c] (S x), or with an empty u the sum alone
+    (Zc y); the parts are added in order."""
+    nparts = partial.shape[0]
+    for c in range(partial.shape[1]):
         for i in range(9):
             v = 0.0
-            for j in range(9):
-                v += u[c, i, j] * x[9 * c + j]
             for q in range(nparts):
-                v -= partial[q, c, i]
+                v += partial[q, c, i]
+            if u.shape[0] > 0:
+                w = 0.0
+                for j in range(9):
+                    w += u[c, i, j] * x[9 * c + j]
+                v = w - v
             out[9 * c + i] = v
 
 
-@njit(parallel=True, **_JIT)
-def point_sums(zt, x, point_ptr, cam, out):
+@njit(**_JIT)
+def point_sums(zt, x, point_ptr, cam, parts, out, first, last):
     """out[p] = sum over point p's observations of Zt_k x[camera k] (Zp x)."""
-    for p in prange(len(point_ptr) - 1):
+    for p in range(parts[first], parts[last]):
         y0 = y1 = y2 = 0.0
         for k in range(point_ptr[p], point_ptr[p + 1]):
             b = 9 * cam[k]
@@ -407,33 +434,10 @@ def point_sums(zt, x, point_ptr, cam, out):
         out[p, 2] = y2
 
 
-@njit(parallel=True, **_JIT)
-def camera_sums(zt, y, point_ptr, cam, parts, partial, out):
-    """out[c] = sum over camera c's observations k of Zt_k^T y[point k] (Zc y)."""
-    nparts = len(parts) - 1
-    for q in prange(nparts):
-        acc = partial[q]
-        acc[:, :] = 0.0
-        for p in range(parts[q], parts[q + 1]):
-            y0 = np.float64(y[3 * p])
-            y1 = np.float64(y[3 * p + 1])
-            y2 = np.float64(y[3 * p + 2])
-            for k in range(point_ptr[p], point_ptr[p + 1]):
-                c = cam[k]
-                for j in range(9):
-                    acc[c, j] += zt[k, 0, j] * y0 + zt[k, 1, j] * y1 + zt[k, 2, j] * y2
-    for c in prange(out.shape[0]):
-        for i in range(9):
-            v = 0.0
-            for q in range(nparts):
-                v += partial[q, c, i]
-            out[c, i] = v
-
-
-@njit(parallel=True, **_JIT)
-def back_substitute(zt, x, linv, sgp, point_ptr, cam, out):
+@njit(**_JIT)
+def back_substitute(zt, x, linv, sgp, point_ptr, cam, parts, out, first, last):
     """out[p] = -L_p^-T (sum_k Zt_k x[camera k] + L_p^-1 g_p): d_p = V^-1 (-g_p - W^T x)."""
-    for p in prange(len(point_ptr) - 1):
+    for p in range(parts[first], parts[last]):
         y0 = np.float64(sgp[p, 0])
         y1 = np.float64(sgp[p, 1])
         y2 = np.float64(sgp[p, 2])
@@ -450,33 +454,27 @@ def back_substitute(zt, x, linv, sgp, point_ptr, cam, out):
         out[p, 2] = -(lp[2, 2] * y2)
 
 
-@njit(parallel=True, **_JIT)
-def schur_jacobi(zt, u, camera_ptr, camera_major, point_ptr, cam, pt, parts, blocks, work,
-                 inverse):
-    """The diagonal blocks of S (blocks, float64: u[c] - sum over pairs of observations of
-    one point both by camera c of Zt_a^T Zt_b) and their inverses (inverse, by Cholesky in
-    `work`). Returns how many blocks are not positive definite (their inverses are then
-    not finite)."""
-    nparts = len(parts) - 1
-    bad = np.zeros(nparts, np.int64)
-    flat = blocks.reshape(-1)
-    for q in prange(nparts):
-        nbad = 0
+@njit(**_JIT)
+def schur_jacobi(zt, u, parts, pair_ptr, pair_a, pair_b, lefts, rights, blocks, work,
+                 inverse, first, last):
+    """The diagonal blocks of S (blocks, float64: u[c] minus the sum over camera c's
+    diagonal pairs, `target_pairs` with diagonal, of Zt_a^T Zt_b) and their inverses
+    (inverse, by Cholesky in `work`). Returns how many blocks are not positive definite
+    (their inverses are then not finite)."""
+    nbad = 0
+    for q in range(first, last):
+        left, right = lefts[q], rights[q]
         for c in range(parts[q], parts[q + 1]):
             m = blocks[c]
-            m[:, :] = u[c]
-            for t in range(camera_ptr[c], camera_ptr[c + 1]):
-                ka = camera_major[t]
-                p = pt[ka]
-                for kb in range(point_ptr[p], point_ptr[p + 1]):
-                    if cam[kb] == c:
-                        _subtract_product(zt, ka, kb, flat, 81 * c, 9)
+            _target_sum(zt, pair_a, pair_b, pair_ptr[c], pair_ptr[c + 1], left, right, m)
+            for r in range(9):
+                for k in range(9):
+                    m[r, k] = u[c, r, k] - m[r, k]
             w = work[c]
             w[:, :] = m
             if not _cholesky_inverse(w, inverse[c]):
                 nbad += 1
-        bad[q] = nbad
-    return bad.sum()
+    return nbad
 
 
 @njit(**_JIT)

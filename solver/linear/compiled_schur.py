@@ -10,18 +10,19 @@ and `CompiledSchurOperator` have the interface of `schur.SchurStep` and
 
 from __future__ import annotations
 
+from functools import cached_property
 from types import SimpleNamespace
 
 import numpy as np
 
 from ..backends import numba_schur as kernels
 from ..jacobian import CAMERA_SIZE, POINT_SIZE, BAJacobian
-from ..parallel import balanced_ranges
+from ..parallel import balanced_ranges, run_parts
+from .blas import single_threaded_blas
 from .schur import SchurStructure
 
-# Parts per thread: more parts than threads let prange's threads share a late one's work
-# only through scheduling; equal-cost parts, one per thread, measured as fast.
-PARTS_PER_THREAD = 1
+# Parts per thread: a thread that runs late leaves its parts to the others.
+PARTS_PER_THREAD = 4
 
 
 def _bounds(indptr: np.ndarray, parts: int) -> np.ndarray:
@@ -51,7 +52,8 @@ class CompiledSchurLayout:
         self.pt = st.sorted_point.astype(np.int64)
         self.camera_major = st.camera_major.astype(np.int64)
         self.camera_obs = st.camera_observations.astype(np.int64)
-        parts = max(1, st.threads * PARTS_PER_THREAD)
+        self.threads = st.threads
+        parts = 1 if st.threads == 1 else st.threads * PARTS_PER_THREAD
         self.parts = parts
         self.point_parts = _bounds(self.point_ptr, parts)
         self.camera_parts = _bounds(self.camera_ptr, parts)
@@ -60,6 +62,7 @@ class CompiledSchurLayout:
             self.num_cameras)
         self.row_parts = _bounds(np.r_[0, np.cumsum(work)], parts)
         self.row_ptr, self.row_cols = row_ptr, row_cols
+        self.pattern_built = pattern
         if pattern:
             self._set_pattern()
         self._buffers: dict[tuple[str, np.dtype], np.ndarray] = {}
@@ -79,7 +82,26 @@ class CompiledSchurLayout:
         self.row_offset = (CAMERA_SIZE * CAMERA_SIZE * first[cols]
                            + CAMERA_SIZE * rank).astype(np.int64)
         self.row_stride = (CAMERA_SIZE * per_col[cols]).astype(np.int64)
-        self.lookup = np.zeros((self.parts, nc), np.int64)
+
+    @cached_property
+    def pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(pair_ptr, pair_a, pair_b): observation pairs by block of S's lower triangle, in
+        the row pattern's order (`numba_schur.target_pairs`); built on first use."""
+        return kernels.target_pairs(self.camera_ptr, self.camera_major, self.point_ptr,
+                                    self.cam, self.pt, self.row_ptr, self.row_cols, False)
+
+    @cached_property
+    def diagonal_pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The pairs of the diagonal blocks, by camera (the Schur-Jacobi blocks)."""
+        return kernels.target_pairs(self.camera_ptr, self.camera_major, self.point_ptr,
+                                    self.cam, self.pt, self.row_ptr, self.row_cols, True)
+
+    def gather_buffers(self, pair_ptr: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Each part's (left, right, tile) buffers for `numba_schur._target_sum`."""
+        rows = POINT_SIZE * max(int(np.diff(pair_ptr).max(initial=0)), 1)
+        shape = (self.parts, rows, CAMERA_SIZE)
+        return (self.buffer("left", shape, np.float64), self.buffer("right", shape, np.float64),
+                self.buffer("tile", (self.parts, CAMERA_SIZE, CAMERA_SIZE), np.float64))
 
     def pattern(self) -> SimpleNamespace:
         """The block pattern as `cholmod.block_pattern` reads it from a structure."""
@@ -94,9 +116,17 @@ class CompiledSchurLayout:
             buf = self._buffers[key] = np.empty(shape, dtype)
         return buf
 
+    def run(self, kernel, bounds: np.ndarray, *args: object) -> list:
+        """kernel(*args, q, q + 1) for each part q of `bounds`, on the layout's threads."""
+        count = len(bounds) - 1
+        if self.threads == 1 or count == 1:
+            return [kernel(*args, 0, count)]
+        return run_parts(lambda _, q: kernel(*args, q, q + 1), range(count), self.threads)
+
     def partial(self) -> np.ndarray:
-        """Per-part float64 camera sums (parts x cameras x 9)."""
-        return self.buffer("partial", (self.parts, self.num_cameras, CAMERA_SIZE), np.float64)
+        """Per-point-part float64 camera sums (point parts x cameras x 9)."""
+        return self.buffer("partial", (len(self.point_parts) - 1, self.num_cameras,
+                                       CAMERA_SIZE), np.float64)
 
 
 class CompiledSchurStep:
@@ -120,10 +150,10 @@ class CompiledSchurStep:
         self.scaled_gp = np.empty((npt, POINT_SIZE), dtype)
         r2 = np.asarray(residual, dtype=jacobian.dtype).reshape(-1, 2)
         rhs_parts = lay.partial()
-        self.num_bad_points = int(kernels.eliminate_points(
-            jacobian.camera_blocks, jacobian.point_blocks, r2, point_d2, lay.order,
-            lay.point_ptr, lay.cam, lay.point_parts, self.zt, self.point_inverse,
-            self.scaled_gp, rhs_parts))
+        self.num_bad_points = int(sum(lay.run(
+            kernels.eliminate_points, lay.point_parts, jacobian.camera_blocks,
+            jacobian.point_blocks, r2, point_d2, lay.order, lay.point_ptr, lay.cam,
+            lay.point_parts, self.zt, self.point_inverse, self.scaled_gp, rhs_parts)))
         self.points_ok = self.num_bad_points == 0
         self.rhs = rhs_parts.sum(axis=0).ravel().astype(dtype, copy=False)
         self._hessian: np.ndarray | None = None
@@ -134,19 +164,21 @@ class CompiledSchurStep:
             lay = self.layout
             self._hessian = lay.buffer("u", (lay.num_cameras, CAMERA_SIZE, CAMERA_SIZE),
                                        np.float64)
-            kernels.camera_hessian(self.jacobian.camera_blocks, lay.camera_obs,
-                                   lay.camera_ptr, self.camera_d2, lay.camera_parts,
-                                   self._hessian)
+            lay.run(kernels.camera_hessian, lay.camera_parts, self.jacobian.camera_blocks,
+                    lay.camera_obs, lay.camera_ptr, self.camera_d2, lay.camera_parts,
+                    self._hessian)
         return self._hessian
 
     def _assemble(self, out: np.ndarray, dense_n: int) -> None:
         lay = self.layout
+        pair_ptr, pair_a, pair_b = lay.pairs
+        left, right, tile = lay.gather_buffers(pair_ptr)
         dummy = np.zeros(1, np.int64)
-        kernels.assemble_schur(
-            self.zt, self.camera_hessian(), lay.camera_ptr, lay.camera_major, lay.point_ptr,
-            lay.cam, lay.pt, lay.row_parts, lay.row_ptr, lay.row_cols,
-            getattr(lay, "row_offset", dummy), getattr(lay, "row_stride", dummy),
-            getattr(lay, "lookup", np.zeros((lay.parts, 1), np.int64)), dense_n, out)
+        with single_threaded_blas():  # one 9x9 product per block, from several threads
+            lay.run(kernels.assemble_schur, lay.row_parts, self.zt, self.camera_hessian(),
+                    lay.row_parts, lay.row_ptr, lay.row_cols, pair_ptr, pair_a, pair_b,
+                    getattr(lay, "row_offset", dummy), getattr(lay, "row_stride", dummy),
+                    left, right, tile, dense_n, out)
 
     def write_dense(self, dense: np.ndarray) -> None:
         """Write S's lower block triangle into the C-ordered float64 9n x 9n `dense` (the
@@ -170,10 +202,9 @@ class CompiledSchurStep:
         x = np.ascontiguousarray(camera_step, dtype=self.dtype).ravel()
         full = np.empty(len(x) + POINT_SIZE * lay.num_points, self.dtype)
         full[:len(x)] = x
-        kernels.back_substitute(self.zt, x, self.point_inverse,
-                                np.ascontiguousarray(self.scaled_gp, self.dtype),
-                                lay.point_ptr, lay.cam,
-                                full[len(x):].reshape(-1, POINT_SIZE))
+        lay.run(kernels.back_substitute, lay.point_parts, self.zt, x, self.point_inverse,
+                np.ascontiguousarray(self.scaled_gp, self.dtype), lay.point_ptr, lay.cam,
+                lay.point_parts, full[len(x):].reshape(-1, POINT_SIZE))
         return full
 
 
@@ -191,25 +222,31 @@ class CompiledSchurOperator:
         lay = self.layout
         x = np.ascontiguousarray(x, self.dtype)
         out = np.empty(CAMERA_SIZE * lay.num_cameras, self.dtype)
-        kernels.schur_product(self.step.zt, self.hessian, x, lay.point_ptr, lay.cam,
-                              lay.point_parts, lay.partial(), out)
+        partial = lay.partial()
+        lay.run(kernels.schur_product_terms, lay.point_parts, self.step.zt, x,
+                lay.point_ptr, lay.cam, lay.point_parts, partial)
+        kernels.combine_parts(partial, self.hessian, x, out)
         return out
 
     def point_sums(self, x: np.ndarray) -> np.ndarray:
         """Zp x (3 per point) for a camera vector x."""
         lay = self.layout
         out = np.empty((lay.num_points, POINT_SIZE), self.dtype)
-        kernels.point_sums(self.step.zt, np.ascontiguousarray(x, self.dtype), lay.point_ptr,
-                           lay.cam, out)
+        lay.run(kernels.point_sums, lay.point_parts, self.step.zt,
+                np.ascontiguousarray(x, self.dtype), lay.point_ptr, lay.cam, lay.point_parts,
+                out)
         return out.ravel()
 
     def camera_sums(self, y: np.ndarray) -> np.ndarray:
         """Zc y (9 per camera) for a point vector y."""
         lay = self.layout
-        out = np.empty((lay.num_cameras, CAMERA_SIZE), self.dtype)
-        kernels.camera_sums(self.step.zt, np.ascontiguousarray(y, self.dtype).ravel(),
-                            lay.point_ptr, lay.cam, lay.point_parts, lay.partial(), out)
-        return out.ravel()
+        out = np.empty(CAMERA_SIZE * lay.num_cameras, self.dtype)
+        partial = lay.partial()
+        lay.run(kernels.camera_sum_terms, lay.point_parts, self.step.zt,
+                np.ascontiguousarray(y, self.dtype).ravel(), lay.point_ptr, lay.cam,
+                lay.point_parts, partial)
+        kernels.combine_parts(partial, np.empty((0, CAMERA_SIZE, CAMERA_SIZE)), out, out)
+        return out
 
     def diagonal_blocks(self) -> np.ndarray:
         """The 9x9 diagonal blocks of S, cameras x 81, float64."""
@@ -225,11 +262,13 @@ class CompiledSchurOperator:
         lay = self.layout
         shape = (lay.num_cameras, CAMERA_SIZE, CAMERA_SIZE)
         blocks, inverse = np.empty(shape), np.empty(shape)
-        bad = kernels.schur_jacobi(self.step.zt, self.hessian, lay.camera_ptr,
-                                   lay.camera_major, lay.point_ptr, lay.cam, lay.pt,
-                                   lay.camera_parts, blocks,
-                                   lay.buffer("factor", shape, np.float64), inverse)
-        return blocks, inverse, int(bad)
+        pair_ptr, pair_a, pair_b = lay.diagonal_pairs
+        left, right, _ = lay.gather_buffers(pair_ptr)
+        with single_threaded_blas():
+            bad = lay.run(kernels.schur_jacobi, lay.camera_parts, self.step.zt, self.hessian,
+                          lay.camera_parts, pair_ptr, pair_a, pair_b, left, right, blocks,
+                          lay.buffer("factor", shape, np.float64), inverse)
+        return blocks, inverse, int(sum(bad))
 
 
 def warm_up_problem() -> None:
