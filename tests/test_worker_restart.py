@@ -175,6 +175,7 @@ def test_sigkilled_worker_restarts_under_its_name_and_its_job_is_recovered(redis
             wait_until(lambda: store.load_checkpoint(job_id), 60, 0.02, "a checkpoint")
             procs[0].send_signal(signal.SIGKILL)
             procs[0].wait(timeout=10)
+            time.sleep(0.3)  # Redis may still apply what the dead process had sent
             checkpoint = store.load_checkpoint(job_id)
             assert store.get_job(job_id)["status"] == "running"
 
