@@ -102,6 +102,7 @@ def performance_profiles(groups: list[tuple[str, list[Entry]]], labels: dict[str
         ax.set_ylabel("fraction of problems within τ")
         ax.set_title(f"{group}: {len(times)} problem{'s' * (len(times) != 1)}")
         ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
     _figure_legend(fig, axes)
     return _save(fig, folder, name)
 

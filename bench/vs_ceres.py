@@ -4,7 +4,7 @@ the fastest `bundle_adjuster` build; the whole-process CLI comparison (warm and 
 cache); performance profiles, cost curves and a scaling plot. Writes the blocks `vs-ceres`
 and `vs-ceres-cli` of docs/benchmarks.md and the pictures into docs/img/.
 
-The full run, on a quiet machine (about 40 minutes on 2 cores):
+The full run, on a quiet machine (about 45 minutes on 2 cores):
 
     .venv/bin/python -m bench.vs_ceres --json bench/results-vs-ceres.json
 
@@ -165,6 +165,7 @@ def run_all(args: argparse.Namespace, builds: list[bundle_adjuster.Build]) -> di
     by_name = {b.name: b for b in builds}
     results: dict[str, Any] = {"argv": args.argv, "when": time.strftime("%Y-%m-%d %H:%M %Z"),
                                "machine": markdown.machine_info(), "rounds": args.rounds,
+                               "threads": args.threads, "cpus": len(os.sched_getaffinity(0)),
                                "jit_warm_up": warm_jit(), "problems": [], "cli": None}
     for problem in problem_list(args, folder):
         rows = rows_for(problem, args, builds)
@@ -226,7 +227,9 @@ def render(results: dict[str, Any], doc: Path, img_dir: Path) -> tuple[str, str 
              report.builds_text(results["builds"]),
              f"- numba warm-up before the timed runs (`solver.backends.compiled.warm_up`): "
              f"{results['jit_warm_up']}; Faisceau's rows ran with cpu_kernels "
-             f"{_kernels_used(results)}", "",
+             f"{_kernels_used(results)}",
+             f"- threads: Ceres {results.get('threads', '?')} (`--num_threads`), Faisceau "
+             f"every CPU the process may use (num_threads 0: {results.get('cpus', '?')})", "",
              f"Where issue 17's targets stand (row `{report.DEFAULT_ROW}`, default options; "
              "medians of interleaved rounds):", "",
              *report.targets(results["problems"], cli_rows), "",

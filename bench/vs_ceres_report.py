@@ -114,10 +114,11 @@ def scaling_table(entries: list[tuple[str, Any, dict[str, Any]]]) -> str:
     return "\n".join(lines)
 
 
-def _verdict(value: float | None, limit: float) -> str:
+def _verdict(value: float | None, limit: float, unit: str = "") -> str:
     if value is None:
         return "not measured"
-    return f"{value:.2f} (target ≤ {limit}: {'met' if value <= limit else 'not met'})"
+    return (f"{value:.2f}{unit} (target ≤ {limit}{unit}: "
+            f"{'met' if value <= limit else 'not met'})")
 
 
 def targets(problems: list[dict[str, Any]], cli_rows: list[dict[str, Any]]) -> list[str]:
@@ -142,8 +143,8 @@ def targets(problems: list[dict[str, Any]], cli_rows: list[dict[str, Any]]) -> l
                    f"{_verdict(warm['process_wall_s_ratio'], 1.0)}; peak RSS × that build = "
                    f"{_verdict(warm['peak_rss_mb_ratio'], 1.0)}")
     if cold:
-        out.append(f"- CLI cold start (empty JIT cache): {_verdict(cold['process_wall_s'], 10)}"
-                   " s")
+        out.append(f"- CLI cold start (empty JIT cache), whole process: "
+                   f"{_verdict(cold['process_wall_s'], 10, ' s')}")
     return out
 
 
