@@ -8,17 +8,19 @@ The full run, on a quiet machine (about 45 minutes on 2 cores):
 
     .venv/bin/python -m bench.vs_ceres --json bench/results-vs-ceres.json
 
-Quicker looks: `--rounds 1 --sizes 500 --skip-cli`; `--files X.bz2 Y.bz2` adds held-out
-problems (replacing the defaults); `--from-json FILE` redraws tables and pictures from a
-previous run's records without running anything. `--doc` and `--img-dir` send the output
-elsewhere (a scratch copy while developing).
+Quicker looks: `--rounds 1 --sizes 500 --skip-cli`; `--files X.bz2 Y.bz2` runs other BAL
+files (held-out ones) instead of Ladybug and Trafalgar; `--from-json FILE` redraws tables
+and pictures from a previous run's records without running anything. `--doc` and
+`--img-dir` send the output elsewhere (a scratch copy while developing).
 
 Builds: FAISCEAU_BUNDLE_ADJUSTER or /var/tmp/ceres/ (see bench/bundle_adjuster.py, which
 also lists where its options differ from ours). Every problem is written once as plain BAL
 text (17 significant digits, exact) and every solver reads that same file: Faisceau, pycolmap
 and scipy each in a fresh `python -m bench.run_one` process (its peak RSS is that run's),
 `bundle_adjuster` as its own process (peak RSS from `os.wait4`). Rows, per problem and
-round, run in a fixed order A B C … A B C ….
+round, run in a fixed order A B C … A B C …. `bundle_adjuster` is stopped where Ceres'
+default function tolerance would stop it (`--ba-function-tolerance`; see
+`bundle_adjuster.FunctionTolerance`).
 """
 
 from __future__ import annotations
