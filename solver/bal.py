@@ -63,7 +63,7 @@ MAX_BYTES_PER_VALUE = 64  # text allowed per declared value, whitespace included
 TEXT_SLACK_BYTES = 1 << 20  # text allowed on top of that (blank lines, a long header line)
 _HEADER_MAX = 4096  # longest header line, its newline not yet seen
 _READ_CHUNK = 1 << 22  # bytes read per call from a file
-_OUT_STEP = 1 << 22  # most decompressed bytes produced per decompressor call
+_OUT_STEP = 1 << 20  # most decompressed bytes produced per decompressor call
 _BLOCK = 1 << 20  # bytes of text per block of the parser (about; cut at a line end)
 _PARSE_BLOCK = 4096  # tokens per block when looking for an unparsable one
 _WRITE_BLOCK = 1 << 16  # rows formatted per %-operation
@@ -451,7 +451,7 @@ class BALReader:
         self._count = 0  # body tokens read
         self._newline_after_last = False  # whether a newline follows the last token read
         self._last_line = 0  # line of the last token read (the header's at first)
-        self._prev_line = (0, b"")  # that line's number and text, while in observations
+        self._prev_line = (0, b"")  # that line's number and start, while in observations
         self._finished = False
 
     def stop_converting(self) -> None:
@@ -579,7 +579,7 @@ class BALReader:
                 self._store(values)
             if self._count < 4 * self._num_obs + 1:
                 line = block.token_line(ntok - 1)
-                self._prev_line = (line, block.line_text(line)[:_HEADER_MAX])
+                self._prev_line = (line, self._line_head(block, line))
             self._last_line = block.token_line(ntok - 1)
             self._newline_after_last = bool(len(newlines)) and newlines[-1] > starts[-1]
             self._count += ntok
@@ -617,9 +617,14 @@ class BALReader:
             else:
                 fields = f"at least {len(block.starts) - t + 4}"
         if text is None:
-            text = block.line_text(line)
+            text = self._line_head(block, line)
         raise BALFormatError(line, "an observation line must have 4 fields 'camera point x y',"
                              f" found {fields}: {_show(text.strip())}")
+
+    def _line_head(self, block: _Block, line: int) -> bytes:
+        """The start of a line of the block, the part in earlier blocks included."""
+        before = self._prev_line[1] if self._prev_line[0] == line else b""
+        return (before + block.line_text(line))[:_HEADER_MAX]
 
     def _extra(self, block: _Block) -> NoReturn:
         t = self._expected - self._count
