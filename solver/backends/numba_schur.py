@@ -219,25 +219,58 @@ def camera_hessian(jc, camera_obs, camera_ptr, camera_d2, parts, u, first, last)
 @njit(inline="always", **_JIT)
 def _target_sum(zt, pair_a, pair_b, start, end, left, right, tile):
     """tile = sum over pairs e in start..end-1 of Zt_{pair_a[e]}^T Zt_{pair_b[e]} (9x9,
-    float64): the pairs' blocks gathered into left and right (3 rows each), one BLAS
-    product. numba leaves LLVM's SLP vectorizer off and strict floating point keeps its
-    loop vectorizer from sums, so scalar 9x9 block products ran at ~1 GFLOP/s; BLAS does the
-    arithmetic here, the kernel only the gathers."""
+    float64): the pairs' blocks gathered as columns of left and right (9 x 3 per pair),
+    then 81 dot products (`_tile_dots`)."""
     n = 0
     for e in range(start, end):
         za = zt[pair_a[e]]
         zb = zt[pair_b[e]]
-        for m in range(3):
-            la = left[n + m]
-            rb = right[n + m]
-            for c in range(9):
-                la[c] = za[m, c]
-                rb[c] = zb[m, c]
+        for c in range(9):
+            la = left[c]
+            rb = right[c]
+            for m in range(3):
+                la[n + m] = za[m, c]
+                rb[n + m] = zb[m, c]
         n += 3
-    if n == 0:
-        tile[:, :] = 0.0
-    else:
-        np.dot(left[:n].T, right[:n], tile)
+    _tile_dots(left, right, n, tile)
+
+
+@njit(cache=True, fastmath={"reassoc", "contract"}, error_model="numpy", nogil=True)
+def _tile_dots(left, right, n, tile):
+    """tile[r, c] = left[r, :n] . right[c, :n], in 3x3 groups of dot products.
+
+    The one kernel compiled with reassociation (and fused multiply-adds): numba leaves
+    LLVM's SLP vectorizer off, so 9x9 block products compile to scalar code, and strict
+    floating point keeps the loop vectorizer from sums. Vectorized dot products over the
+    gathered pairs ran 2x faster than one BLAS product per block and ~4x faster than the
+    scalar block products. Only the order of the additions changes (no finite-math
+    assumptions: NaN and infinities propagate as usual)."""
+    for r0 in range(0, 9, 3):
+        a0, a1, a2 = left[r0], left[r0 + 1], left[r0 + 2]
+        for c0 in range(0, 9, 3):
+            b0, b1, b2 = right[c0], right[c0 + 1], right[c0 + 2]
+            s00 = s01 = s02 = s10 = s11 = s12 = s20 = s21 = s22 = 0.0
+            for q in range(n):
+                x0, x1, x2 = a0[q], a1[q], a2[q]
+                y0, y1, y2 = b0[q], b1[q], b2[q]
+                s00 += x0 * y0
+                s01 += x0 * y1
+                s02 += x0 * y2
+                s10 += x1 * y0
+                s11 += x1 * y1
+                s12 += x1 * y2
+                s20 += x2 * y0
+                s21 += x2 * y1
+                s22 += x2 * y2
+            tile[r0 + 0, c0 + 0] = s00
+            tile[r0 + 0, c0 + 1] = s01
+            tile[r0 + 0, c0 + 2] = s02
+            tile[r0 + 1, c0 + 0] = s10
+            tile[r0 + 1, c0 + 1] = s11
+            tile[r0 + 1, c0 + 2] = s12
+            tile[r0 + 2, c0 + 0] = s20
+            tile[r0 + 2, c0 + 1] = s21
+            tile[r0 + 2, c0 + 2] = s22
 
 
 @njit(**_JIT)

@@ -18,7 +18,6 @@ import numpy as np
 from ..backends import numba_schur as kernels
 from ..jacobian import CAMERA_SIZE, POINT_SIZE, BAJacobian
 from ..parallel import balanced_ranges, run_parts
-from .blas import single_threaded_blas
 from .schur import SchurStructure
 
 # Parts per thread: a thread that runs late leaves its parts to the others.
@@ -98,8 +97,8 @@ class CompiledSchurLayout:
 
     def gather_buffers(self, pair_ptr: np.ndarray) -> tuple[np.ndarray, ...]:
         """Each part's (left, right, tile) buffers for `numba_schur._target_sum`."""
-        rows = POINT_SIZE * max(int(np.diff(pair_ptr).max(initial=0)), 1)
-        shape = (self.parts, rows, CAMERA_SIZE)
+        columns = POINT_SIZE * max(int(np.diff(pair_ptr).max(initial=0)), 1)
+        shape = (self.parts, CAMERA_SIZE, columns)
         return (self.buffer("left", shape, np.float64), self.buffer("right", shape, np.float64),
                 self.buffer("tile", (self.parts, CAMERA_SIZE, CAMERA_SIZE), np.float64))
 
@@ -174,11 +173,10 @@ class CompiledSchurStep:
         pair_ptr, pair_a, pair_b = lay.pairs
         left, right, tile = lay.gather_buffers(pair_ptr)
         dummy = np.zeros(1, np.int64)
-        with single_threaded_blas():  # one 9x9 product per block, from several threads
-            lay.run(kernels.assemble_schur, lay.row_parts, self.zt, self.camera_hessian(),
-                    lay.row_parts, lay.row_ptr, lay.row_cols, pair_ptr, pair_a, pair_b,
-                    getattr(lay, "row_offset", dummy), getattr(lay, "row_stride", dummy),
-                    left, right, tile, dense_n, out)
+        lay.run(kernels.assemble_schur, lay.row_parts, self.zt, self.camera_hessian(),
+                lay.row_parts, lay.row_ptr, lay.row_cols, pair_ptr, pair_a, pair_b,
+                getattr(lay, "row_offset", dummy), getattr(lay, "row_stride", dummy),
+                left, right, tile, dense_n, out)
 
     def write_dense(self, dense: np.ndarray) -> None:
         """Write S's lower block triangle into the C-ordered float64 9n x 9n `dense` (the
@@ -264,10 +262,9 @@ class CompiledSchurOperator:
         blocks, inverse = np.empty(shape), np.empty(shape)
         pair_ptr, pair_a, pair_b = lay.diagonal_pairs
         left, right, _ = lay.gather_buffers(pair_ptr)
-        with single_threaded_blas():
-            bad = lay.run(kernels.schur_jacobi, lay.camera_parts, self.step.zt, self.hessian,
-                          lay.camera_parts, pair_ptr, pair_a, pair_b, left, right, blocks,
-                          lay.buffer("factor", shape, np.float64), inverse)
+        bad = lay.run(kernels.schur_jacobi, lay.camera_parts, self.step.zt, self.hessian,
+                      lay.camera_parts, pair_ptr, pair_a, pair_b, left, right, blocks,
+                      lay.buffer("factor", shape, np.float64), inverse)
         return blocks, inverse, int(sum(bad))
 
 
