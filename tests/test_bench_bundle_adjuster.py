@@ -158,3 +158,14 @@ def test_function_tolerance_skips_invalid_steps() -> None:
     tiny = "   2  9.999999e+01    1.00e-05    1.00e+01   1.00e-01   1.00e+00  1.00e+04" \
            "        1    1.00e-03    3.00e-02"
     assert [stop(line) for line in (head, invalid, tiny)] == [False, False, True]
+
+
+def test_a_ceres_2_2_log() -> None:
+    text = (DATA / "bundle_adjuster-2.2-dubrovnik-3-7.log").read_text()
+    summary = bundle_adjuster.parse_summary(text)
+    assert summary["version"] == "2.2.0-eigen-(3.4.0)-lapack-suitesparse-(5.12.0)-eigensparse"
+    assert summary["linear_solver_used"] == "SPARSE_SCHUR" and summary["threads_used"] == 2
+    record = bundle_adjuster.record_from_output(text)
+    assert record["iterations"] == 30 and record["successful_iterations"] == 26
+    assert record["final_cost"] == 1.894766e-2 and record["wall_time_s"] == 0.001733
+    assert record["stages"]["linear"] == 0.000687
