@@ -138,78 +138,12 @@ def camera_hessian(jc, camera_obs, camera_ptr, camera_d2, parts, u, first, last)
             uc[:, :] = 0.0
             for t in range(camera_ptr[c], camera_ptr[c + 1]):
                 o = camera_obs[t]
-                c00 = np.float64(jc[o, 0, 0])
-                c01 = np.float64(jc[o, 0, 1])
-                c02 = np.float64(jc[o, 0, 2])
-                c03 = np.float64(jc[o, 0, 3])
-                c04 = np.float64(jc[o, 0, 4])
-                c05 = np.float64(jc[o, 0, 5])
-                c06 = np.float64(jc[o, 0, 6])
-                c07 = np.float64(jc[o, 0, 7])
-                c08 = np.float64(jc[o, 0, 8])
-                c10 = np.float64(jc[o, 1, 0])
-                c11 = np.float64(jc[o, 1, 1])
-                c12 = np.float64(jc[o, 1, 2])
-                c13 = np.float64(jc[o, 1, 3])
-                c14 = np.float64(jc[o, 1, 4])
-                c15 = np.float64(jc[o, 1, 5])
-                c16 = np.float64(jc[o, 1, 6])
-                c17 = np.float64(jc[o, 1, 7])
-                c18 = np.float64(jc[o, 1, 8])
-                r = uc[0]
-                r[0] += c00 * c00 + c10 * c10
-                r = uc[1]
-                r[0] += c01 * c00 + c11 * c10
-                r[1] += c01 * c01 + c11 * c11
-                r = uc[2]
-                r[0] += c02 * c00 + c12 * c10
-                r[1] += c02 * c01 + c12 * c11
-                r[2] += c02 * c02 + c12 * c12
-                r = uc[3]
-                r[0] += c03 * c00 + c13 * c10
-                r[1] += c03 * c01 + c13 * c11
-                r[2] += c03 * c02 + c13 * c12
-                r[3] += c03 * c03 + c13 * c13
-                r = uc[4]
-                r[0] += c04 * c00 + c14 * c10
-                r[1] += c04 * c01 + c14 * c11
-                r[2] += c04 * c02 + c14 * c12
-                r[3] += c04 * c03 + c14 * c13
-                r[4] += c04 * c04 + c14 * c14
-                r = uc[5]
-                r[0] += c05 * c00 + c15 * c10
-                r[1] += c05 * c01 + c15 * c11
-                r[2] += c05 * c02 + c15 * c12
-                r[3] += c05 * c03 + c15 * c13
-                r[4] += c05 * c04 + c15 * c14
-                r[5] += c05 * c05 + c15 * c15
-                r = uc[6]
-                r[0] += c06 * c00 + c16 * c10
-                r[1] += c06 * c01 + c16 * c11
-                r[2] += c06 * c02 + c16 * c12
-                r[3] += c06 * c03 + c16 * c13
-                r[4] += c06 * c04 + c16 * c14
-                r[5] += c06 * c05 + c16 * c15
-                r[6] += c06 * c06 + c16 * c16
-                r = uc[7]
-                r[0] += c07 * c00 + c17 * c10
-                r[1] += c07 * c01 + c17 * c11
-                r[2] += c07 * c02 + c17 * c12
-                r[3] += c07 * c03 + c17 * c13
-                r[4] += c07 * c04 + c17 * c14
-                r[5] += c07 * c05 + c17 * c15
-                r[6] += c07 * c06 + c17 * c16
-                r[7] += c07 * c07 + c17 * c17
-                r = uc[8]
-                r[0] += c08 * c00 + c18 * c10
-                r[1] += c08 * c01 + c18 * c11
-                r[2] += c08 * c02 + c18 * c12
-                r[3] += c08 * c03 + c18 * c13
-                r[4] += c08 * c04 + c18 * c14
-                r[5] += c08 * c05 + c18 * c15
-                r[6] += c08 * c06 + c18 * c16
-                r[7] += c08 * c07 + c18 * c17
-                r[8] += c08 * c08 + c18 * c18
+                for i in range(9):
+                    a0 = np.float64(jc[o, 0, i])
+                    a1 = np.float64(jc[o, 1, i])
+                    row = uc[i]
+                    for j in range(i + 1):
+                        row[j] += a0 * jc[o, 0, j] + a1 * jc[o, 1, j]
             for i in range(9):
                 uc[i, i] += camera_d2[c, i]
                 for j in range(i):
@@ -553,9 +487,10 @@ def _cholesky_inverse(m, out):
     return ok
 
 
-def warm_up() -> None:
-    """Call every kernel once on a tiny problem in float64 and float32 (the dtypes the step
-    solvers use), so numba compiles them into its cache or loads them from it."""
+def warm_up(dtypes: tuple[type, ...] = (np.float64, np.float32)) -> None:
+    """Call every kernel once on a tiny problem for each of `dtypes` (and, with both, the
+    mixed pcg's float32 step of float64 blocks), so numba compiles them into its cache or
+    loads them from it."""
     from ..linear.compiled_schur import warm_up_problem
 
-    warm_up_problem()
+    warm_up_problem(dtypes)

@@ -268,15 +268,19 @@ class CompiledSchurOperator:
         return blocks, inverse, int(sum(bad))
 
 
-def warm_up_problem() -> None:
-    """Run every compiled kernel once on a tiny random problem in float64 and float32."""
+def warm_up_problem(dtypes: tuple[type, ...] = (np.float64, np.float32)) -> None:
+    """Run every compiled kernel once on a tiny random problem: (blocks, step) dtypes
+    (d, d) for each of `dtypes`, and (float64, float32) when both are there."""
     rng = np.random.default_rng(0)
     camera_index = np.array([0, 1, 0, 1, 1, 0])
     point_index = np.array([0, 0, 1, 1, 2, 2])
     structure = SchurStructure(camera_index, point_index, 2, 3, pairs=False)
     layout = CompiledSchurLayout(structure, pattern=True)
-    for dtype, step_dtype in ((np.float64, np.float64), (np.float32, np.float32),
-                              (np.float64, np.float32)):
+    wanted = {np.dtype(d) for d in dtypes}
+    combos = [(d, d) for d in (np.float64, np.float32) if np.dtype(d) in wanted]
+    if len(combos) == 2:
+        combos.append((np.float64, np.float32))
+    for dtype, step_dtype in combos:
         jac = BAJacobian(rng.standard_normal((6, 2, 9)).astype(dtype),
                          rng.standard_normal((6, 2, 3)).astype(dtype),
                          camera_index, point_index, 2, 3)
