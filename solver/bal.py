@@ -574,7 +574,7 @@ class BALReader:
             )
         if ntok:
             values = self._numbers(block) if self.convert else None
-            self._check_indices(block, arr, values)
+            self._check_indices(block, values)
             if self.keep and values is not None:
                 self._store(values)
             if self._count < 4 * self._num_obs + 1:
@@ -671,7 +671,7 @@ class BALReader:
                         return t
         raise BALFormatError(0, "could not convert the text to numbers")
 
-    def _check_indices(self, block: _Block, arr: np.ndarray, values: np.ndarray | None) -> None:
+    def _check_indices(self, block: _Block, values: np.ndarray | None) -> None:
         """Camera and point indices are integers ([+-]digits, as in the header) and, when
         converted, within the header's counts."""
         starts, count = block.starts, self._count
@@ -679,15 +679,16 @@ class BALReader:
         if j <= 0:
             return
         first = (-count) % 4  # the block's first camera index (token 0 is a point's if 3)
-        cameras = np.arange(first, j, 4)
-        tokens = np.stack([cameras, cameras + 1], axis=1).ravel()
-        if first == 3:
-            tokens = np.append(0, tokens)
-        tokens = tokens[tokens < j]
+        if first == 0 and j % 4 == 0:  # whole observations, the usual block: slices
+            tokens = np.arange(j).reshape(-1, 4)[:, :2].ravel()
+        else:
+            cameras = np.arange(first, j, 4)
+            tokens = np.stack([cameras, cameras + 1], axis=1).ravel()
+            if first == 3:
+                tokens = np.append(0, tokens)
+            tokens = tokens[tokens < j]
         is_camera = (tokens - first) % 4 == 0
-        end = int(starts[j]) if j < len(starts) else block.end
-        padded = np.concatenate([arr[:end], np.zeros(8, np.uint8)])
-        bad = _not_integers(padded, starts[tokens])
+        bad = _not_integers(block.text, starts[tokens])
         if values is not None:
             column = values[tokens]
             bad |= (column < 0) | (column >= np.where(is_camera, self._num_cameras,
@@ -812,22 +813,26 @@ def _open_for_writing(path: Path) -> BinaryIO:
     return openers.get(path.suffix.lower(), open)(path, "wb")
 
 
-def _not_integers(padded: np.ndarray, starts: np.ndarray) -> np.ndarray:
-    """Per token start: whether the token is not an integer ([+-]digits).
+def _not_integers(text: bytes, starts: np.ndarray) -> np.ndarray:
+    """Per token start in `text` (ASCII only): whether the token is not an integer
+    ([+-]digits).
 
-    Fast path: the 8 bytes from each start (`padded` ends in 8 zeros, and holds ASCII only)
-    are read as one little-endian uint64 and tested bytewise in its bits: every byte before
-    the first whitespace must be a digit. A token it cannot pass (a sign, 8 digits or more)
-    is matched on its own."""
-    words = np.ndarray((len(padded) - 7,), dtype="<u8", buffer=padded, strides=(1,))[starts]
+    Fast path: the 8 bytes from each start are read as one little-endian uint64 and tested
+    bytewise in its bits: every byte before the first whitespace must be a digit. A token
+    it cannot pass (a sign, 8 digits or more, the last 8 bytes of `text`) is matched on
+    its own."""
+    near_end = starts > len(text) - 8
+    at = np.where(near_end, 0, starts)
+    words = np.ndarray((max(len(text) - 7, 1),), dtype="<u8", buffer=text.ljust(8),
+                       strides=(1,))[at]
     high = np.uint64(0x8080808080808080)
     space = ~(words + np.uint64(0x5F5F5F5F5F5F5F5F)) & high  # bytes <= 32
     before = (space & (~space + np.uint64(1))) - np.uint64(1)  # bits below the first one
     below_0 = ~(words + np.uint64(0x5050505050505050)) & high  # bytes < 48
     above_9 = (words + np.uint64(0x4646464646464646)) & high  # bytes >= 58
-    suspect = np.flatnonzero(((below_0 | above_9) & before) | (space == 0))
+    suspect = np.flatnonzero(((below_0 | above_9) & before) | (space == 0) | near_end)
     bad = np.zeros(len(starts), dtype=bool)
     for i in suspect:
-        a = int(starts[i])
-        bad[i] = not _INTEGER.fullmatch(padded[a : a + MAX_TOKEN_BYTES + 1].tobytes().split()[0])
+        match = _TOKEN.match(text, int(starts[i]))
+        bad[i] = not (match and _INTEGER.fullmatch(match.group()))
     return bad
