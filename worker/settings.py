@@ -32,9 +32,9 @@ class Settings(BaseSettings):
     max_decompressed_bytes: int = Field(
         2048 * MIB, gt=0, description="Cap on the decompressed BAL text (bz2/gzip bombs).")
     validate_max_bytes: int = Field(
-        64 * MIB, ge=0, description="Uploads up to this decompressed size are parsed in full "
-        "by the API (400 on any format error); larger ones only have their header checked "
-        "and are parsed by the worker.")
+        64 * MIB, ge=0, description="The API checks the numbers of the first this many "
+        "decompressed bytes of an upload (400 on any format error); the layout of the whole "
+        "body (counts, extra data, token sizes) is checked as it streams, whatever its size.")
     upload_chunk_bytes: int = Field(1 * MIB, gt=0, description="Size of stored blob chunks.")
     job_timeout_s: float = Field(3600.0, gt=0, description="Per-job time limit.")
     max_attempts: int = Field(3, ge=1, description="Runs of a job whose worker was lost.")
