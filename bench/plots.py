@@ -117,6 +117,14 @@ def _figure_legend(fig: Any, axes: Any) -> None:
                bbox_to_anchor=(1.0, 0.5))
 
 
+def _count(n: int) -> str:
+    """3600000 -> '3.6M', 600000 -> '600k'."""
+    for scale, suffix in ((1e6, "M"), (1e3, "k")):
+        if n >= scale:
+            return f"{n / scale:.3g}{suffix}"
+    return str(n)
+
+
 def _log_axes(ax: Any) -> None:
     from matplotlib.ticker import NullFormatter
 
@@ -183,8 +191,10 @@ def scaling(entries: list[Entry], labels: dict[str, str], folder: Path,
         if ms:
             ax_m.plot(*zip(*ms, strict=True), marker="o", markersize=3, label=label,
                       **styles[row])
+    observations = sorted({sizes[2] for _, sizes, _ in entries if sizes})
     for ax, what in ((ax_t, f"seconds to {tol}·C*"), (ax_m, "peak RSS, MiB (whole process)")):
         _log_axes(ax)
+        ax.set_xticks(observations, [_count(n) for n in observations])
         ax.set_xlabel("observations")
         ax.set_ylabel(what)
         ax.grid(True, which="both", alpha=0.3)
