@@ -72,6 +72,9 @@ def reduced_system(jac: BAJacobian, diagonal: np.ndarray, residual: np.ndarray
 
 
 def make(cls: type, jac: BAJacobian, **options: object) -> object:
+    """A step solver on the numpy path unless `cpu_kernels` says otherwise: these tests
+    check the reference; tests/test_numba_schur.py checks the compiled path against it."""
+    options.setdefault("cpu_kernels", "numpy")
     return cls(jac.camera_index, jac.point_index, jac.num_cameras, jac.num_points,
                SolverOptions(**options))
 
