@@ -22,7 +22,7 @@ import numpy as np
 from solver import SolverOptions, read_bal
 from solver.evaluator import BundleAdjustmentEvaluator
 from solver.jacobian import BAJacobian
-from solver.linear.base import StepResult
+from solver.linear.base import PerSolveOptions, StepSummary
 from solver.linear.cholmod import CholmodSchurSolver
 from solver.linear.mixed_pcg import _set_gradient, normal_equations_defect
 from solver.linear.schur import BLOCK, SchurStep
@@ -64,8 +64,9 @@ class Float32AssemblyCholmod(CholmodSchurSolver):
         self.target = 0.0
         self._single: BAJacobian | None = None
 
-    def solve(self, jacobian: BAJacobian, residual: np.ndarray, diagonal: np.ndarray,
-              eta: float = 0.0) -> StepResult:
+    def solve(self, jacobian: BAJacobian, residual: np.ndarray,
+              per_solve: PerSolveOptions) -> StepSummary:
+        diagonal = per_solve.D
         t0 = time.perf_counter()
         self._single = single_precision_copy(jacobian, self._single)
         step = SchurStep(self.structure, self._single, residual, diagonal)
@@ -92,10 +93,10 @@ class Float32AssemblyCholmod(CholmodSchurSolver):
             correction = self.factor(reduced.astype(np.float64)).astype(np.float32)
             d += step.back_substitute(correction)
             refinements += 1
-        self.timings = {"eliminate": t1 - t0, "assemble": t2 - t1, "factorize": t3 - t2,
-                        "solve + refine": time.perf_counter() - t3,
-                        "refinements": refinements}
-        return StepResult(d)
+        return StepSummary(d, timings={"eliminate": t1 - t0, "assemble": t2 - t1,
+                                       "factorize": t3 - t2,
+                                       "solve + refine": time.perf_counter() - t3,
+                                       "refinements": refinements})
 
 
 def linearization(problem: object) -> tuple[BAJacobian, np.ndarray, np.ndarray]:
@@ -120,13 +121,13 @@ def measure(name: str, problem: object, repeat: int) -> None:
     for _ in range(repeat):
         for label, solver in solvers.items():
             t0 = time.perf_counter()
-            result = solver.solve(jacobian, residual, diagonal)
+            result = solver.solve(jacobian, residual, PerSolveOptions(diagonal))
             wall = time.perf_counter() - t0
             accuracy = relative_defect(jacobian, residual, diagonal, result.step)
             if label == "float64":
                 solvers["float32 assembly"].target = accuracy
             if label not in best or wall < best[label][0]:
-                best[label] = (wall, dict(solver.timings), accuracy)
+                best[label] = (wall, dict(result.timings), accuracy)
     print(f"\n{name}: {jacobian.num_cameras} cameras, {jacobian.num_points} points, "
           f"{len(jacobian.camera_index)} observations")
     base = best["float64"][0]

@@ -27,6 +27,7 @@ from bench import problems
 from bench.device_bench import problem_spec, read_rows
 from solver import SolverOptions
 from solver.bundle import make_evaluator
+from solver.linear.base import PerSolveOptions
 from solver.precision import make_phase_step_solver, phases
 
 PRECISIONS = ("float64", "float32", "mixed")
@@ -44,14 +45,14 @@ def step_times(problem, options: SolverOptions, repeat: int) -> dict[str, float]
                                options.max_lm_diagonal) / options.initial_trust_region_radius)
     diagonal = diagonal.astype(jacobian.dtype)
     t = time.perf_counter()
-    result = solver.solve(jacobian, residual, diagonal, options.eta)
+    result = solver.solve(jacobian, residual, PerSolveOptions(diagonal, options.eta))
     first = time.perf_counter() - t
     times = []
     for _ in range(repeat):
         t = time.perf_counter()
-        result = solver.solve(jacobian, residual, diagonal, options.eta)
+        result = solver.solve(jacobian, residual, PerSolveOptions(diagonal, options.eta))
         times.append(time.perf_counter() - t)
-    timings = getattr(solver, "timings", {})
+    timings = result.timings
     return {"setup_s": setup, "first_step_s": first, "step_s": float(np.median(times)),
             "cg_iterations": result.iterations, "build_s": timings.get("build_s", np.nan),
             "cg_s": timings.get("cg", np.nan)}

@@ -21,6 +21,7 @@ import numpy as np
 from bench import problems
 from bench.metrics import time_to
 from solver.backends import compiled
+from solver.linear.base import PerSolveOptions
 from solver.options import SolverOptions
 
 KERNELS = ("numpy", "compiled")
@@ -49,23 +50,25 @@ def bench_steps(spec: str, solvers: list[str], repeats: int) -> None:
     print(f"{problems.label(spec)}: {jac.num_cameras} cameras, {len(jac.camera_index)} "
           f"observations")
     for name in solvers:
-        built, times = {}, {k: [] for k in KERNELS}
+        built, times, stages = {}, {k: [] for k in KERNELS}, {}
         for kernels in KERNELS:
             t0 = time.perf_counter()
             built[kernels] = make_step_solver(SolverOptions(linear_solver=name,
                                                             cpu_kernels=kernels), jac)
             print(f"  {name} {kernels}: setup {time.perf_counter() - t0:.3f} s")
-            built[kernels].solve(jac, residual, diagonal, 0.1)   # first-step buffers
+            built[kernels].solve(jac, residual,
+                                 PerSolveOptions(diagonal, 0.1))   # first-step buffers
         for _ in range(repeats):
             for kernels in KERNELS:
                 t0 = time.perf_counter()
-                built[kernels].solve(jac, residual, diagonal, 0.1)
+                stages[kernels] = built[kernels].solve(
+                    jac, residual, PerSolveOptions(diagonal, 0.1)).timings
                 times[kernels].append(time.perf_counter() - t0)
         med = {k: float(np.median(v)) for k, v in times.items()}
         print(f"  {name}: step median numpy {1e3 * med['numpy']:.1f} ms, compiled "
               f"{1e3 * med['compiled']:.1f} ms ({med['numpy'] / med['compiled']:.1f}x); "
-              f"compiled stages {fmt(built['compiled'].timings)}, numpy stages "
-              f"{fmt(built['numpy'].timings)}")
+              f"compiled stages {fmt(stages['compiled'])}, numpy stages "
+              f"{fmt(stages['numpy'])}")
 
 
 def fmt(timings: dict[str, float]) -> str:

@@ -18,6 +18,7 @@ import time
 import numpy as np
 
 from solver.jacobian import BAJacobian
+from solver.linear.base import PerSolveOptions
 from solver.linear.cholmod import CholmodSchurSolver
 from solver.linear.pcg import ImplicitSchurPCGSolver
 from solver.options import SolverOptions
@@ -82,10 +83,10 @@ def profile(jac: BAJacobian, residual: np.ndarray, repeats: int, options: Solver
         totals, iterations = [], 0
         for _ in range(repeats):
             t0 = time.perf_counter()
-            result = solver.solve(jac, residual, diag, options.eta)
+            result = solver.solve(jac, residual, PerSolveOptions(diag, options.eta))
             totals.append(time.perf_counter() - t0)
             iterations = result.iterations
-            for key, value in solver.timings.items():
+            for key, value in result.timings.items():
                 stages.setdefault(key, []).append(value)
         extra = ""
         if isinstance(solver, CholmodSchurSolver):

@@ -26,7 +26,15 @@ import numpy as np
 
 from .errors import LinearSolverError
 from .jacobian import Jacobian
-from .linear.base import StepResult, StepSolver, dot64, model_terms, norm64
+from .linear.base import (
+    PerSolveOptions,
+    StepSolver,
+    StepSummary,
+    dot64,
+    failed,
+    model_terms,
+    norm64,
+)
 from .options import SolverOptions
 from .problem import Evaluator
 from .report import IterationReport, Status
@@ -215,7 +223,7 @@ class _Minimizer:
         self.totals["residual"] += time.perf_counter() - t
         return value if math.isfinite(value) else math.inf
 
-    def solve_step(self, lin: _Linearization) -> tuple[StepResult, float, float]:
+    def solve_step(self, lin: _Linearization) -> tuple[StepSummary, float, float]:
         """The scaled LM step d and its model terms a = -(J d).r, b = |J d|^2.
 
         The model cost decrease is a - b/2; a step without a positive one is invalid.
@@ -223,11 +231,10 @@ class _Minimizer:
         t = time.perf_counter()
         diagonal = np.sqrt(lin.lm_diagonal_sq / self.strategy.radius)
         try:
-            result = self.step_solver.solve(lin.jacobian, lin.residual, diagonal,
-                                            self.options.eta, deadline=self.deadline)
+            result = self.step_solver.solve(lin.jacobian, lin.residual, PerSolveOptions(
+                diagonal, self.options.eta, self.deadline))
         except LinearSolverError as exc:
-            result = StepResult(step=np.zeros(0, self.dtype), iterations=0, success=False,
-                                message=str(exc))
+            result = failed(np.zeros(0, self.dtype), str(exc), iterations=0)
         a, b = -math.inf, 0.0
         if result.success and result.step.shape == self.x.shape and np.all(
                 np.isfinite(result.step)):

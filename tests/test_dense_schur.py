@@ -10,6 +10,7 @@ from test_schur import damping, direct_step, make, random_jacobian, relative_err
 from solver.errors import LinearSolverError
 from solver.jacobian import BAJacobian
 from solver.linear import dense_schur, registry
+from solver.linear.base import PerSolveOptions
 from solver.linear.cholmod import CholmodSchurSolver
 from solver.linear.dense_schur import DenseSchurSolver
 from solver.options import SolverOptions
@@ -23,8 +24,8 @@ def problem() -> tuple[BAJacobian, np.ndarray, np.ndarray]:
 
 def test_step_agrees_with_cholmod_and_direct_solve(problem) -> None:
     jac, residual, diagonal = problem
-    dense = make(DenseSchurSolver, jac).solve(jac, residual, diagonal, 0.1)
-    sparse = make(CholmodSchurSolver, jac).solve(jac, residual, diagonal, 0.1)
+    dense = make(DenseSchurSolver, jac).solve(jac, residual, PerSolveOptions(diagonal, 0.1))
+    sparse = make(CholmodSchurSolver, jac).solve(jac, residual, PerSolveOptions(diagonal, 0.1))
     assert dense.success and dense.iterations == 1
     assert dense.step.dtype == np.float64
     assert relative_error(dense.step, sparse.step) < 1e-10
@@ -35,11 +36,11 @@ def test_repeated_steps_reuse_the_dense_buffer(problem) -> None:
     """The factor overwrites S in place: a second step with other damping must not see it."""
     jac, residual, diagonal = problem
     solver = make(DenseSchurSolver, jac)
-    solver.solve(jac, residual, diagonal, 0.1)
+    solver.solve(jac, residual, PerSolveOptions(diagonal, 0.1))
     other = 3.0 * diagonal
-    again = solver.solve(jac, residual, other, 0.1)
+    again = solver.solve(jac, residual, PerSolveOptions(other, 0.1))
     assert relative_error(again.step, direct_step(jac, residual, other)) < 1e-10
-    assert set(solver.timings) == {"build_s", "factorize", "solve", "back_substitute"}
+    assert set(again.timings) == {"build_s", "factorize", "solve", "back_substitute"}
 
 
 def test_float32_step_is_float32(problem) -> None:
@@ -48,7 +49,7 @@ def test_float32_step_is_float32(problem) -> None:
                      jac64.point_blocks.astype(np.float32), jac64.camera_index,
                      jac64.point_index, jac64.num_cameras, jac64.num_points)
     result = make(DenseSchurSolver, jac, precision="float32").solve(
-        jac, residual.astype(np.float32), diagonal.astype(np.float32), 0.1)
+        jac, residual.astype(np.float32), PerSolveOptions(diagonal.astype(np.float32), 0.1))
     assert result.success and result.step.dtype == np.float32
     assert relative_error(result.step.astype(np.float64),
                           direct_step(jac64, residual, diagonal)) < 1e-3
@@ -59,7 +60,7 @@ def test_singular_camera_block_is_a_failed_step() -> None:
     jac.camera_blocks[jac.camera_index == 2] = 0.0
     residual, diagonal = damping(jac)
     diagonal[18:27] = 0.0
-    result = make(DenseSchurSolver, jac).solve(jac, residual, diagonal, 0.1)
+    result = make(DenseSchurSolver, jac).solve(jac, residual, PerSolveOptions(diagonal, 0.1))
     assert not result.success
     assert result.message.startswith("S is not positive definite (LAPACK potrf: leading minor")
     assert not result.step.any()
@@ -70,7 +71,7 @@ def test_singular_point_block_is_a_failed_step() -> None:
     jac.point_blocks[jac.point_index == 3] = 0.0
     residual, diagonal = damping(jac)
     diagonal[45 + 9:45 + 12] = 0.0
-    result = make(DenseSchurSolver, jac).solve(jac, residual, diagonal, 0.1)
+    result = make(DenseSchurSolver, jac).solve(jac, residual, PerSolveOptions(diagonal, 0.1))
     assert result.message == "1 point blocks of J^T J + D^2 are not positive definite"
 
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from solver.least_squares import CallableEvaluator, least_squares
-from solver.linear.base import StepResult
+from solver.linear.base import failed
 from solver.linear.dense_qr import DenseQRSolver
 from solver.lm import MAX_CONSECUTIVE_INVALID_STEPS, minimize
 from solver.options import SolverOptions
@@ -175,8 +175,8 @@ class _FailingSolver:
 
     name = "failing"
 
-    def solve(self, jacobian, residual, diagonal, eta, deadline=None):
-        return StepResult(step=np.zeros(jacobian.shape[1]), success=False, message="nope")
+    def solve(self, jacobian, residual, per_solve):
+        return failed(np.zeros(jacobian.shape[1]), "nope")
 
 
 def test_linear_solver_failures_are_rejected_steps_then_failure():
@@ -234,9 +234,9 @@ class _SpySolver(DenseQRSolver):
         self.points = points
         self.calls = []
 
-    def solve(self, jacobian, residual, diagonal, eta, deadline=None):
-        self.calls.append((self.points[-1], jacobian.toarray().copy(), diagonal.copy()))
-        return super().solve(jacobian, residual, diagonal, eta)
+    def solve(self, jacobian, residual, per_solve):
+        self.calls.append((self.points[-1], jacobian.toarray().copy(), per_solve.D.copy()))
+        return super().solve(jacobian, residual, per_solve)
 
 
 class _TrackingEvaluator(CallableEvaluator):

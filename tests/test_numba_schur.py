@@ -13,6 +13,7 @@ pytest.importorskip("numba")
 
 from solver.bundle import solve  # noqa: E402
 from solver.jacobian import BAJacobian  # noqa: E402
+from solver.linear.base import PerSolveOptions  # noqa: E402
 from solver.linear.cholmod import CholmodSchurSolver, block_pattern  # noqa: E402
 from solver.linear.compiled_schur import (  # noqa: E402
     CompiledSchurLayout,
@@ -169,7 +170,7 @@ def test_whole_steps_match_numpy(case, solver_class: type, eta: float) -> None:
     for kernels in ("numpy", "compiled"):
         solver = solver_class(jac.camera_index, jac.point_index, jac.num_cameras,
                               jac.num_points, SolverOptions(cpu_kernels=kernels))
-        results.append(solver.solve(jac, residual, diagonal, eta))
+        results.append(solver.solve(jac, residual, PerSolveOptions(diagonal, eta)))
     ref, got = results
     assert got.success and ref.success, got.message
     assert got.iterations == ref.iterations
@@ -182,7 +183,7 @@ def test_long_pcg_runs_meet_the_same_tolerance(case) -> None:
     jac, residual, diagonal = case
     results = [ImplicitSchurPCGSolver(jac.camera_index, jac.point_index, jac.num_cameras,
                                       jac.num_points, SolverOptions(cpu_kernels=kernels)
-                                      ).solve(jac, residual, diagonal, 1e-6)
+                                      ).solve(jac, residual, PerSolveOptions(diagonal, 1e-6))
                for kernels in ("numpy", "compiled")]
     assert all(r.success and r.message.startswith("converged") for r in results)
     assert abs(results[1].iterations - results[0].iterations) <= 2
@@ -210,7 +211,7 @@ def test_float32_whole_steps_match_numpy(case) -> None:
     for solver_class in (DenseSchurSolver, CholmodSchurSolver, ImplicitSchurPCGSolver):
         steps_ = [solver_class(jac.camera_index, jac.point_index, jac.num_cameras,
                                jac.num_points, SolverOptions(cpu_kernels=kernels)
-                               ).solve(jac, residual, diagonal, 1e-4).step
+                               ).solve(jac, residual, PerSolveOptions(diagonal, 1e-4)).step
                   for kernels in ("numpy", "compiled")]
         assert steps_[1].dtype == np.float32
         assert rel(steps_[1], steps_[0]) <= 1e-3, solver_class.name
@@ -221,7 +222,7 @@ def test_mixed_pcg_step_matches_numpy(case) -> None:
     results = [MixedImplicitSchurPCGSolver(jac.camera_index, jac.point_index,
                                            jac.num_cameras, jac.num_points,
                                            SolverOptions(cpu_kernels=kernels)
-                                           ).solve(jac, residual, diagonal, 1e-6)
+                                           ).solve(jac, residual, PerSolveOptions(diagonal, 1e-6))
                for kernels in ("numpy", "compiled")]
     assert all(r.success and r.message.startswith("converged") for r in results)
     assert results[1].step.dtype == np.float64
@@ -240,7 +241,7 @@ def test_singular_point_block_fails_the_step() -> None:
     for solver_class in (DenseSchurSolver, CholmodSchurSolver, ImplicitSchurPCGSolver):
         result = solver_class(jac.camera_index, jac.point_index, jac.num_cameras,
                               jac.num_points, SolverOptions(cpu_kernels="compiled")
-                              ).solve(jac, residual, diagonal, 0.1)
+                              ).solve(jac, residual, PerSolveOptions(diagonal, 0.1))
         assert not result.success
         assert "1 point blocks" in result.message
 
@@ -252,7 +253,7 @@ def test_singular_camera_block_fails_the_pcg_preconditioner() -> None:
     diagonal[18:27] = 0.0
     result = ImplicitSchurPCGSolver(jac.camera_index, jac.point_index, jac.num_cameras,
                                     jac.num_points, SolverOptions(cpu_kernels="compiled")
-                                    ).solve(jac, residual, diagonal, 0.1)
+                                    ).solve(jac, residual, PerSolveOptions(diagonal, 0.1))
     assert not result.success
     assert "preconditioner" in result.message
 

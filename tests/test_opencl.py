@@ -19,6 +19,7 @@ from solver.cli import main as cli_main
 from solver.evaluator import BundleAdjustmentEvaluator
 from solver.jacobian import BAJacobian
 from solver.linear import make_step_solver
+from solver.linear.base import PerSolveOptions
 from solver.linear.pcg import ImplicitSchurPCGSolver, block_jacobi_inverse
 from solver.linear.schur import SchurStep, SchurStructure
 
@@ -342,7 +343,7 @@ def test_non_positive_point_block_fails_the_step():
     diagonal[9 * jacobian.num_cameras + 9:9 * jacobian.num_cameras + 12] = 0
     solver = make_step_solver(SolverOptions(device="opencl", linear_solver="pcg",
                                             precision="float32"), jacobian)
-    result = solver.solve(jacobian, residual, diagonal, 0.1)
+    result = solver.solve(jacobian, residual, PerSolveOptions(diagonal, 0.1))
     assert not result.success
     assert result.message == "1 point blocks of J^T J + D^2 are not positive definite"
 
@@ -358,11 +359,11 @@ def pcg_steps(jacobian, residual, diagonal, eta):
     host = ImplicitSchurPCGSolver(jacobian.camera_index, jacobian.point_index,
                                   jacobian.num_cameras, jacobian.num_points, options)
     structure = device.structure(jacobian.dtype)
-    first = device.solve(jacobian, residual, diagonal, eta)
-    second = device.solve(jacobian, residual, diagonal, eta)
+    first = device.solve(jacobian, residual, PerSolveOptions(diagonal, eta))
+    second = device.solve(jacobian, residual, PerSolveOptions(diagonal, eta))
     assert device.structure(jacobian.dtype) is structure
     assert np.array_equal(first.step, second.step)
-    return second, host.solve(jacobian, residual, diagonal, eta)
+    return second, host.solve(jacobian, residual, PerSolveOptions(diagonal, eta))
 
 
 @needs_opencl
@@ -434,10 +435,10 @@ def test_mixed_step_meets_the_float64_forcing_tolerance(ladybug, eta):
     full normal equations, point rows included) under eta |b|."""
     jacobian, residual, diagonal = ladybug["float64"]
     solver = mixed_solver(jacobian)
-    result = solver.solve(jacobian, residual, diagonal, eta)
+    result = solver.solve(jacobian, residual, PerSolveOptions(diagonal, eta))
     assert result.success and result.message.startswith("converged: float64 relative")
     assert result.step.dtype == np.float64
-    assert (solver.timings["refinements"] >= 1) == (eta < 1e-5)
+    assert (result.timings["refinements"] >= 1) == (eta < 1e-5)
     structure = SchurStructure(jacobian.camera_index, jacobian.point_index,
                                jacobian.num_cameras, jacobian.num_points, pairs=False)
     step = SchurStep(structure, jacobian, residual, diagonal)
@@ -479,7 +480,8 @@ def test_device_cg_stops_at_the_deadline(ladybug, mixed):
     solver = mixed_solver(jacobian, options) if mixed else OpenCLSchurPCGSolver(
         jacobian.camera_index, jacobian.point_index, jacobian.num_cameras,
         jacobian.num_points, options)
-    result = solver.solve(jacobian, residual, diagonal, 1e-12, deadline=time.perf_counter())
+    result = solver.solve(jacobian, residual,
+                          PerSolveOptions(diagonal, 1e-12, deadline=time.perf_counter()))
     assert result.success and result.iterations == 1 and "time limit" in result.message
     g, jd = jacobian.rmatvec(residual), jacobian.matvec(result.step)
     assert -(g @ result.step) - 0.5 * (jd @ jd + np.sum((diagonal * result.step) ** 2)) > 0

@@ -25,6 +25,7 @@ from solver import SolverError, SolverOptions, read_bal, solve
 from solver.bal import BALProblem
 from solver.evaluator import BundleAdjustmentEvaluator
 from solver.jacobian import BAJacobian
+from solver.linear.base import PerSolveOptions
 from solver.loss import correct, make_loss
 
 PRECISIONS = [pytest.param("float64", 1e-12, marks=pytest.mark.skipif(
@@ -275,9 +276,9 @@ def test_pcg_step_reads_device_blocks_and_matches_the_host_jacobian_step(dtype, 
     diagonal = damping(jacobian)
     solver = make_step_solver(evaluator.options, evaluator)
     structure = solver.structure(jacobian.dtype)
-    on_device = solver.solve(jacobian, residual, diagonal, 0.1)
+    on_device = solver.solve(jacobian, residual, PerSolveOptions(diagonal, 0.1))
     assert structure.block_uploads == 0
-    from_host = solver.solve(jacobian.to_host(), residual, diagonal, 0.1)
+    from_host = solver.solve(jacobian.to_host(), residual, PerSolveOptions(diagonal, 0.1))
     assert structure.block_uploads == 1
     assert on_device.success and on_device.iterations == from_host.iterations
     assert np.array_equal(on_device.step, from_host.step)
@@ -298,8 +299,8 @@ def test_mixed_step_from_a_device_jacobian_matches_the_host_one(eta):
     solver = MixedPrecisionPCGSolver(evaluator.camera_index, evaluator.point_index,
                                      evaluator.num_cameras, evaluator.num_points,
                                      evaluator.options)
-    on_device = solver.solve(jacobian, residual, diagonal, eta)
-    b_norm = solver.rhs_norm
+    on_device = solver.solve(jacobian, residual, PerSolveOptions(diagonal, eta))
+    b_norm = on_device.rhs_norm
     assert solver.structure(np.float32, np.float64, np.float64).block_uploads == 0
     assert on_device.success and on_device.message.startswith("converged: float64")
     host = jacobian.to_host()
@@ -311,7 +312,7 @@ def test_mixed_step_from_a_device_jacobian_matches_the_host_one(eta):
     assert a == pytest.approx(-jd @ residual, rel=1e-12)
     assert b == pytest.approx(jd @ jd, rel=1e-12)
     if eta == 0.1:
-        from_host = solver.solve(host, residual, diagonal, eta)
+        from_host = solver.solve(host, residual, PerSolveOptions(diagonal, eta))
         assert on_device.iterations == from_host.iterations
         assert rel(d, from_host.step) <= 1e-10
 
@@ -344,13 +345,13 @@ def test_mixed_solves_evaluate_float32_blocks_that_the_step_reads_in_place():
     solver = MixedPrecisionPCGSolver(evaluator.camera_index, evaluator.point_index,
                                      evaluator.num_cameras, evaluator.num_points,
                                      phase.options)
-    result = solver.solve(jacobian, residual, diagonal, 1e-6)
+    result = solver.solve(jacobian, residual, PerSolveOptions(diagonal, 1e-6))
     assert solver.structure(np.float32, np.float32, np.float64).block_uploads == 0
     assert result.success and result.message.startswith("converged: float64")
     host = jacobian.to_host()
     d = result.step
     defect = host.rmatvec(host.matvec(d) + residual) + diagonal**2 * d
-    assert np.linalg.norm(defect) <= 1.01 * 1e-6 * solver.rhs_norm
+    assert np.linalg.norm(defect) <= 1.01 * 1e-6 * result.rhs_norm
 
 
 # -- solves ------------------------------------------------------------------------------------

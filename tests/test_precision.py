@@ -14,6 +14,7 @@ from pydantic import ValidationError
 
 from solver import SolverError, SolverOptions, read_bal, solve
 from solver.evaluator import BundleAdjustmentEvaluator
+from solver.linear.base import PerSolveOptions
 from solver.linear.mixed_pcg import MixedImplicitSchurPCGSolver
 from solver.linear.schur import SchurStep, SchurStructure
 from solver.precision import EPS32, EPS_FACTOR, float32_tolerances, phases, working_dtype
@@ -239,7 +240,7 @@ def test_mixed_steps_meet_the_float64_forcing_tolerance(name, eta):
     evaluator, jacobian, residual, diagonal, rhs = linearization(name)
     options = SolverOptions(eta=eta, linear_solver="pcg", max_linear_iterations=2000)
     for solver in _mixed_solvers(evaluator, options):
-        result = solver.solve(jacobian, residual, diagonal, eta)
+        result = solver.solve(jacobian, residual, PerSolveOptions(diagonal, eta))
         assert result.success, result.message
         assert result.step.dtype == np.float64
         defect = float64_defect(jacobian, residual, diagonal, result.step)
@@ -255,7 +256,7 @@ def test_float32_cg_alone_misses_a_tight_forcing_tolerance(name):
     options = SolverOptions(eta=1e-7, linear_solver="pcg", max_linear_iterations=2000)
     solver = next(_mixed_solvers(evaluator, options))
     solver.max_refinements = 0
-    result = solver.solve(jacobian, residual, diagonal, 1e-7)
+    result = solver.solve(jacobian, residual, PerSolveOptions(diagonal, 1e-7))
     defect = float64_defect(jacobian, residual, diagonal, result.step)
     assert np.linalg.norm(defect) > 1e-7 * np.linalg.norm(rhs)
     assert result.message.startswith("stopped after 0 refinements")
@@ -268,7 +269,7 @@ def test_mixed_refinement_stays_within_the_linear_iteration_cap(name):
     evaluator, jacobian, residual, diagonal, rhs = linearization(name)
     options = SolverOptions(eta=1e-10, linear_solver="pcg", max_linear_iterations=6)
     for solver in _mixed_solvers(evaluator, options):
-        result = solver.solve(jacobian, residual, diagonal, 1e-10)
+        result = solver.solve(jacobian, residual, PerSolveOptions(diagonal, 1e-10))
         assert result.success, result.message
         assert result.iterations == 6, (type(solver).__name__, result.message)
         assert result.message.startswith("stopped at 6 CG iterations (the cap)")

@@ -11,6 +11,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
 from solver.jacobian import BAJacobian
+from solver.linear.base import PerSolveOptions
 from solver.linear.cholmod import CholmodSchurSolver
 from solver.linear.pcg import ImplicitSchurPCGSolver
 from solver.linear.schur import SchurStep, SchurStructure, batched_cholesky_inverse
@@ -101,7 +102,7 @@ def test_random_structure_has_single_view_points(problem) -> None:
 def test_cholmod_matches_direct_solve(problem, ordering: str) -> None:
     jac, residual, diagonal, ref = problem
     solver = make(CholmodSchurSolver, jac, ordering=ordering)
-    result = solver.solve(jac, residual, diagonal, 0.1)
+    result = solver.solve(jac, residual, PerSolveOptions(diagonal, 0.1))
     assert result.success and result.iterations == 1
     assert result.step.dtype == np.float64
     assert relative_error(result.step, ref) < 1e-10
@@ -112,7 +113,8 @@ def test_cholmod_matches_direct_solve(problem, ordering: str) -> None:
 
 def test_pcg_with_tiny_eta_matches_direct_solve(problem) -> None:
     jac, residual, diagonal, ref = problem
-    result = make(ImplicitSchurPCGSolver, jac).solve(jac, residual, diagonal, 1e-10)
+    result = make(ImplicitSchurPCGSolver, jac).solve(jac, residual,
+                                                     PerSolveOptions(diagonal, 1e-10))
     assert result.success, result.message
     assert 1 < result.iterations <= 9 * jac.num_cameras
     assert relative_error(result.step, ref) < 1e-6
@@ -122,8 +124,8 @@ def test_pcg_meets_forcing_criterion(problem) -> None:
     jac, residual, diagonal, _ = problem
     s, b = reduced_system(jac, diagonal, residual)
     solver = make(ImplicitSchurPCGSolver, jac)
-    loose = solver.solve(jac, residual, diagonal, 0.1)
-    tight = solver.solve(jac, residual, diagonal, 1e-10)
+    loose = solver.solve(jac, residual, PerSolveOptions(diagonal, 0.1))
+    tight = solver.solve(jac, residual, PerSolveOptions(diagonal, 1e-10))
     assert loose.success
     x = loose.step[: 9 * jac.num_cameras]
     assert np.linalg.norm(s @ x - b) <= 0.1 * np.linalg.norm(b)
@@ -134,16 +136,16 @@ def test_pcg_meets_forcing_criterion(problem) -> None:
 def test_pcg_iteration_cap_and_minimum(problem) -> None:
     jac, residual, diagonal, _ = problem
     capped = make(ImplicitSchurPCGSolver, jac, max_linear_iterations=2)
-    result = capped.solve(jac, residual, diagonal, 1e-12)
+    result = capped.solve(jac, residual, PerSolveOptions(diagonal, 1e-12))
     assert result.iterations == 2 and "reached 2 iterations" in result.message
     forced = make(ImplicitSchurPCGSolver, jac, min_linear_iterations=6)
-    assert forced.solve(jac, residual, diagonal, 0.9).iterations == 6
+    assert forced.solve(jac, residual, PerSolveOptions(diagonal, 0.9)).iterations == 6
 
 
 def test_back_substitution_gives_the_point_step(problem) -> None:
     """Points of the cholmod step satisfy the point rows of the full system exactly."""
     jac, residual, diagonal, _ = problem
-    step = make(CholmodSchurSolver, jac).solve(jac, residual, diagonal, 0.1).step
+    step = make(CholmodSchurSolver, jac).solve(jac, residual, PerSolveOptions(diagonal, 0.1)).step
     a = jac.to_sparse()
     h = a.T @ a + sp.diags(diagonal**2)
     nc = 9 * jac.num_cameras
@@ -162,7 +164,7 @@ def test_repeated_observation_of_a_point_by_one_camera() -> None:
     ref = direct_step(dup, residual, diagonal)
     for cls, tol, eta in ((CholmodSchurSolver, 1e-10, 0.1),
                           (ImplicitSchurPCGSolver, 1e-6, 1e-12)):
-        result = make(cls, dup).solve(dup, residual, diagonal, eta)
+        result = make(cls, dup).solve(dup, residual, PerSolveOptions(diagonal, eta))
         assert relative_error(result.step, ref) < tol, cls.name
 
 
@@ -175,7 +177,7 @@ def test_float32_runs_in_float32(cls: type) -> None:
                      jac64.point_blocks.astype(np.float32), jac64.camera_index,
                      jac64.point_index, 8, 150)
     result = make(cls, jac, precision="float32").solve(
-        jac, residual.astype(np.float32), diagonal.astype(np.float32), 1e-6)
+        jac, residual.astype(np.float32), PerSolveOptions(diagonal.astype(np.float32), 1e-6))
     assert result.success
     assert result.step.dtype == np.float32
     assert relative_error(result.step.astype(np.float64), ref) < 1e-3
@@ -188,7 +190,7 @@ def test_singular_camera_block_is_a_failed_step(cls: type) -> None:
     jac.camera_blocks[jac.camera_index == 2] = 0.0
     residual, diagonal = damping(jac)
     diagonal[18:27] = 0.0
-    result = make(cls, jac).solve(jac, residual, diagonal, 0.1)
+    result = make(cls, jac).solve(jac, residual, PerSolveOptions(diagonal, 0.1))
     assert not result.success
     assert "not positive definite" in result.message
 
@@ -199,7 +201,7 @@ def test_singular_point_block_is_a_failed_step(cls: type) -> None:
     jac.point_blocks[jac.point_index == 3] = 0.0
     residual, diagonal = damping(jac)
     diagonal[45 + 9:45 + 12] = 0.0
-    result = make(cls, jac).solve(jac, residual, diagonal, 0.1)
+    result = make(cls, jac).solve(jac, residual, PerSolveOptions(diagonal, 0.1))
     assert not result.success
     assert result.message == "1 point blocks of J^T J + D^2 are not positive definite"
 
@@ -337,14 +339,15 @@ def ladybug() -> tuple[BAJacobian, np.ndarray, np.ndarray, np.ndarray]:
 
 def test_cholmod_on_ladybug(ladybug) -> None:
     jac, residual, diagonal, ref = ladybug
-    result = make(CholmodSchurSolver, jac).solve(jac, residual, diagonal, 0.1)
+    result = make(CholmodSchurSolver, jac).solve(jac, residual, PerSolveOptions(diagonal, 0.1))
     assert result.success
     assert relative_error(result.step, ref) < 1e-8
 
 
 def test_pcg_on_ladybug(ladybug) -> None:
     jac, residual, diagonal, ref = ladybug
-    result = make(ImplicitSchurPCGSolver, jac).solve(jac, residual, diagonal, 1e-10)
+    result = make(ImplicitSchurPCGSolver, jac).solve(jac, residual,
+                                                     PerSolveOptions(diagonal, 1e-10))
     assert result.success, result.message
     assert relative_error(result.step, ref) < 1e-6
 
@@ -430,7 +433,8 @@ def test_pcg_steps_agree_across_product_layouts(ladybug, monkeypatch) -> None:
     steps = {}
     for layout, threshold in (("camera-major", 0), ("bsr", 10**9)):
         monkeypatch.setattr(schur, "CAMERA_MAJOR_MIN_OBSERVATIONS", threshold)
-        result = make(ImplicitSchurPCGSolver, jac).solve(jac, residual, diagonal, 1e-10)
+        result = make(ImplicitSchurPCGSolver, jac).solve(jac, residual,
+                                                         PerSolveOptions(diagonal, 1e-10))
         assert result.success, result.message
         steps[layout] = result.step
     assert relative_error(steps["camera-major"], steps["bsr"]) < 1e-8
@@ -475,14 +479,16 @@ def test_pcg_stops_at_the_deadline_with_its_iterate(ladybug, precision: str) -> 
     jac, residual, diagonal, ref = ladybug
     cls = MixedImplicitSchurPCGSolver if precision == "mixed" else ImplicitSchurPCGSolver
     solver = make(cls, jac, max_linear_iterations=1000)
-    stopped = solver.solve(jac, residual, diagonal, 1e-12, deadline=time.perf_counter())
+    stopped = solver.solve(jac, residual,
+                           PerSolveOptions(diagonal, 1e-12, deadline=time.perf_counter()))
     assert stopped.success and stopped.iterations == 1
     assert "time limit" in stopped.message
     g = jac.rmatvec(residual)
     jd = jac.matvec(stopped.step)
     model = -(g @ stopped.step) - 0.5 * (jd @ jd + np.sum((diagonal * stopped.step) ** 2))
     assert model > 0
-    free = solver.solve(jac, residual, diagonal, 1e-12, deadline=time.perf_counter() + 3600)
+    free = solver.solve(jac, residual,
+                        PerSolveOptions(diagonal, 1e-12, deadline=time.perf_counter() + 3600))
     assert free.iterations > 10 and "time limit" not in free.message
 
 

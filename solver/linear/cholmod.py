@@ -22,7 +22,7 @@ from ..errors import LinearSolverError
 from ..jacobian import BAJacobian
 from ..options import SolverOptions
 from ..parallel import resolve_threads
-from .base import StepResult
+from .base import PerSolveOptions, StepSolverOptions, StepSummary, failed
 from .blas import factorization_blas
 from .schur import BLOCK, CAMERA_SIZE, SchurStep, SchurStructure
 
@@ -65,7 +65,8 @@ class CholmodSchurSolver:
     name = "cholmod"
 
     def __init__(self, camera_index: np.ndarray, point_index: np.ndarray, num_cameras: int,
-                 num_points: int, options: SolverOptions) -> None:
+                 num_points: int, options: StepSolverOptions | SolverOptions) -> None:
+        options = StepSolverOptions.of(options)
         if options.ordering not in ORDERINGS:
             raise LinearSolverError(f"ordering {options.ordering!r} is not supported by "
                                     f"cholmod; use one of {', '.join(ORDERINGS)}")
@@ -91,12 +92,12 @@ class CholmodSchurSolver:
                 f"CHOLMOD could not analyze S with ordering {options.ordering!r}: {exc}"
             ) from exc
         self._blas = factorization_blas(num_cameras)
-        self.timings: dict[str, float] = {}
 
-    def solve(self, jacobian: BAJacobian, residual: np.ndarray, diagonal: np.ndarray,
-              eta: float = 0.0, deadline: float | None = None) -> StepResult:
-        """Solve (J^T J + diag(diagonal)^2) d = -J^T residual through S (eta and
-        deadline unused: the solve is exact)."""
+    def solve(self, jacobian: BAJacobian, residual: np.ndarray,
+              per_solve: PerSolveOptions) -> StepSummary:
+        """Solve (J^T J + D^2) d = -J^T residual through S (eta and the deadline unused:
+        the solve is exact)."""
+        diagonal = per_solve.D
         t0 = time.perf_counter()
         if self._layout is not None:
             from .compiled_schur import CompiledSchurStep
@@ -105,9 +106,9 @@ class CholmodSchurSolver:
         else:
             step = SchurStep(self.structure, jacobian, residual, diagonal)
         if not step.points_ok:
-            return StepResult(np.zeros(jacobian.shape[1], jacobian.dtype), success=False,
-                              message=f"{step.num_bad_points} point blocks of J^T J + D^2 "
-                              "are not positive definite")
+            return failed(np.zeros(jacobian.shape[1], jacobian.dtype),
+                          f"{step.num_bad_points} point blocks of J^T J + D^2 are not "
+                          "positive definite")
         t_eliminated = time.perf_counter()
         if self._layout is not None:
             step.write_values(self.matrix.data)
@@ -121,20 +122,19 @@ class CholmodSchurSolver:
                 warnings.simplefilter("error", CholmodWarning)
                 self.factor.cholesky_inplace(self.matrix)
         except CholmodNotPositiveDefiniteError as exc:
-            return StepResult(np.zeros(jacobian.shape[1], jacobian.dtype), success=False,
-                              message=f"S is not positive definite (CHOLMOD: {exc})")
+            return failed(np.zeros(jacobian.shape[1], jacobian.dtype),
+                          f"S is not positive definite (CHOLMOD: {exc})")
         except (CholmodError, CholmodWarning) as exc:
-            return StepResult(np.zeros(jacobian.shape[1], jacobian.dtype), success=False,
-                              message=f"CHOLMOD factorization of S failed: {exc}")
+            return failed(np.zeros(jacobian.shape[1], jacobian.dtype),
+                          f"CHOLMOD factorization of S failed: {exc}")
         t2 = time.perf_counter()
         camera_step = self.factor(step.rhs.astype(np.float64))
         t3 = time.perf_counter()
         if not np.all(np.isfinite(camera_step)):
-            return StepResult(np.zeros(jacobian.shape[1], jacobian.dtype), success=False,
-                              message="CHOLMOD solve gave a non-finite step")
+            return failed(np.zeros(jacobian.shape[1], jacobian.dtype),
+                          "CHOLMOD solve gave a non-finite step")
         full = step.back_substitute(camera_step.astype(step.dtype))
         t4 = time.perf_counter()
-        self.timings = {"build_s": t1 - t0, "eliminate": t_eliminated - t0,
-                        "assemble": t1 - t_eliminated, "factorize": t2 - t1, "solve": t3 - t2,
-                        "back_substitute": t4 - t3}
-        return StepResult(full, iterations=1)
+        return StepSummary(full, iterations=1, timings={
+            "build_s": t1 - t0, "eliminate": t_eliminated - t0, "assemble": t1 - t_eliminated,
+            "factorize": t2 - t1, "solve": t3 - t2, "back_substitute": t4 - t3})

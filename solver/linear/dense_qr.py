@@ -13,7 +13,7 @@ import scipy.sparse as sp
 
 from ..jacobian import Jacobian
 from ..options import SolverOptions
-from .base import StepResult
+from .base import PerSolveOptions, StepSolverOptions, StepSummary, failed
 
 
 def dense_matrix(jacobian: Jacobian) -> np.ndarray:
@@ -36,15 +36,14 @@ class DenseQRSolver:
 
     name = "dense_qr"
 
-    def __init__(self, options: SolverOptions | None = None) -> None:
-        self.options = options
+    def __init__(self, options: StepSolverOptions | SolverOptions | None = None) -> None:
+        self.options = StepSolverOptions.of(options)
 
-    def solve(
-        self, jacobian: Jacobian, residual: np.ndarray, diagonal: np.ndarray, eta: float,
-        deadline: float | None = None,
-    ) -> StepResult:
-        """Solve (J.T J + diag(d)^2) x = -J.T r; `eta` and `deadline` are ignored (the solve
-        is exact)."""
+    def solve(self, jacobian: Jacobian, residual: np.ndarray,
+              per_solve: PerSolveOptions) -> StepSummary:
+        """Solve (J.T J + D^2) x = -J.T r; eta and the deadline are ignored (the solve is
+        exact)."""
+        diagonal = per_solve.D
         j = dense_matrix(jacobian)
         m, n = j.shape
         dtype = np.result_type(j.dtype, residual.dtype)
@@ -54,11 +53,10 @@ class DenseQRSolver:
         q, r = la.qr(augmented, mode="economic", overwrite_a=True, check_finite=False)
         pivots = np.abs(np.diag(r))
         if n and not pivots.min() > np.finfo(dtype).tiny:
-            return StepResult(step=np.zeros(n, dtype), iterations=1, success=False,
-                              message="dense QR: the augmented Jacobian is rank deficient")
+            return failed(np.zeros(n, dtype), "dense QR: the augmented Jacobian is rank "
+                          "deficient")
         step = la.solve_triangular(r, q[:m].T @ -residual.astype(dtype, copy=False),
                                    check_finite=False)
         if not np.all(np.isfinite(step)):
-            return StepResult(step=step, iterations=1, success=False,
-                              message="dense QR: the step is not finite")
-        return StepResult(step=step.astype(dtype, copy=False), iterations=1)
+            return failed(step, "dense QR: the step is not finite")
+        return StepSummary(step.astype(dtype, copy=False), iterations=1)

@@ -20,7 +20,7 @@ from ..errors import LinearSolverError
 from ..jacobian import BAJacobian
 from ..options import SolverOptions
 from ..parallel import resolve_threads
-from .base import StepResult
+from .base import PerSolveOptions, StepSolverOptions, StepSummary, failed
 from .blas import factorization_blas
 from .schur import BLOCK, CAMERA_SIZE, SchurStep, SchurStructure
 
@@ -46,12 +46,12 @@ class DenseSchurSolver:
     name = "dense_schur"
 
     def __init__(self, camera_index: np.ndarray, point_index: np.ndarray, num_cameras: int,
-                 num_points: int, options: SolverOptions) -> None:
+                 num_points: int, options: StepSolverOptions | SolverOptions) -> None:
         if num_cameras > MAX_DENSE_CAMERAS:
             raise LinearSolverError(
                 f"dense_schur holds S densely ({9 * num_cameras}^2 entries); {num_cameras} "
                 f"cameras is more than its limit of {MAX_DENSE_CAMERAS}: use cholmod or pcg")
-        self.options = options
+        self.options = options = StepSolverOptions.of(options)
         compiled = use_compiled(options.cpu_kernels)
         self.structure = SchurStructure(camera_index, point_index, num_cameras, num_points,
                                         pairs=not compiled,
@@ -66,18 +66,16 @@ class DenseSchurSolver:
         n = CAMERA_SIZE * self.structure.num_cameras
         self._dense = np.zeros((n, n))
         self._blas = factorization_blas(num_cameras)
-        self.timings: dict[str, float] = {}
 
-    def _failure(self, jacobian: BAJacobian, message: str) -> StepResult:
-        return StepResult(np.zeros(jacobian.shape[1], jacobian.dtype), success=False,
-                          message=message)
+    def _failure(self, jacobian: BAJacobian, message: str) -> StepSummary:
+        return failed(np.zeros(jacobian.shape[1], jacobian.dtype), message)
 
-    def solve(self, jacobian: BAJacobian, residual: np.ndarray, diagonal: np.ndarray,
-              eta: float = 0.0, deadline: float | None = None) -> StepResult:
-        """Solve (J^T J + diag(diagonal)^2) d = -J^T residual through S (eta and
-        deadline unused: the solve is exact)."""
+    def solve(self, jacobian: BAJacobian, residual: np.ndarray,
+              per_solve: PerSolveOptions) -> StepSummary:
+        """Solve (J^T J + D^2) d = -J^T residual through S (eta and the deadline unused:
+        the solve is exact)."""
         t0 = time.perf_counter()
-        step = self._step(jacobian, residual, diagonal)
+        step = self._step(jacobian, residual, per_solve.D)
         if not step.points_ok:
             return self._failure(jacobian, f"{step.num_bad_points} point blocks of "
                                  "J^T J + D^2 are not positive definite")
@@ -107,9 +105,9 @@ class DenseSchurSolver:
             return self._failure(jacobian, "dense Cholesky solve gave a non-finite step")
         full = step.back_substitute(camera_step.astype(step.dtype))
         t4 = time.perf_counter()
-        self.timings = {"build_s": t1 - t0, "factorize": t2 - t1, "solve": t3 - t2,
-                        "back_substitute": t4 - t3}
-        return StepResult(full, iterations=1)
+        return StepSummary(full, iterations=1, timings={
+            "build_s": t1 - t0, "factorize": t2 - t1, "solve": t3 - t2,
+            "back_substitute": t4 - t3})
 
     def _step(self, jacobian: BAJacobian, residual: np.ndarray, diagonal: np.ndarray):
         """The step's point elimination: compiled kernels or the numpy `SchurStep`."""

@@ -28,7 +28,15 @@ from scipy.sparse.linalg import LinearOperator, lsmr
 
 from ..jacobian import CAMERA_SIZE, POINT_SIZE, BAJacobian, Jacobian, MatrixJacobian
 from ..options import SolverOptions
-from .base import StepResult, past
+from .base import (
+    MAX_ITERATIONS,
+    SUCCESS,
+    PerSolveOptions,
+    StepSolverOptions,
+    StepSummary,
+    failed,
+    past,
+)
 from .blas import single_threaded_blas
 
 # Restarts are a safety net, not the method: cap them so a stagnating LSMR does not loop.
@@ -147,17 +155,17 @@ class LSMRSolver:
 
     name = "lsmr"
 
-    def __init__(self, options: SolverOptions | None = None) -> None:
-        self.max_iterations = options.max_linear_iterations if options else 500
+    def __init__(self, options: StepSolverOptions | SolverOptions | None = None) -> None:
+        self.options = StepSolverOptions.of(options)
+        self.max_iterations = self.options.max_linear_iterations
 
-    def solve(
-        self, jacobian: Jacobian, residual: np.ndarray, diagonal: np.ndarray, eta: float,
-        deadline: float | None = None,
-    ) -> StepResult:
+    def solve(self, jacobian: Jacobian, residual: np.ndarray,
+              per_solve: PerSolveOptions) -> StepSummary:
         """Approximately solve (J.T J + diag(d)^2) x = -J.T r to relative residual eta
         The solve's `deadline` interrupts LSMR; its iterate is lost (scipy's lsmr keeps
         it), so a step cut short is an unsuccessful one and the LM stops at its time
         limit with the last accepted solution."""
+        diagonal, eta, deadline = per_solve.D, per_solve.eta, per_solve.deadline
         m, n = jacobian.shape
         dtype = np.dtype(jacobian.dtype)
         products = _assembled(jacobian)
@@ -179,21 +187,22 @@ class LSMRSolver:
                     out = lsmr(operator, b, atol=atol, btol=0.0, conlim=0.0,
                                maxiter=self.max_iterations - total, x0=y if total else None)
                 except _PastDeadline:
-                    return StepResult(step=np.zeros(n, dtype), iterations=max(total, 1),
-                                      success=False,
-                                      message="lsmr: stopped at the solve's time limit")
+                    return failed(np.zeros(n, dtype), "lsmr: stopped at the solve's time "
+                                  "limit", iterations=max(total, 1))
                 y, istop, itn, normr, normar = out[0], out[1], out[2], out[3], out[4]
                 total += itn
                 if normar <= target or total >= self.max_iterations or istop in (0, 4, 5, 6):
                     break
         step = precondition(y.astype(dtype)).astype(dtype, copy=False)
         if not np.all(np.isfinite(step)):
-            return StepResult(step=step, iterations=total, success=False,
-                              message="lsmr: the step is not finite")
-        message = "" if normar <= target or target == 0.0 else (
+            return failed(step, "lsmr: the step is not finite", iterations=total)
+        reached = normar <= target or target == 0.0
+        message = "" if reached else (
             f"lsmr: relative normal-equations residual {eta * normar / target:.2e}"
             f" > eta {eta:.2e} after {total} iterations (istop {istop})")
-        return StepResult(step=step, iterations=max(total, 1), success=True, message=message)
+        return StepSummary(step, iterations=max(total, 1),
+                           termination=SUCCESS if reached else MAX_ITERATIONS, message=message,
+                           relative_residual=eta * normar / target if target else 0.0)
 
 
 def _assembled(jacobian: Jacobian) -> Jacobian:

@@ -21,9 +21,18 @@ from collections.abc import Callable
 import numpy as np
 
 from ..jacobian import BAJacobian, Jacobian
-from ..options import SolverOptions
-from .base import StepResult, past, terms_of_product
+from .base import (
+    MAX_ITERATIONS,
+    SUCCESS,
+    TIME_LIMIT,
+    PerSolveOptions,
+    StepSummary,
+    failed,
+    past,
+    terms_of_product,
+)
 from .blas import single_threaded_blas
+from .cg import CGResult
 from .pcg import ImplicitSchurPCGSolver
 from .schur import CAMERA_SIZE, POINT_SIZE, ImplicitSchurOperator, SchurStep
 
@@ -45,19 +54,19 @@ def normal_equations_defect(jacobian: Jacobian, residual: np.ndarray, d2: np.nda
     return -jacobian.rmatvec(residual + jd) - d2 * step, terms_of_product(jd, residual)
 
 
-Correction = Callable[[np.ndarray, float, int], tuple[np.ndarray | None, int, str]]
+Correction = Callable[[np.ndarray, float, int], CGResult]
 
 
 def refine_in_float64(jacobian: Jacobian, residual: np.ndarray, diagonal: np.ndarray,
                       step: np.ndarray, b_norm: float, eta: float, correct: Correction,
                       max_refinements: int, iterations: int, budget: int,
-                      deadline: float | None = None) -> tuple[StepResult, float, int]:
+                      deadline: float | None = None) -> tuple[StepSummary, int]:
     """Iterative refinement of a float32 step in float64, shared by the CPU and OpenCL
-    mixed solvers: (result, float64 relative residual, corrections made).
+    mixed solvers: (summary, with the float64 relative residual; corrections made).
 
     Checks `step` (float64, updated in place) against the full normal equations and adds
-    `correct(-defect, inner_eta, cap)` (a float32 solve of the same system in at most
-    `cap` CG iterations: correction, iterations, message; None on failure) until
+    `correct(-defect, inner_eta, cap)` (a float32 CG solve of the same system in at most
+    `cap` iterations, its x the full correction; None on failure) until
     |defect| <= eta |b|, `max_refinements`, the solve's `deadline`, or `budget` CG
     iterations in all (`iterations` so far). The budget is the float64 pcg's iteration
     cap: where CG stops at the cap, the float64 solve returns its capped iterate too, so
@@ -75,20 +84,21 @@ def refine_in_float64(jacobian: Jacobian, residual: np.ndarray, diagonal: np.nda
                 or spent):
             break
         refinements += 1
-        correction, more, message = correct(-defect, min(0.5, eta * b_norm / defect_norm),
-                                            budget - iterations)
-        iterations += more
-        if correction is None:
-            return (StepResult(np.zeros_like(step), iterations=iterations, success=False,
-                               message=message), relative, refinements)
-        step += correction
-    state = "converged" if defect_norm <= eta * b_norm else (
-        "stopped at the solve's time limit" if past(deadline) else
-        f"stopped at {iterations} CG iterations (the cap)" if spent else
-        f"stopped after {refinements} refinements")
-    return StepResult(step, iterations=iterations, model_terms=terms, message=(
-        f"{state}: float64 relative residual {relative:.3g} "
-        f"({refinements} float32 corrections)")), relative, refinements
+        correction = correct(-defect, min(0.5, eta * b_norm / defect_norm),
+                             budget - iterations)
+        iterations += correction.iterations
+        if correction.x is None:
+            return (failed(np.zeros_like(step), correction.message, iterations=iterations,
+                           relative_residual=relative, rhs_norm=b_norm), refinements)
+        step += correction.x
+    termination, state = (SUCCESS, "converged") if defect_norm <= eta * b_norm else (
+        (TIME_LIMIT, "stopped at the solve's time limit") if past(deadline) else
+        (MAX_ITERATIONS, f"stopped at {iterations} CG iterations (the cap)") if spent else
+        (MAX_ITERATIONS, f"stopped after {refinements} refinements"))
+    return StepSummary(step, iterations=iterations, termination=termination,
+                       model_terms=terms, relative_residual=relative, rhs_norm=b_norm,
+                       message=f"{state}: float64 relative residual {relative:.3g} "
+                       f"({refinements} float32 corrections)"), refinements
 
 
 class MixedImplicitSchurPCGSolver(ImplicitSchurPCGSolver):
@@ -96,47 +106,39 @@ class MixedImplicitSchurPCGSolver(ImplicitSchurPCGSolver):
 
     max_refinements = 4
 
-    def __init__(self, camera_index: np.ndarray, point_index: np.ndarray, num_cameras: int,
-                 num_points: int, options: SolverOptions) -> None:
-        super().__init__(camera_index, point_index, num_cameras, num_points, options)
-        self.rhs_norm = float("nan")
-
-    def solve(self, jacobian: BAJacobian, residual: np.ndarray, diagonal: np.ndarray,
-              eta: float | None = None, deadline: float | None = None) -> StepResult:
-        """Solve (J^T J + diag(diagonal)^2) d = -J^T residual (float64 in and out)."""
-        eta = self.options.eta if eta is None else eta
+    def solve(self, jacobian: BAJacobian, residual: np.ndarray,
+              per_solve: PerSolveOptions) -> StepSummary:
+        """Solve (J^T J + D^2) d = -J^T residual (float64 in and out)."""
+        eta, deadline, diagonal = per_solve.eta, per_solve.deadline, per_solve.D
         t0 = time.perf_counter()
         zero = np.zeros(jacobian.shape[1], np.float64)
         prepared = self._prepare(jacobian, residual, diagonal, zero, " (float32)",
                                  np.float32)
-        if isinstance(prepared, StepResult):
+        if isinstance(prepared, StepSummary):
             return prepared
         step, preconditioner, operator = prepared
         t1 = time.perf_counter()
-        camera_step, iterations, message = self._cg(operator, step.rhs, preconditioner, eta,
-                                                    deadline)
-        if camera_step is None:
-            return StepResult(zero, iterations=iterations, success=False, message=message)
-        b_norm = self.rhs_norm = float(np.linalg.norm(step.rhs.astype(np.float64)))
+        cg = self._cg(operator, step.rhs, preconditioner, eta, deadline)
+        if cg.x is None:
+            return cg.summary(zero, {"build_s": t1 - t0, "cg": time.perf_counter() - t1})
+        b_norm = float(np.linalg.norm(step.rhs.astype(np.float64)))
         with single_threaded_blas():
-            d = step.back_substitute(camera_step, operator).astype(np.float64)
+            d = step.back_substitute(cg.x, operator).astype(np.float64)
 
-        def correct(gradient: np.ndarray, inner_eta: float, cap: int
-                    ) -> tuple[np.ndarray | None, int, str]:
+        def correct(gradient: np.ndarray, inner_eta: float, cap: int) -> CGResult:
             reduced = _set_gradient(step, operator, gradient.astype(np.float32))
-            correction, more, message = self._cg(operator, reduced, preconditioner, inner_eta,
-                                                 deadline, cap)
-            if correction is not None:
+            correction = self._cg(operator, reduced, preconditioner, inner_eta, deadline, cap)
+            if correction.x is not None:
                 with single_threaded_blas():
-                    correction = step.back_substitute(correction, operator)
-            return correction, more, message
+                    correction.x = step.back_substitute(correction.x, operator)
+            return correction
 
         t2 = time.perf_counter()
-        result, self.relative_residual, refinements = refine_in_float64(
+        result, refinements = refine_in_float64(
             jacobian, residual, diagonal, d, b_norm, eta, correct, self.max_refinements,
-            iterations, self.max_iterations, deadline)
-        self.timings = {"build_s": t1 - t0, "cg": t2 - t1,
-                        "refine": time.perf_counter() - t2, "refinements": refinements}
+            cg.iterations, self.max_iterations, deadline)
+        result.timings = {"build_s": t1 - t0, "cg": t2 - t1,
+                          "refine": time.perf_counter() - t2, "refinements": refinements}
         return result
 
 

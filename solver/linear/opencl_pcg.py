@@ -24,7 +24,19 @@ from ..backends.opencl import get_context
 from ..backends.opencl_schur import DeviceSchurStep, DeviceSchurStructure
 from ..jacobian import CAMERA_SIZE, BAJacobian
 from ..options import SolverOptions
-from .base import StepResult, past, time_limit_message
+from .base import (
+    FAILURE,
+    MAX_ITERATIONS,
+    SUCCESS,
+    TIME_LIMIT,
+    PerSolveOptions,
+    StepSolverOptions,
+    StepSummary,
+    failed,
+    past,
+    time_limit_message,
+)
+from .cg import CGResult
 from .mixed_pcg import refine_in_float64
 
 
@@ -34,21 +46,19 @@ class OpenCLSchurPCGSolver:
     name = "pcg"
 
     def __init__(self, camera_index: np.ndarray, point_index: np.ndarray, num_cameras: int,
-                 num_points: int, options: SolverOptions) -> None:
-        self.options = options
+                 num_points: int, options: StepSolverOptions | SolverOptions) -> None:
+        self.options = options = StepSolverOptions.of(options)
         self.context = get_context(options.device)
         self.device_name = self.context.name
         self._args = (camera_index, point_index, num_cameras, num_points)
         self._structures: dict[tuple[np.dtype, ...], DeviceSchurStructure] = {}
-        self.max_iterations = max(options.max_linear_iterations, options.min_linear_iterations)
-        self.timings: dict[str, float] = {}
-        self.relative_residual = self.rhs_norm = float("nan")
+        self.max_iterations = options.max_iterations
         self.structure(self.device_dtype, self.jacobian_dtype, self.residual_dtype)
 
     @property
     def device_dtype(self) -> np.dtype:
         """The arithmetic type the device structure is first built for."""
-        return np.dtype(self.options.precision)
+        return np.dtype(np.float32 if self.options.precision == "float32" else np.float64)
 
     @property
     def jacobian_dtype(self) -> np.dtype:
@@ -75,79 +85,79 @@ class OpenCLSchurPCGSolver:
         return self._structures[key]
 
     def solve(self, jacobian: BAJacobian | DeviceJacobian, residual: np.ndarray,
-              diagonal: np.ndarray, eta: float | None = None,
-              deadline: float | None = None) -> StepResult:
-        """Solve (J^T J + diag(diagonal)^2) d = -J^T residual to relative residual eta (CG
-        stops at `deadline` with its iterate)."""
-        eta = self.options.eta if eta is None else eta
+              per_solve: PerSolveOptions) -> StepSummary:
+        """Solve (J^T J + D^2) d = -J^T residual to relative residual eta (CG stops at the
+        deadline with its iterate)."""
         t0 = time.perf_counter()
         zero = np.zeros(jacobian.shape[1], jacobian.dtype)
-        step = self._prepare(self.structure(jacobian.dtype), jacobian, residual, diagonal,
+        step = self._prepare(self.structure(jacobian.dtype), jacobian, residual, per_solve.D,
                              zero)
-        if isinstance(step, StepResult):
+        if isinstance(step, StepSummary):
             return step
         t1 = time.perf_counter()
-        ok, iterations, message = self._cg(step, eta, deadline)
+        cg = self._cg(step, per_solve.eta, per_solve.deadline)
         t2 = time.perf_counter()
-        if not ok:
-            self.timings = {"build_s": t1 - t0, "cg": t2 - t1}
-            return StepResult(zero, iterations=iterations, success=False, message=message)
+        timings = {"build_s": t1 - t0, "cg": t2 - t1}
+        if not cg.ok:
+            return cg.summary(zero, timings)
         full = step.back_substitute("x").astype(jacobian.dtype, copy=False)
-        self.timings = {"build_s": t1 - t0, "cg": t2 - t1,
-                        "back_substitute": time.perf_counter() - t2}
-        return StepResult(full, iterations=iterations, message=message)
+        timings["back_substitute"] = time.perf_counter() - t2
+        return cg.summary(full, timings)
 
     def _prepare(self, structure: DeviceSchurStructure, jacobian: BAJacobian | DeviceJacobian,
                  residual: np.ndarray, diagonal: np.ndarray, zero: np.ndarray, note: str = ""
-                 ) -> DeviceSchurStep | StepResult:
+                 ) -> DeviceSchurStep | StepSummary:
         """The step's device system (on `structure`) with its preconditioner, or the failed
         result."""
         step = DeviceSchurStep(structure, jacobian, residual, diagonal)
         if not step.points_ok:
-            return StepResult(zero, success=False, message=f"{step.num_bad_points} point "
-                              f"blocks of J^T J + D^2 are not positive definite{note}")
+            return failed(zero, f"{step.num_bad_points} point blocks of J^T J + D^2 are not "
+                          f"positive definite{note}", iterations=0)
         if not step.invert_preconditioner():
-            return StepResult(zero, success=False, message="Schur-Jacobi preconditioner: a "
-                              f"diagonal block of S is not positive definite{note}")
+            return failed(zero, "Schur-Jacobi preconditioner: a diagonal block of S is not "
+                          f"positive definite{note}", iterations=0)
         return step
 
     def _cg(self, step: DeviceSchurStep, eta: float, deadline: float | None = None,
-            cap: int | None = None) -> tuple[bool, int, str]:
+            cap: int | None = None) -> CGResult:
         """PCG on S x = b in the device buffers x, res, z, p, q, in at most `cap` iterations
-        (default `max_iterations`): (ok, iterations, message)."""
+        (default `max_iterations`); its x is the buffer's name ("x")."""
         cap = cap or self.max_iterations
         st = step.st
         n = CAMERA_SIZE * st.num_cameras
         st.zero("x", n)
         st.dot("b", "b", n, 0)
-        b_norm = self.rhs_norm = math.sqrt(max(st.read_scalars(1)[0], 0.0))
-        self.relative_residual = 0.0
+        b_norm = math.sqrt(max(st.read_scalars(1)[0], 0.0))
         if b_norm == 0.0:
-            return True, 0, "zero right-hand side"
+            return CGResult("x", 0, SUCCESS, "zero right-hand side", 0.0, b_norm)
         tolerance = eta * b_norm
         st.copy("b", "res", n)
         step.precondition("res", "z")
         st.copy("z", "p", n)
         st.dot("res", "z", n, 0)
         rz = st.read_scalars(1)[0]
+        relative = 1.0
         for iteration in range(1, cap + 1):
             step.apply("p", "q")
             st.sum_partials("xy", st.num_cameras, 1, 0)
             pq = st.read_scalars(1)[0]
             if not pq > 0 or not math.isfinite(pq):
-                return False, iteration, "S is not positive definite (p^T S p <= 0 in CG)"
+                return CGResult(None, iteration, FAILURE, "S is not positive definite "
+                                "(p^T S p <= 0 in CG)", relative, b_norm)
             st.cg_update(rz / pq)
             rr, rz_new = st.read_scalars(2)
             r_norm = math.sqrt(max(rr, 0.0))
-            self.relative_residual = r_norm / b_norm
+            relative = r_norm / b_norm
             if r_norm <= tolerance and iteration >= self.options.min_linear_iterations:
-                return True, iteration, f"converged: relative residual {r_norm / b_norm:.3g}"
+                return CGResult("x", iteration, SUCCESS, "converged: relative residual "
+                                f"{relative:.3g}", relative, b_norm)
             if past(deadline):
-                return True, iteration, time_limit_message(iteration, self.relative_residual)
+                return CGResult("x", iteration, TIME_LIMIT,
+                                time_limit_message(iteration, relative), relative, b_norm)
             st.run("update_p", n, st.real(rz_new / rz), st.buffers["z"], st.buffers["p"])
             rz = rz_new
-        return True, cap, (f"reached {cap} iterations: relative residual "
-                           f"{self.relative_residual:.3g}")
+        return CGResult("x", cap, MAX_ITERATIONS, f"reached {cap} iterations: relative "
+                        f"residual {relative:.3g}", relative, b_norm)
 
 
 class MixedPrecisionPCGSolver(OpenCLSchurPCGSolver):
@@ -183,35 +193,32 @@ class MixedPrecisionPCGSolver(OpenCLSchurPCGSolver):
         return np.dtype(np.float64)
 
     def solve(self, jacobian: BAJacobian | DeviceJacobian, residual: np.ndarray,
-              diagonal: np.ndarray, eta: float | None = None,
-              deadline: float | None = None) -> StepResult:
-        """Solve (J^T J + diag(diagonal)^2) d = -J^T residual (float64 in and out)."""
-        eta = self.options.eta if eta is None else eta
+              per_solve: PerSolveOptions) -> StepSummary:
+        """Solve (J^T J + D^2) d = -J^T residual (float64 in and out)."""
+        eta, deadline, diagonal = per_solve.eta, per_solve.deadline, per_solve.D
         t0 = time.perf_counter()
         zero = np.zeros(jacobian.shape[1], np.float64)
         structure = self.structure(np.float32, getattr(jacobian, "block_dtype", jacobian.dtype),
                                    jacobian.dtype)
         step = self._prepare(structure, jacobian, residual, diagonal, zero, " (float32)")
-        if isinstance(step, StepResult):
+        if isinstance(step, StepSummary):
             return step
         t1 = time.perf_counter()
-        ok, iterations, message = self._cg(step, eta, deadline)
-        if not ok:
-            return StepResult(zero, iterations=iterations, success=False, message=message)
-        b_norm = self.rhs_norm
+        cg = self._cg(step, eta, deadline)
+        if not cg.ok:
+            return cg.summary(zero, {"build_s": t1 - t0, "cg": time.perf_counter() - t1})
         d = step.back_substitute("x").astype(np.float64)
 
-        def correct(gradient: np.ndarray, inner_eta: float, cap: int
-                    ) -> tuple[np.ndarray | None, int, str]:
+        def correct(gradient: np.ndarray, inner_eta: float, cap: int) -> CGResult:
             step.set_gradient(gradient)
-            ok, more, message = self._cg(step, inner_eta, deadline, cap)
-            return (step.back_substitute("x") if ok else None), more, message
+            correction = self._cg(step, inner_eta, deadline, cap)
+            correction.x = step.back_substitute("x") if correction.ok else None
+            return correction
 
         t2 = time.perf_counter()
-        result, self.relative_residual, refinements = refine_in_float64(
-            jacobian, residual, diagonal, d, b_norm, eta, correct, self.max_refinements,
-            iterations, self.max_iterations, deadline)
-        self.rhs_norm = b_norm
-        self.timings = {"build_s": t1 - t0, "cg": t2 - t1,
-                        "refine": time.perf_counter() - t2, "refinements": refinements}
+        result, refinements = refine_in_float64(
+            jacobian, residual, diagonal, d, cg.rhs_norm, eta, correct, self.max_refinements,
+            cg.iterations, self.max_iterations, deadline)
+        result.timings = {"build_s": t1 - t0, "cg": t2 - t1,
+                          "refine": time.perf_counter() - t2, "refinements": refinements}
         return result

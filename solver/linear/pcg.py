@@ -17,8 +17,22 @@ from ..backends.compiled import use_compiled
 from ..jacobian import BAJacobian
 from ..options import SolverOptions
 from ..parallel import resolve_threads
-from .base import StepResult, dot64, norm64, past, time_limit_message
+from .base import (
+    FAILURE,
+    MAX_ITERATIONS,
+    SUCCESS,
+    TIME_LIMIT,
+    PerSolveOptions,
+    StepSolverOptions,
+    StepSummary,
+    dot64,
+    failed,
+    norm64,
+    past,
+    time_limit_message,
+)
 from .blas import single_threaded_blas
+from .cg import CGResult
 from .schur import CAMERA_SIZE, ImplicitSchurOperator, SchurStep, SchurStructure
 
 
@@ -41,8 +55,8 @@ class ImplicitSchurPCGSolver:
     name = "pcg"
 
     def __init__(self, camera_index: np.ndarray, point_index: np.ndarray, num_cameras: int,
-                 num_points: int, options: SolverOptions) -> None:
-        self.options = options
+                 num_points: int, options: StepSolverOptions | SolverOptions) -> None:
+        self.options = options = StepSolverOptions.of(options)
         self.structure = SchurStructure(camera_index, point_index, num_cameras, num_points,
                                         pairs=False, threads=resolve_threads(options.num_threads))
         self._layout = None
@@ -50,37 +64,32 @@ class ImplicitSchurPCGSolver:
             from .compiled_schur import CompiledSchurLayout
 
             self._layout = CompiledSchurLayout(self.structure)
-        self.max_iterations = max(options.max_linear_iterations, options.min_linear_iterations)
-        self.timings: dict[str, float] = {}
-        self.relative_residual = float("nan")
+        self.max_iterations = options.max_iterations
 
-    def solve(self, jacobian: BAJacobian, residual: np.ndarray, diagonal: np.ndarray,
-              eta: float | None = None, deadline: float | None = None) -> StepResult:
-        """Solve (J^T J + diag(diagonal)^2) d = -J^T residual to relative residual eta (CG
-        stops at `deadline` with its iterate)."""
-        eta = self.options.eta if eta is None else eta
+    def solve(self, jacobian: BAJacobian, residual: np.ndarray,
+              per_solve: PerSolveOptions) -> StepSummary:
+        """Solve (J^T J + D^2) d = -J^T residual to relative residual eta (CG stops at the
+        deadline with its iterate)."""
         t0 = time.perf_counter()
         zero = np.zeros(jacobian.shape[1], jacobian.dtype)
-        prepared = self._prepare(jacobian, residual, diagonal, zero)
-        if isinstance(prepared, StepResult):
+        prepared = self._prepare(jacobian, residual, per_solve.D, zero)
+        if isinstance(prepared, StepSummary):
             return prepared
         step, preconditioner, operator = prepared
         t1 = time.perf_counter()
-        camera_step, iterations, message = self._cg(operator, step.rhs, preconditioner, eta,
-                                                    deadline)
+        cg = self._cg(operator, step.rhs, preconditioner, per_solve.eta, per_solve.deadline)
         t2 = time.perf_counter()
-        if camera_step is None:
-            self.timings = {"build_s": t1 - t0, "cg": t2 - t1}
-            return StepResult(zero, iterations=iterations, success=False, message=message)
+        timings = {"build_s": t1 - t0, "cg": t2 - t1}
+        if cg.x is None:
+            return cg.summary(zero, timings)
         with single_threaded_blas():
-            full = step.back_substitute(camera_step, operator)
-        self.timings = {"build_s": t1 - t0, "cg": t2 - t1,
-                        "back_substitute": time.perf_counter() - t2}
-        return StepResult(full, iterations=iterations, message=message)
+            full = step.back_substitute(cg.x, operator)
+        timings["back_substitute"] = time.perf_counter() - t2
+        return cg.summary(full, timings)
 
     def _prepare(self, jacobian: BAJacobian, residual: np.ndarray, diagonal: np.ndarray,
                  zero: np.ndarray, note: str = "", dtype: np.dtype | None = None
-                 ) -> tuple[SchurStep, np.ndarray, ImplicitSchurOperator] | StepResult:
+                 ) -> tuple[SchurStep, np.ndarray, ImplicitSchurOperator] | StepSummary:
         """(Schur step, preconditioner, implicit S) for one LM step, or the failed result;
         `dtype` is the step's (`SchurStep`), the Jacobian's by default; with the compiled
         kernels, a `compiled_schur.CompiledSchurStep` and its operator."""
@@ -91,8 +100,8 @@ class ImplicitSchurPCGSolver:
         else:
             step = SchurStep(self.structure, jacobian, residual, diagonal, dtype)
         if not step.points_ok:
-            return StepResult(zero, success=False, message=f"{step.num_bad_points} point "
-                              f"blocks of J^T J + D^2 are not positive definite{note}")
+            return failed(zero, f"{step.num_bad_points} point blocks of J^T J + D^2 are not "
+                          f"positive definite{note}", iterations=0)
         if self._layout is not None:
             operator = step.reduced_operator()
             preconditioner = operator.preconditioner()
@@ -103,15 +112,15 @@ class ImplicitSchurPCGSolver:
         if preconditioner is not None:
             preconditioner = preconditioner.astype(step.dtype, copy=False)
         if preconditioner is None:
-            return StepResult(zero, success=False, message="Schur-Jacobi preconditioner: a "
-                              f"diagonal block of S is not positive definite{note}")
+            return failed(zero, "Schur-Jacobi preconditioner: a diagonal block of S is not "
+                          f"positive definite{note}", iterations=0)
         return step, preconditioner, operator
 
     def _cg(self, operator: ImplicitSchurOperator, b: np.ndarray, preconditioner: np.ndarray,
             eta: float, deadline: float | None = None, cap: int | None = None
-            ) -> tuple[np.ndarray | None, int, str]:
-        """(camera step or None on failure, iterations, message) of PCG on S x = b, in at
-        most `cap` iterations (default `max_iterations`).
+            ) -> CGResult:
+        """PCG on S x = b (x: the camera step, None on failure), in at most `cap`
+        iterations (default `max_iterations`).
 
         With one BLAS thread: the operator's per-camera gemv calls are too small to gain
         from a second one, which on a busy 2-core machine only spins.
@@ -122,38 +131,41 @@ class ImplicitSchurPCGSolver:
 
     def _cg_loop(self, operator: ImplicitSchurOperator, b: np.ndarray,
                  preconditioner: np.ndarray, eta: float, deadline: float | None, cap: int
-                 ) -> tuple[np.ndarray | None, int, str]:
+                 ) -> CGResult:
         x = np.zeros_like(b)
         b_norm = norm64(b)
-        self.relative_residual = 0.0
         if b_norm == 0.0:
-            return x, 0, "zero right-hand side"
+            return CGResult(x, 0, SUCCESS, "zero right-hand side", 0.0, b_norm)
         tolerance = eta * b_norm
         r = b.copy()
         z = self._precondition(preconditioner, r)
         p = z.copy()
         rz = dot64(r, z)
+        relative = 1.0
         for iteration in range(1, cap + 1):
             q = operator.matvec(p)
             pq = dot64(p, q)
             if not pq > 0 or not np.isfinite(pq):
-                return None, iteration, "S is not positive definite (p^T S p <= 0 in CG)"
+                return CGResult(None, iteration, FAILURE, "S is not positive definite "
+                                "(p^T S p <= 0 in CG)", relative, b_norm)
             alpha = rz / pq
             x += alpha * p
             r -= alpha * q
             r_norm = norm64(r)
-            self.relative_residual = r_norm / b_norm
+            relative = r_norm / b_norm
             if r_norm <= tolerance and iteration >= self.options.min_linear_iterations:
-                return x, iteration, f"converged: relative residual {r_norm / b_norm:.3g}"
+                return CGResult(x, iteration, SUCCESS, "converged: relative residual "
+                                f"{relative:.3g}", relative, b_norm)
             if past(deadline):
-                return x, iteration, time_limit_message(iteration, self.relative_residual)
+                return CGResult(x, iteration, TIME_LIMIT,
+                                time_limit_message(iteration, relative), relative, b_norm)
             z = self._precondition(preconditioner, r)
             rz_new = dot64(r, z)
             p *= rz_new / rz
             p += z
             rz = rz_new
-        return x, cap, (f"reached {cap} iterations: relative residual "
-                        f"{self.relative_residual:.3g}")
+        return CGResult(x, cap, MAX_ITERATIONS, f"reached {cap} iterations: relative "
+                        f"residual {relative:.3g}", relative, b_norm)
 
     @staticmethod
     def _precondition(preconditioner: np.ndarray, r: np.ndarray) -> np.ndarray:
