@@ -1,6 +1,6 @@
 """Where each Schur step solver stops winning: time to 1.001·C* of `dense_schur`, `cholmod`
 and `pcg` on synthetic ring problems of growing size (the `auto` thresholds of
-`solver.linear.registry` are set from this). Not a test. Example:
+`solver.linear.factory` are set from this). Not a test. Example:
 
     python -m bench.crossover --sizes 25,50,100,200,400,1000,2000 --points-per-camera 100
 

@@ -28,7 +28,8 @@ from bench.device_bench import problem_spec, read_rows
 from solver import SolverOptions
 from solver.bundle import make_evaluator
 from solver.linear.base import PerSolveOptions
-from solver.precision import make_phase_step_solver, phases
+from solver.linear.factory import make_step_solver
+from solver.precision import phases
 
 PRECISIONS = ("float64", "float32", "mixed")
 
@@ -38,7 +39,7 @@ def step_times(problem, options: SolverOptions, repeat: int) -> dict[str, float]
     phase = phases(options)[0]
     evaluator = make_evaluator(problem, phase.options)
     t = time.perf_counter()
-    solver = make_phase_step_solver(phase, evaluator)
+    solver = make_step_solver(phase.options, evaluator, phase.precision)
     setup = time.perf_counter() - t
     _, residual, jacobian = evaluator.linearize(evaluator.x0())
     diagonal = np.sqrt(np.clip(jacobian.column_norms_sq(), options.min_lm_diagonal,

@@ -6,7 +6,7 @@ Jacobian kept on the device), interleaved in one process, fastest of `--repeat`.
         --precisions float64 mixed --max-iterations 5 --repeat 3
 
 Each run is what `solver.solve` does for the precision's single phase (the step solver of
-`solver.precision.make_phase_step_solver`, the LM driver `solver.lm.minimize`) with only
+`solver.linear.factory.make_step_solver`, the LM driver `solver.lm.minimize`) with only
 the evaluator differing, after one untimed warm-up run per case (0 iterations: the kernel
 builds). Prints, per problem and precision, wall time and its split (residual = candidate
 costs, jacobian = linearization + gradient + column scaling, linear = step solves, as
@@ -23,8 +23,9 @@ from pathlib import Path
 
 from solver import SolverOptions, read_bal
 from solver.evaluator import BundleAdjustmentEvaluator
+from solver.linear.factory import make_step_solver
 from solver.lm import minimize
-from solver.precision import make_phase_step_solver, phases
+from solver.precision import phases
 
 DATA = Path(__file__).resolve().parent.parent / "tests" / "data"
 EVALUATORS = ("host", "device")
@@ -49,7 +50,7 @@ def run(problem, precision: str, evaluator_kind: str, args: argparse.Namespace) 
     start = time.perf_counter()
     make = OpenCLEvaluator if evaluator_kind == "device" else BundleAdjustmentEvaluator
     evaluator = make(problem, phase.options)
-    step_solver = make_phase_step_solver(phase, evaluator)
+    step_solver = make_step_solver(phase.options, evaluator, phase.precision)
     cg: list[int] = []
     result = minimize(evaluator, evaluator.x0(), step_solver, phase.options,
                       lambda report: cg.append(report.linear_solver_iterations),

@@ -44,7 +44,7 @@ def start_jacobian(problem: object) -> tuple[object, np.ndarray, np.ndarray]:
 
 
 def bench_steps(spec: str, solvers: list[str], repeats: int) -> None:
-    from solver.linear.registry import make_step_solver
+    from solver.linear.factory import make_step_solver
 
     jac, residual, diagonal = start_jacobian(problems.load_spec(spec))
     print(f"{problems.label(spec)}: {jac.num_cameras} cameras, {len(jac.camera_index)} "

@@ -9,12 +9,14 @@ from typing import Any
 
 import numpy as np
 
+from .backends.registry import backend_for
 from .bal import BALProblem
 from .evaluator import BundleAdjustmentEvaluator
+from .linear.factory import make_step_solver
 from .lm import jacobi_scaling_at, minimize
 from .options import SolverOptions
 from .ordering import PointOrder, locality_order
-from .precision import Phase, jacobian_block_dtype, make_phase_step_solver, phases
+from .precision import Phase, jacobian_block_dtype, phases
 from .report import CONVERGED_STATUSES, IterationReport, SolveSummary
 
 IterationCallback = Callable[[IterationReport], bool | None]
@@ -23,12 +25,11 @@ SnapshotCallback = Callable[[int, np.ndarray, np.ndarray], None]
 
 def make_evaluator(problem: BALProblem, options: SolverOptions,
                    block_dtype: np.dtype | None = None) -> BundleAdjustmentEvaluator:
-    """The evaluator for `options.device`: numpy on the CPU, the camera kernels (Jacobian
-    kept on the device, its blocks in `block_dtype` if given) on OpenCL."""
-    if options.device == "cpu":
-        return BundleAdjustmentEvaluator(problem, options)
-    from .backends.opencl_evaluator import OpenCLEvaluator
-    return OpenCLEvaluator(problem, options, block_dtype)
+    """The evaluator of the backend of `options.device` (`solver.backends.registry`):
+    numpy or compiled kernels on the CPU, the camera kernels (Jacobian kept on the device,
+    its blocks in `block_dtype` if given) on OpenCL."""
+    backend = backend_for(options.device, options.cpu_kernels)
+    return backend.make_evaluator(problem, options, block_dtype)
 
 
 class _SnapshotEvaluator:
@@ -179,7 +180,7 @@ class _PhasedRun:
         evaluator = make_evaluator(self.problem, options,
                                    jacobian_block_dtype(phase, self.problem.num_cameras))
         tracked = _SnapshotEvaluator(evaluator)
-        step_solver = make_phase_step_solver(phase, evaluator)
+        step_solver = make_step_solver(options, evaluator, phase.precision)
         x0 = evaluator.x0() if self.x is None else self.x.astype(evaluator.dtype)
         if not self.results and self.resume_from is not None:
             if self.scale is None and options.jacobi_scaling:

@@ -4,7 +4,8 @@
 - `mixed`: residuals, costs, rho and the parameter update in float64; for `pcg` the
   Jacobian blocks, Schur products and CG in float32 with the step refined in float64 to
   the float64 forcing tolerance (`linear.mixed_pcg` on the CPU, `linear.opencl_pcg.
-  MixedPrecisionPCGSolver` on OpenCL; OpenCL evaluations store the blocks in float32,
+  MixedPrecisionPCGSolver` on OpenCL, both chosen by `linear.factory` for the phase's
+  precision `mixed`; OpenCL evaluations store the blocks in float32,
   numpy ones keep float64 blocks that the step rounds as it reads). The direct solvers
   (`cholmod`, `dense_schur`) run their float64 path under `mixed` (see docs/precision.md
   for the measurement).
@@ -71,7 +72,7 @@ def phases(options: SolverOptions) -> list[Phase]:
 
 def mixed_pcg(phase: Phase, num_cameras: int) -> bool:
     """Whether the phase's steps are the mixed-precision pcg."""
-    from .linear.registry import resolve_name
+    from .linear.factory import resolve_name
 
     return phase.mixed and resolve_name(phase.options, num_cameras) == "pcg"
 
@@ -81,21 +82,8 @@ def jacobian_block_dtype(phase: Phase, num_cameras: int) -> np.dtype | None:
     float32 for the mixed pcg on OpenCL (its step reads them rounded anyway; J x, J^T r and
     the float64 check then read half the bytes). The numpy mixed pcg keeps float64 blocks:
     numpy's products of float32 blocks with float64 vectors cast inside and run slower."""
-    if mixed_pcg(phase, num_cameras) and phase.options.device != "cpu":
+    from .backends.registry import OPENCL, backend_for
+
+    if mixed_pcg(phase, num_cameras) and backend_for(phase.options.device).name == OPENCL:
         return np.dtype(np.float32)
     return None
-
-
-def make_phase_step_solver(phase: Phase, structure):
-    """The step solver of a phase: the registry's, or its mixed-precision pcg."""
-    from .linear.registry import make_step_solver
-
-    options = phase.options
-    if not mixed_pcg(phase, structure.num_cameras):
-        return make_step_solver(options, structure)
-    if options.device != "cpu":
-        from .linear.opencl_pcg import MixedPrecisionPCGSolver as solver_class
-    else:
-        from .linear.mixed_pcg import MixedImplicitSchurPCGSolver as solver_class
-    return solver_class(structure.camera_index, structure.point_index,
-                        structure.num_cameras, structure.num_points, options)

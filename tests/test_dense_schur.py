@@ -9,7 +9,7 @@ from test_schur import damping, direct_step, make, random_jacobian, relative_err
 
 from solver.errors import LinearSolverError
 from solver.jacobian import BAJacobian
-from solver.linear import dense_schur, registry
+from solver.linear import dense_schur, factory
 from solver.linear.base import PerSolveOptions
 from solver.linear.cholmod import CholmodSchurSolver
 from solver.linear.dense_schur import DenseSchurSolver
@@ -82,19 +82,19 @@ def test_too_many_cameras_is_a_clear_error() -> None:
 
 
 @pytest.mark.parametrize("cameras,expected", [
-    (1, "dense_schur"), (registry.AUTO_DENSE_SCHUR_MAX_CAMERAS, "dense_schur"),
-    (registry.AUTO_DENSE_SCHUR_MAX_CAMERAS + 1, "cholmod"),
-    (registry.AUTO_CHOLMOD_MAX_CAMERAS, "cholmod"),
-    (registry.AUTO_CHOLMOD_MAX_CAMERAS + 1, "pcg"), (None, "dense_qr")])
+    (1, "dense_schur"), (factory.AUTO_DENSE_SCHUR_MAX_CAMERAS, "dense_schur"),
+    (factory.AUTO_DENSE_SCHUR_MAX_CAMERAS + 1, "cholmod"),
+    (factory.AUTO_CHOLMOD_MAX_CAMERAS, "cholmod"),
+    (factory.AUTO_CHOLMOD_MAX_CAMERAS + 1, "pcg"), (None, "dense_qr")])
 def test_auto_rule(cameras, expected) -> None:
-    assert registry.resolve_name(SolverOptions(), cameras) == expected
-    assert registry.resolve_name(SolverOptions(linear_solver="dense_schur"), 10 ** 6) == (
+    assert factory.resolve_name(SolverOptions(), cameras) == expected
+    assert factory.resolve_name(SolverOptions(linear_solver="dense_schur"), 10 ** 6) == (
         "dense_schur")
 
 
 def test_dense_schur_needs_ba_structure() -> None:
     with pytest.raises(ValueError, match="needs a bundle-adjustment problem"):
-        registry.make_step_solver(SolverOptions(linear_solver="dense_schur"))
+        factory.make_step_solver(SolverOptions(linear_solver="dense_schur"))
 
 
 def test_small_factorizations_run_on_one_blas_thread() -> None:

@@ -148,8 +148,8 @@ def test_the_float32_phase_is_released_before_the_float64_phase_builds(monkeypat
 
     real_evaluator = solver.bundle.make_evaluator
     monkeypatch.setattr(solver.bundle, "make_evaluator", tracking(real_evaluator))
-    monkeypatch.setattr(solver.bundle, "make_phase_step_solver",
-                        tracking(solver.bundle.make_phase_step_solver))
+    monkeypatch.setattr(solver.bundle, "make_step_solver",
+                        tracking(solver.bundle.make_step_solver))
     summary = solve(problem("trafalgar"), SolverOptions(precision="float32-then-float64",
                                                         linear_solver="pcg"))
     assert [p["precision"] for p in summary.phases] == ["float32", "float64"]

@@ -22,7 +22,7 @@ def blas_controller() -> Any | None:
     """threadpoolctl's handle on the loaded BLAS libraries, or None without threadpoolctl.
 
     Built once (scanning the loaded libraries takes ~10 ms), after the libraries the
-    factorizations use (CHOLMOD's, scipy's LAPACK) are loaded: `registry` calls it.
+    factorizations use (CHOLMOD's, scipy's LAPACK) are loaded: `factory` calls it.
     """
     try:
         from threadpoolctl import ThreadpoolController

@@ -1,0 +1,116 @@
+"""The one step-solver factory, keyed on (linear solver, backend, precision).
+
+`make_step_solver(options, structure)` resolves `auto` (`resolve_name`), the backend of
+`options.device` / `options.cpu_kernels` (`solver.backends.registry`) and the precision
+(`float64`, `float32`, or `mixed`: float32 linear algebra refined in float64), and builds
+the class `STEP_SOLVERS` names for that key; a key it lacks is a `SolverError` saying what
+runs there. Ceres' `LinearSolver::Create` plays the same part.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+from ..backends.registry import COMPILED, NUMPY, OPENCL, backend_for
+from ..errors import SolverError
+from ..options import SolverOptions
+
+# The Schur solvers' libraries (CHOLMOD, scipy's LAPACK: ~150 ms to import) load with this
+# module, not inside the first `solve`: like Ceres' shared library, they are not solving.
+from . import cholmod, dense_schur, pcg  # noqa: F401
+from .base import StepSolver, StepSolverOptions
+from .blas import blas_controller
+
+blas_controller()
+
+# `auto` on a BA problem: dense_schur up to AUTO_DENSE_SCHUR_MAX_CAMERAS cameras, cholmod
+# up to AUTO_CHOLMOD_MAX_CAMERAS, pcg above; measured in docs/benchmarks.md ("Choosing the
+# step solver").
+AUTO_DENSE_SCHUR_MAX_CAMERAS = 100
+AUTO_CHOLMOD_MAX_CAMERAS = 4000
+# Solvers of bundle-adjustment problems (built from the problem's structure) and of
+# general ones (built from the options alone).
+SCHUR_SOLVERS = ("cholmod", "dense_schur", "pcg")
+GENERAL_SOLVERS = ("dense_qr", "lsmr")
+PRECISIONS = ("float64", "float32", "mixed")
+CPU = (NUMPY, COMPILED)
+
+
+def _table() -> dict[tuple[str, str, str], str]:
+    """(linear solver, backend, precision) -> "module:Class" under solver.linear. The
+    direct solvers and lsmr run their float64 path under `mixed` (docs/precision.md)."""
+    table: dict[tuple[str, str, str], str] = {}
+    classes = {"cholmod": "cholmod:CholmodSchurSolver",
+               "dense_schur": "dense_schur:DenseSchurSolver",
+               "dense_qr": "dense_qr:DenseQRSolver", "lsmr": "lsmr:LSMRSolver"}
+    for backend in CPU:
+        for precision in PRECISIONS:
+            for name, path in classes.items():
+                table[name, backend, precision] = path
+            table["pcg", backend, precision] = (
+                "mixed_pcg:MixedImplicitSchurPCGSolver" if precision == "mixed"
+                else "pcg:ImplicitSchurPCGSolver")
+    for precision in PRECISIONS:
+        table["pcg", OPENCL, precision] = (
+            "opencl_pcg:MixedPrecisionPCGSolver" if precision == "mixed"
+            else "opencl_pcg:OpenCLSchurPCGSolver")
+    return table
+
+
+STEP_SOLVERS = _table()
+
+
+def resolve_name(options: SolverOptions | StepSolverOptions, num_cameras: int | None) -> str:
+    """The concrete solver `auto` stands for, for a BA problem or (None) a general one.
+
+    On an OpenCL device only pcg runs, so `auto` is pcg there for BA problems.
+    """
+    if options.linear_solver != "auto":
+        return options.linear_solver
+    if num_cameras is None:
+        return "dense_qr"
+    if options.device != "cpu":
+        return "pcg"
+    if num_cameras <= AUTO_DENSE_SCHUR_MAX_CAMERAS:
+        return "dense_schur"
+    return "cholmod" if num_cameras <= AUTO_CHOLMOD_MAX_CAMERAS else "pcg"
+
+
+def step_solver_class(name: str, backend: str, precision: str) -> type:
+    """The class of the step solver for a key, or a SolverError naming what runs there."""
+    path = STEP_SOLVERS.get((name, backend, precision))
+    if path is None:
+        if precision not in PRECISIONS:
+            raise SolverError(f"precision {precision!r} has no single step solver (its "
+                              "phases do: solver.precision.phases)")
+        runs = sorted({n for n, b, _ in STEP_SOLVERS if b == backend})
+        where = "an OpenCL device" if backend == OPENCL else f"the {backend} backend"
+        raise SolverError(f"{where} runs only linear_solver={', '.join(map(repr, runs))}, "
+                          f"not {name!r}")
+    module, cls = path.split(":")
+    return getattr(importlib.import_module(f"{__package__}.{module}"), cls)
+
+
+def make_step_solver(options: SolverOptions | StepSolverOptions, structure: Any | None = None,
+                     precision: str | None = None) -> StepSolver:
+    """Build the step solver for `options` (`precision`, e.g. a phase's, in place of the
+    options' own when given).
+
+    `structure` is the BA evaluator (camera_index, point_index, num_cameras, num_points) for
+    the Schur solvers; general problems pass None and get dense_qr or lsmr.
+    """
+    options = StepSolverOptions.of(options, precision)
+    num_cameras = None if structure is None else structure.num_cameras
+    name = resolve_name(options, num_cameras)
+    backend = backend_for(options.device, options.cpu_kernels).name
+    if backend == OPENCL and (name != "pcg" or structure is None):
+        raise SolverError(f"device={options.device!r} runs only linear_solver='pcg' on "
+                          f"bundle-adjustment problems, not {name!r}")
+    cls = step_solver_class(name, backend, options.precision)
+    if name in SCHUR_SOLVERS:
+        if structure is None:
+            raise ValueError(f"linear_solver={name!r} needs a bundle-adjustment problem")
+        return cls(structure.camera_index, structure.point_index, structure.num_cameras,
+                   structure.num_points, options)
+    return cls(options)
