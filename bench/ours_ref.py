@@ -31,7 +31,13 @@ def load_kernels(cpu_kernels: str | None) -> float | None:
     if "cpu_kernels" not in SolverOptions.model_fields:
         return None
     kernels = cpu_kernels or SolverOptions().cpu_kernels
-    return compiled.warm_up() if compiled.use_compiled(kernels) else None
+    if not compiled.use_compiled(kernels):
+        return None
+    try:
+        from solver.backends.kernel_load import load_kernels as load
+    except ImportError:     # a checkout before kernel_load
+        return compiled.warm_up()
+    return load().seconds
 
 
 def _kernels_used(options: Any) -> str | None:

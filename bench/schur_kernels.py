@@ -20,7 +20,7 @@ import numpy as np
 
 from bench import problems
 from bench.metrics import time_to
-from solver.backends import compiled
+from solver.backends.kernel_load import load_kernels
 from solver.linear.base import PerSolveOptions
 from solver.options import SolverOptions
 
@@ -106,7 +106,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--max-iterations", type=int, default=50)
     args = parser.parse_args()
-    print(f"kernel load/compile: {compiled.warm_up():.2f} s")
+    print(f"kernel load/compile: {load_kernels().seconds:.2f} s")
     if args.mode == "step":
         bench_steps(args.spec, args.solvers.split(","), args.repeats)
     else:

@@ -142,8 +142,8 @@ def run_row(row: str, problem: dict[str, Any], builds: dict[str, bundle_adjuster
 
 def warm_jit() -> str:
     """Fill numba's cache before any timed run (the timed runs are warm starts)."""
-    code = ("from solver.backends import compiled\n"
-            "print(compiled.warm_up() if hasattr(compiled, 'warm_up') else 'n/a')")
+    code = ("from solver.backends.kernel_load import load_kernels\n"
+            "print(load_kernels().seconds)")
     proc = run_measured([sys.executable, "-c", code], cwd=ROOT, timeout_s=900)
     try:
         return f"{float(proc.stdout):.3g} s"
@@ -227,7 +227,7 @@ def render(results: dict[str, Any], doc: Path, img_dir: Path) -> tuple[str, str 
     cli_rows = whole_process.summarize(results["cli"]["records"]) if results["cli"] else []
     parts = [f"Command: `{command}` (run {results['when']})", "", results["machine"],
              report.builds_text(results["builds"]),
-             f"- numba warm-up before the timed runs (`solver.backends.compiled.warm_up`): "
+             f"- numba warm-up before the timed runs (`solver.backends.kernel_load.load_kernels`): "
              f"{results['jit_warm_up']}; Faisceau's rows ran with cpu_kernels "
              f"{_kernels_used(results)}",
              f"- threads: Ceres {results.get('threads', '?')} (`--num_threads`), Faisceau "

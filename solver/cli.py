@@ -14,7 +14,6 @@ from pathlib import Path
 from .backends.kernel_load import PRECISION_DTYPES, KernelLoad, load_kernels
 from .bal import BALProblem, read_bal, write_bal
 from .errors import BALFormatError, DeviceError
-from .export import npz_bytes, ply_bytes
 from .options_cli import add_option_flags, options_from_args
 from .report import IterationReport, SolveSummary
 
@@ -54,6 +53,8 @@ def summary_text(s: SolveSummary) -> str:
 
 def write_solution(problem: BALProblem, summary: SolveSummary, out: Path) -> None:
     """Write the solution in the format named by the file suffix (.bal/.txt, .ply, .npz)."""
+    from .export import npz_bytes, ply_bytes  # scipy.spatial: ~0.3 s, only for --out
+
     suffixes = "".join(out.suffixes).lower()
     if suffixes.endswith(".ply"):
         out.write_bytes(ply_bytes(summary.points, summary.cameras))
@@ -75,10 +76,13 @@ def _solve(args: argparse.Namespace) -> int:
     problem = read_bal(args.file)
     from .backends.compiled import use_compiled
     from .bundle import solve
+    from .linear.factory import resolve_name
 
-    # Kernels load (or compile, on an empty cache) before the solve's clock starts; the
-    # summary reports it, so a cold start reads apart from a warm one.
-    load = (load_kernels(PRECISION_DTYPES[options.precision])
+    # The kernels of this precision and step solver load (or compile, on an empty cache)
+    # before the solve's clock starts; the summary reports it, so a cold start reads apart
+    # from a warm one.
+    load = (load_kernels(PRECISION_DTYPES[options.precision],
+                         (resolve_name(options, problem.num_cameras),))
             if options.device == "cpu" and use_compiled(options.cpu_kernels) else None)
 
     if args.report == "jsonl":

@@ -4,25 +4,20 @@
 is missing), "numpy" runs the vectorized reference implementation, "auto" compiles where
 numba imports. Kernels are `@njit(cache=True)`: compiled once, then loaded from numba's
 on-disk cache (`NUMBA_CACHE_DIR`, else beside the module or in the user's cache folder).
-`warm_up()` loads or compiles every kernel module, so a worker pays that before its first
-job rather than inside it.
+`solver.backends.kernel_load.load_kernels` loads or compiles them ahead, so a worker pays
+that before its first job rather than inside it.
 """
 
 from __future__ import annotations
 
-import importlib
-import time
 from functools import cache
 
 from ..errors import SolverError
 
-# Modules holding @njit kernels; each has `warm_up()` that calls every kernel once on tiny
-# inputs of every dtype it is used with.
-KERNEL_MODULES: tuple[str, ...] = (
-    "solver.backends.numba_camera",
-    "solver.backends.numba_jacobian",
-    "solver.backends.numba_schur",
-)
+# Options of every kernel: cached on disk, releasing the GIL (threads run disjoint parts),
+# strict floating point, and numpy's error model (a division by zero gives inf or NaN as
+# in the numpy reference, and no exception-raising code is compiled into the loops).
+JIT_OPTIONS = {"cache": True, "nogil": True, "fastmath": False, "error_model": "numpy"}
 
 
 @cache
@@ -43,12 +38,3 @@ def use_compiled(cpu_kernels: str) -> bool:
         raise SolverError("cpu_kernels='compiled' needs numba: pip install numba "
                           "(or use cpu_kernels='numpy')")
     return numba_available()
-
-
-def warm_up() -> float:
-    """Load (or compile, on an empty cache) every kernel; the seconds it took."""
-    start = time.perf_counter()
-    if numba_available():
-        for name in KERNEL_MODULES:
-            importlib.import_module(name).warm_up()
-    return time.perf_counter() - start

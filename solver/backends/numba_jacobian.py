@@ -19,18 +19,28 @@ import numpy as np
 from numba import njit
 
 from ..parallel import balanced_ranges, run_parts
+from .compiled import JIT_OPTIONS
 from .numba_camera import kernel_array
 
 CAMERA_SIZE = 9
 POINT_SIZE = 3
 
 
-@njit(cache=True, nogil=True)
-def matvec_kernel(jc, jp, camera_index, point_index, xc, xp, out, first, last):
-    """Rows [first, last) of J x: out[k] = Jc_k xc[camera_index[k]] + Jp_k xp[point_index[k]]."""
+@njit(**JIT_OPTIONS)
+def rows_kernel(jc, jp, camera_index, point_index, xc, xp, out, scale, first, last):
+    """Rows [first, last) of J x: out[k] = Jc_k xc[camera_index[k]] + Jp_k xp[point_index[k]];
+    with `scale` instead J <- J diag(x), each block's columns times its camera's and its
+    point's factors (out is not written). One kernel for both per-observation products:
+    each compiled function costs a cold start ~0.2 s."""
     for i in range(first, last):
         c, p = camera_index[i], point_index[i]
         for d in range(2):
+            if scale:
+                for j in range(CAMERA_SIZE):
+                    jc[i, d, j] *= xc[c, j]
+                for j in range(POINT_SIZE):
+                    jp[i, d, j] *= xp[p, j]
+                continue
             acc = 0.0
             for j in range(CAMERA_SIZE):
                 acc += np.float64(jc[i, d, j]) * np.float64(xc[c, j])
@@ -40,7 +50,7 @@ def matvec_kernel(jc, jp, camera_index, point_index, xc, xp, out, first, last):
             out[i, d] = acc + pacc
 
 
-@njit(cache=True, nogil=True)
+@njit(**JIT_OPTIONS)
 def transpose_kernel(jc, jp, order, point_ptr, camera_index, r, square, first, last,
                      acc, out_p):
     """Points [first, last): out_p[p] = sum_k Jp_k^T r_k over p's observations, and
@@ -73,19 +83,6 @@ def transpose_kernel(jc, jp, order, point_ptr, camera_index, r, square, first, l
         out_p[p, 0] = s0
         out_p[p, 1] = s1
         out_p[p, 2] = s2
-
-
-@njit(cache=True, nogil=True)
-def scale_kernel(jc, jp, camera_index, point_index, sc, sp, first, last):
-    """Rows [first, last) of J <- J diag(s): each block's columns times its camera's and
-    its point's factors."""
-    for i in range(first, last):
-        c, p = camera_index[i], point_index[i]
-        for d in range(2):
-            for j in range(CAMERA_SIZE):
-                jc[i, d, j] *= sc[c, j]
-            for j in range(POINT_SIZE):
-                jp[i, d, j] *= sp[p, j]
 
 
 class JacobianKernels:
@@ -121,8 +118,8 @@ class JacobianKernels:
     def matvec(self, jc: np.ndarray, jp: np.ndarray, x: np.ndarray) -> np.ndarray:
         xc, xp = self._split(kernel_array(x))
         out = np.empty((len(self.camera_index), 2), jc.dtype)
-        run_parts(lambda _, rows: matvec_kernel(jc, jp, self.camera_index, self.point_index,
-                                                xc, xp, out, *rows), self.rows)
+        run_parts(lambda _, rows: rows_kernel(jc, jp, self.camera_index, self.point_index,
+                                              xc, xp, out, False, *rows), self.rows)
         return out.ravel()
 
     def _sums(self, jc: np.ndarray, jp: np.ndarray, r: np.ndarray, square: bool
@@ -145,8 +142,9 @@ class JacobianKernels:
 
     def scale_columns(self, jc: np.ndarray, jp: np.ndarray, s: np.ndarray) -> None:
         sc, sp = self._split(kernel_array(s, jc.dtype))
-        run_parts(lambda _, rows: scale_kernel(jc, jp, self.camera_index, self.point_index,
-                                               sc, sp, *rows), self.rows)
+        run_parts(lambda _, rows: rows_kernel(jc, jp, self.camera_index, self.point_index,
+                                              sc, sp, self._no_r[jc.dtype], True, *rows),
+                  self.rows)
 
 
 def warm_up(dtypes: tuple[type, ...] = (np.float64, np.float32)) -> None:

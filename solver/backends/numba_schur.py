@@ -27,10 +27,10 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-_JIT = {"cache": True, "fastmath": False, "error_model": "numpy", "nogil": True}
+from .compiled import JIT_OPTIONS
 
 
-@njit(**_JIT)
+@njit(**JIT_OPTIONS)
 def eliminate_points(jc, jp, r, point_d2, order, point_ptr, cam, parts, zt, linv, sgp,
                      rhs_parts, first, last):
     """Per point: L^-1 (into linv, rounded to its type), L^-1 g_p (sgp), Zt (zt, formed
@@ -128,7 +128,7 @@ def eliminate_points(jc, jp, r, point_d2, order, point_ptr, cam, parts, zt, linv
     return nbad
 
 
-@njit(**_JIT)
+@njit(**JIT_OPTIONS)
 def camera_hessian(jc, camera_obs, camera_ptr, camera_d2, parts, u, first, last):
     """u[c] = sum over camera c's observations of Jc^T Jc, plus D_c^2 on its diagonal
     (float64); camera_obs lists Jacobian rows camera by camera."""
@@ -150,11 +150,18 @@ def camera_hessian(jc, camera_obs, camera_ptr, camera_d2, parts, u, first, last)
                     uc[j, i] = uc[i, j]
 
 
-@njit(inline="always", **_JIT)
-def _target_sum(zt, pair_a, pair_b, start, end, left, right, tile):
+@njit(cache=True, fastmath={"reassoc", "contract"}, error_model="numpy", nogil=True)
+def _pair_sum(zt, pair_a, pair_b, start, end, left, right, tile):
     """tile = sum over pairs e in start..end-1 of Zt_{pair_a[e]}^T Zt_{pair_b[e]} (9x9,
     float64): the pairs' blocks gathered as columns of left and right (9 x 3 per pair),
-    then 81 dot products (`_tile_dots`)."""
+    then tile[r, c] = left[r, :n] . right[c, :n] in 3x3 groups of dot products.
+
+    The one kernel compiled with reassociation (and fused multiply-adds): numba leaves
+    LLVM's SLP vectorizer off, so 9x9 block products compile to scalar code, and strict
+    floating point keeps the loop vectorizer from sums. Vectorized dot products over the
+    gathered pairs ran 2x faster than one BLAS product per block and ~4x faster than the
+    scalar block products. Only the order of the additions changes (no finite-math
+    assumptions: NaN and infinities propagate as usual)."""
     n = 0
     for e in range(start, end):
         za = zt[pair_a[e]]
@@ -166,19 +173,6 @@ def _target_sum(zt, pair_a, pair_b, start, end, left, right, tile):
                 la[n + m] = za[m, c]
                 rb[n + m] = zb[m, c]
         n += 3
-    _tile_dots(left, right, n, tile)
-
-
-@njit(cache=True, fastmath={"reassoc", "contract"}, error_model="numpy", nogil=True)
-def _tile_dots(left, right, n, tile):
-    """tile[r, c] = left[r, :n] . right[c, :n], in 3x3 groups of dot products.
-
-    The one kernel compiled with reassociation (and fused multiply-adds): numba leaves
-    LLVM's SLP vectorizer off, so 9x9 block products compile to scalar code, and strict
-    floating point keeps the loop vectorizer from sums. Vectorized dot products over the
-    gathered pairs ran 2x faster than one BLAS product per block and ~4x faster than the
-    scalar block products. Only the order of the additions changes (no finite-math
-    assumptions: NaN and infinities propagate as usual)."""
     for r0 in range(0, 9, 3):
         a0, a1, a2 = left[r0], left[r0 + 1], left[r0 + 2]
         for c0 in range(0, 9, 3):
@@ -207,7 +201,7 @@ def _tile_dots(left, right, n, tile):
             tile[r0 + 2, c0 + 2] = s22
 
 
-@njit(**_JIT)
+@njit(**JIT_OPTIONS)
 def assemble_schur(zt, u, row_parts, row_ptr, row_cols, pair_ptr, pair_a, pair_b,
                    row_offset, row_stride, lefts, rights, tiles, dense_n, out, first, last):
     """Write S's lower block triangle into the flat float64 array `out`, block row by block
@@ -227,8 +221,7 @@ def assemble_schur(zt, u, row_parts, row_ptr, row_cols, pair_ptr, pair_a, pair_b
                     out[(9 * i + r) * dense_n:(9 * i + r) * dense_n + 9 * i] = 0.0
             for t in range(row_ptr[i], row_ptr[i + 1]):
                 j = row_cols[t]
-                _target_sum(zt, pair_a, pair_b, pair_ptr[t], pair_ptr[t + 1], left, right,
-                            tile)
+                _pair_sum(zt, pair_a, pair_b, pair_ptr[t], pair_ptr[t + 1], left, right, tile)
                 if i == j:
                     for r in range(9):
                         for c in range(9):
@@ -249,7 +242,7 @@ def assemble_schur(zt, u, row_parts, row_ptr, row_cols, pair_ptr, pair_a, pair_b
                             out[off + c * st + r] = tile[r, c]
 
 
-@njit(**_JIT)
+@njit(**JIT_OPTIONS)
 def target_pairs(camera_ptr, camera_major, point_ptr, cam, pt, row_ptr, row_cols, diagonal):
     """(pair_ptr, pair_a, pair_b): the observation pairs (a, b) of one point with
     camera[a] = i, camera[b] = j <= i grouped by block (i, j), in the order of the row
@@ -286,10 +279,11 @@ def target_pairs(camera_ptr, camera_major, point_ptr, cam, pt, row_ptr, row_cols
     return ptr, pair_a, pair_b
 
 
-@njit(**_JIT)
+@njit(**JIT_OPTIONS)
 def row_pattern(camera_ptr, camera_major, point_ptr, cam, pt, num_cameras):
-    """(row_ptr, row_cols, pairs per row): for each camera i the sorted cameras j <= i that
-    share a point with it (i itself always), and how many observation pairs row i sums."""
+    """(row_ptr, row_cols, pairs per row): for each camera i the cameras j <= i that share
+    a point with it (i itself first, the others in the order met; the caller sorts
+    them), and how many observation pairs row i sums."""
     mark = np.full(num_cameras, -1, np.int64)
     counts = np.zeros(num_cameras, np.int64)
     work = np.zeros(num_cameras, np.int64)
@@ -323,50 +317,40 @@ def row_pattern(camera_ptr, camera_major, point_ptr, cam, pt, num_cameras):
                     mark[j] = i
                     cols[n] = j
                     n += 1
-        cols[row_ptr[i]:row_ptr[i + 1]].sort()
     return row_ptr, cols, work
 
 
-@njit(**_JIT)
-def schur_product_terms(zt, x, point_ptr, cam, parts, partial, first, last):
+@njit(**JIT_OPTIONS)
+def camera_terms(zt, x, y, point_ptr, cam, parts, partial, first, last):
     """partial[part] = sum over the part's points p and their observations k of
-    Zt_k^T (sum_{k' of p} Zt_k' x[camera k']): the Zc (Zp x) half of S x, per camera."""
+    Zt_k^T y_p, per camera: with a camera vector x (length > 0) y_p = sum_{k' of p}
+    Zt_k' x[camera k'] (the Zc (Zp x) half of S x), else y_p = y[p] (Zc y)."""
+    product = x.shape[0] > 0
     for q in range(first, last):
         acc = partial[q]
         acc[:, :] = 0.0
         for p in range(parts[q], parts[q + 1]):
             s, e = point_ptr[p], point_ptr[p + 1]
-            y0 = y1 = y2 = 0.0
-            for k in range(s, e):
-                b = 9 * cam[k]
-                for j in range(9):
-                    xj = np.float64(x[b + j])
-                    y0 += zt[k, 0, j] * xj
-                    y1 += zt[k, 1, j] * xj
-                    y2 += zt[k, 2, j] * xj
+            if product:
+                y0 = y1 = y2 = 0.0
+                for k in range(s, e):
+                    b = 9 * cam[k]
+                    for j in range(9):
+                        xj = np.float64(x[b + j])
+                        y0 += zt[k, 0, j] * xj
+                        y1 += zt[k, 1, j] * xj
+                        y2 += zt[k, 2, j] * xj
+            else:
+                y0 = np.float64(y[3 * p])
+                y1 = np.float64(y[3 * p + 1])
+                y2 = np.float64(y[3 * p + 2])
             for k in range(s, e):
                 c = cam[k]
                 for j in range(9):
                     acc[c, j] += zt[k, 0, j] * y0 + zt[k, 1, j] * y1 + zt[k, 2, j] * y2
 
 
-@njit(**_JIT)
-def camera_sum_terms(zt, y, point_ptr, cam, parts, partial, first, last):
-    """partial[part] = sum over the part's points' observations k of Zt_k^T y[point k]."""
-    for q in range(first, last):
-        acc = partial[q]
-        acc[:, :] = 0.0
-        for p in range(parts[q], parts[q + 1]):
-            y0 = np.float64(y[3 * p])
-            y1 = np.float64(y[3 * p + 1])
-            y2 = np.float64(y[3 * p + 2])
-            for k in range(point_ptr[p], point_ptr[p + 1]):
-                c = cam[k]
-                for j in range(9):
-                    acc[c, j] += zt[k, 0, j] * y0 + zt[k, 1, j] * y1 + zt[k, 2, j] * y2
-
-
-@njit(**_JIT)
+@njit(**JIT_OPTIONS)
 def combine_parts(partial, u, x, out):
     """out[c] = u[c] x[c] - sum of partial[:, c] (S x), or with an empty u the sum alone
     (Zc y); the parts are added in order."""
@@ -384,11 +368,19 @@ def combine_parts(partial, u, x, out):
             out[9 * c + i] = v
 
 
-@njit(**_JIT)
-def point_sums(zt, x, point_ptr, cam, parts, out, first, last):
-    """out[p] = sum over point p's observations of Zt_k x[camera k] (Zp x)."""
+@njit(**JIT_OPTIONS)
+def point_terms(zt, x, linv, sgp, point_ptr, cam, parts, out, first, last):
+    """out[p] = sum over point p's observations of Zt_k x[camera k] (Zp x); with linv and
+    sgp (length > 0) instead the back-substitution out[p] = -L_p^-T (Zp x + L_p^-1 g_p),
+    that is d_p = V^-1 (-g_p - W^T x)."""
+    back = linv.shape[0] > 0
     for p in range(parts[first], parts[last]):
-        y0 = y1 = y2 = 0.0
+        if back:
+            y0 = np.float64(sgp[p, 0])
+            y1 = np.float64(sgp[p, 1])
+            y2 = np.float64(sgp[p, 2])
+        else:
+            y0 = y1 = y2 = 0.0
         for k in range(point_ptr[p], point_ptr[p + 1]):
             b = 9 * cam[k]
             for j in range(9):
@@ -396,32 +388,18 @@ def point_sums(zt, x, point_ptr, cam, parts, out, first, last):
                 y0 += zt[k, 0, j] * xj
                 y1 += zt[k, 1, j] * xj
                 y2 += zt[k, 2, j] * xj
-        out[p, 0] = y0
-        out[p, 1] = y1
-        out[p, 2] = y2
+        if back:
+            lp = linv[p]
+            out[p, 0] = -(lp[0, 0] * y0 + lp[1, 0] * y1 + lp[2, 0] * y2)
+            out[p, 1] = -(lp[1, 1] * y1 + lp[2, 1] * y2)
+            out[p, 2] = -(lp[2, 2] * y2)
+        else:
+            out[p, 0] = y0
+            out[p, 1] = y1
+            out[p, 2] = y2
 
 
-@njit(**_JIT)
-def back_substitute(zt, x, linv, sgp, point_ptr, cam, parts, out, first, last):
-    """out[p] = -L_p^-T (sum_k Zt_k x[camera k] + L_p^-1 g_p): d_p = V^-1 (-g_p - W^T x)."""
-    for p in range(parts[first], parts[last]):
-        y0 = np.float64(sgp[p, 0])
-        y1 = np.float64(sgp[p, 1])
-        y2 = np.float64(sgp[p, 2])
-        for k in range(point_ptr[p], point_ptr[p + 1]):
-            b = 9 * cam[k]
-            for j in range(9):
-                xj = np.float64(x[b + j])
-                y0 += zt[k, 0, j] * xj
-                y1 += zt[k, 1, j] * xj
-                y2 += zt[k, 2, j] * xj
-        lp = linv[p]
-        out[p, 0] = -(lp[0, 0] * y0 + lp[1, 0] * y1 + lp[2, 0] * y2)
-        out[p, 1] = -(lp[1, 1] * y1 + lp[2, 1] * y2)
-        out[p, 2] = -(lp[2, 2] * y2)
-
-
-@njit(**_JIT)
+@njit(**JIT_OPTIONS)
 def schur_jacobi(zt, u, parts, pair_ptr, pair_a, pair_b, lefts, rights, blocks, work,
                  inverse, first, last):
     """The diagonal blocks of S (blocks, float64: u[c] minus the sum over camera c's
@@ -433,18 +411,18 @@ def schur_jacobi(zt, u, parts, pair_ptr, pair_a, pair_b, lefts, rights, blocks, 
         left, right = lefts[q], rights[q]
         for c in range(parts[q], parts[q + 1]):
             m = blocks[c]
-            _target_sum(zt, pair_a, pair_b, pair_ptr[c], pair_ptr[c + 1], left, right, m)
+            _pair_sum(zt, pair_a, pair_b, pair_ptr[c], pair_ptr[c + 1], left, right, m)
+            w = work[c]
             for r in range(9):
                 for k in range(9):
                     m[r, k] = u[c, r, k] - m[r, k]
-            w = work[c]
-            w[:, :] = m
+                    w[r, k] = m[r, k]
             if not _cholesky_inverse(w, inverse[c]):
                 nbad += 1
     return nbad
 
 
-@njit(**_JIT)
+@njit(**JIT_OPTIONS)
 def _cholesky_inverse(m, out):
     """out = m^-1 for a symmetric positive definite 9x9 m (its lower triangle is read and
     overwritten by L^-1 with m = L L^T); False where m is not positive definite."""
@@ -487,10 +465,11 @@ def _cholesky_inverse(m, out):
     return ok
 
 
-def warm_up(dtypes: tuple[type, ...] = (np.float64, np.float32)) -> None:
-    """Call every kernel once on a tiny problem for each of `dtypes` (and, with both, the
-    mixed pcg's float32 step of float64 blocks), so numba compiles them into its cache or
-    loads them from it."""
-    from ..linear.compiled_schur import warm_up_problem
+def warm_up(dtypes: tuple[type, ...] = (np.float64, np.float32),
+            solvers: tuple[str, ...] | None = None) -> None:
+    """Call the kernels of `solvers` (Schur `linear_solver` names; None: all) once on a
+    tiny problem for each of `dtypes` (and, with both, the mixed pcg's float32 step of
+    float64 blocks), so numba compiles them into its cache or loads them from it."""
+    from ..linear.compiled_schur import SCHUR_SOLVERS, warm_up_problem
 
-    warm_up_problem(dtypes)
+    warm_up_problem(dtypes, SCHUR_SOLVERS if solvers is None else tuple(solvers))

@@ -60,7 +60,8 @@ class CompiledSchurLayout:
             self.camera_ptr, self.camera_major, self.point_ptr, self.cam, self.pt,
             self.num_cameras)
         self.row_parts = _bounds(np.r_[0, np.cumsum(work)], parts)
-        self.row_ptr, self.row_cols = row_ptr, row_cols
+        rows = np.repeat(np.arange(self.num_cameras, dtype=np.int64), np.diff(row_ptr))
+        self.row_ptr, self.row_cols = row_ptr, row_cols[np.lexsort((row_cols, rows))]
         self.pattern_built = pattern
         if pattern:
             self._set_pattern()
@@ -96,7 +97,7 @@ class CompiledSchurLayout:
                                     self.cam, self.pt, self.row_ptr, self.row_cols, True)
 
     def gather_buffers(self, pair_ptr: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Each part's (left, right, tile) buffers for `numba_schur._target_sum`."""
+        """Each part's (left, right, tile) buffers for `numba_schur._pair_sum`."""
         columns = POINT_SIZE * max(int(np.diff(pair_ptr).max(initial=0)), 1)
         shape = (self.parts, CAMERA_SIZE, columns)
         return (self.buffer("left", shape, np.float64), self.buffer("right", shape, np.float64),
@@ -200,9 +201,9 @@ class CompiledSchurStep:
         x = np.ascontiguousarray(camera_step, dtype=self.dtype).ravel()
         full = np.empty(len(x) + POINT_SIZE * lay.num_points, self.dtype)
         full[:len(x)] = x
-        lay.run(kernels.back_substitute, lay.point_parts, self.zt, x, self.point_inverse,
-                np.ascontiguousarray(self.scaled_gp, self.dtype), lay.point_ptr, lay.cam,
-                lay.point_parts, full[len(x):].reshape(-1, POINT_SIZE))
+        lay.run(kernels.point_terms, lay.point_parts, self.zt, x, self.point_inverse,
+                self.scaled_gp, lay.point_ptr, lay.cam, lay.point_parts,
+                full[len(x):].reshape(-1, POINT_SIZE))
         return full
 
 
@@ -215,13 +216,19 @@ class CompiledSchurOperator:
         self.layout = step.layout
         self.dtype = step.dtype
         self.hessian = step.camera_hessian()
+        # Empty arguments select a kernel's other product (one compiled signature each).
+        self._no_camera = np.empty(0, self.dtype)
+        self._no_point = np.empty(0, self.dtype)
+        self._no_inverse = np.empty((0, POINT_SIZE, POINT_SIZE), self.dtype)
+        self._no_gp = np.empty((0, POINT_SIZE), self.dtype)
+        self._no_hessian = np.empty((0, CAMERA_SIZE, CAMERA_SIZE))
 
     def matvec(self, x: np.ndarray) -> np.ndarray:
         lay = self.layout
         x = np.ascontiguousarray(x, self.dtype)
         out = np.empty(CAMERA_SIZE * lay.num_cameras, self.dtype)
         partial = lay.partial()
-        lay.run(kernels.schur_product_terms, lay.point_parts, self.step.zt, x,
+        lay.run(kernels.camera_terms, lay.point_parts, self.step.zt, x, self._no_point,
                 lay.point_ptr, lay.cam, lay.point_parts, partial)
         kernels.combine_parts(partial, self.hessian, x, out)
         return out
@@ -230,9 +237,9 @@ class CompiledSchurOperator:
         """Zp x (3 per point) for a camera vector x."""
         lay = self.layout
         out = np.empty((lay.num_points, POINT_SIZE), self.dtype)
-        lay.run(kernels.point_sums, lay.point_parts, self.step.zt,
-                np.ascontiguousarray(x, self.dtype), lay.point_ptr, lay.cam, lay.point_parts,
-                out)
+        lay.run(kernels.point_terms, lay.point_parts, self.step.zt,
+                np.ascontiguousarray(x, self.dtype), self._no_inverse, self._no_gp,
+                lay.point_ptr, lay.cam, lay.point_parts, out)
         return out.ravel()
 
     def camera_sums(self, y: np.ndarray) -> np.ndarray:
@@ -240,10 +247,10 @@ class CompiledSchurOperator:
         lay = self.layout
         out = np.empty(CAMERA_SIZE * lay.num_cameras, self.dtype)
         partial = lay.partial()
-        lay.run(kernels.camera_sum_terms, lay.point_parts, self.step.zt,
+        lay.run(kernels.camera_terms, lay.point_parts, self.step.zt, self._no_camera,
                 np.ascontiguousarray(y, self.dtype).ravel(), lay.point_ptr, lay.cam,
                 lay.point_parts, partial)
-        kernels.combine_parts(partial, np.empty((0, CAMERA_SIZE, CAMERA_SIZE)), out, out)
+        kernels.combine_parts(partial, self._no_hessian, out, out)
         return out
 
     def diagonal_blocks(self) -> np.ndarray:
@@ -268,14 +275,19 @@ class CompiledSchurOperator:
         return blocks, inverse, int(sum(bad))
 
 
-def warm_up_problem(dtypes: tuple[type, ...] = (np.float64, np.float32)) -> None:
-    """Run every compiled kernel once on a tiny random problem: (blocks, step) dtypes
-    (d, d) for each of `dtypes`, and (float64, float32) when both are there."""
+# The compiled steps of each Schur solver (`linear_solver` names).
+SCHUR_SOLVERS = ("dense_schur", "cholmod", "pcg")
+
+
+def warm_up_problem(dtypes: tuple[type, ...] = (np.float64, np.float32),
+                    solvers: tuple[str, ...] = SCHUR_SOLVERS) -> None:
+    """Run the compiled kernels of `solvers` once on a tiny random problem: (blocks, step)
+    dtypes (d, d) for each of `dtypes`, and (float64, float32) when both are there."""
     rng = np.random.default_rng(0)
     camera_index = np.array([0, 1, 0, 1, 1, 0])
     point_index = np.array([0, 0, 1, 1, 2, 2])
     structure = SchurStructure(camera_index, point_index, 2, 3, pairs=False)
-    layout = CompiledSchurLayout(structure, pattern=True)
+    layout = CompiledSchurLayout(structure, pattern="cholmod" in solvers)
     wanted = {np.dtype(d) for d in dtypes}
     combos = [(d, d) for d in (np.float64, np.float32) if np.dtype(d) in wanted]
     if len(combos) == 2:
@@ -287,10 +299,14 @@ def warm_up_problem(dtypes: tuple[type, ...] = (np.float64, np.float32)) -> None
         residual = rng.standard_normal(12).astype(dtype)
         diagonal = np.ones(27, dtype)
         step = CompiledSchurStep(layout, jac, residual, diagonal, step_dtype)
-        step.write_dense(np.zeros((18, 18)))
-        step.write_values(np.zeros(layout.num_blocks * CAMERA_SIZE * CAMERA_SIZE))
-        operator = step.reduced_operator()
-        x = operator.matvec(step.rhs)
-        operator.preconditioner()
-        operator.camera_sums(operator.point_sums(x))
+        if "dense_schur" in solvers:
+            step.write_dense(np.zeros((18, 18)))
+        if "cholmod" in solvers:
+            step.write_values(np.zeros(layout.num_blocks * CAMERA_SIZE * CAMERA_SIZE))
+        x = step.rhs
+        if "pcg" in solvers:
+            operator = step.reduced_operator()
+            x = operator.matvec(step.rhs)
+            operator.preconditioner()
+            operator.camera_sums(operator.point_sums(x))
         step.back_substitute(x)
