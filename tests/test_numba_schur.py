@@ -22,7 +22,8 @@ from solver.linear.compiled_schur import (  # noqa: E402
 )
 from solver.linear.dense_schur import DenseSchurSolver, dense_positions  # noqa: E402
 from solver.linear.mixed_pcg import MixedImplicitSchurPCGSolver  # noqa: E402
-from solver.linear.pcg import ImplicitSchurPCGSolver, block_jacobi_inverse  # noqa: E402
+from solver.linear.pcg import ImplicitSchurPCGSolver  # noqa: E402
+from solver.linear.preconditioners import block_jacobi_inverse  # noqa: E402
 from solver.linear.schur import SchurStep, SchurStructure  # noqa: E402
 from solver.options import SolverOptions  # noqa: E402
 from solver.synthetic import make_synthetic  # noqa: E402

@@ -20,7 +20,8 @@ from solver.evaluator import BundleAdjustmentEvaluator
 from solver.jacobian import BAJacobian
 from solver.linear import make_step_solver
 from solver.linear.base import PerSolveOptions
-from solver.linear.pcg import ImplicitSchurPCGSolver, block_jacobi_inverse
+from solver.linear.pcg import ImplicitSchurPCGSolver
+from solver.linear.preconditioners import block_jacobi_inverse
 from solver.linear.schur import SchurStep, SchurStructure
 
 DATA = Path(__file__).parent / "data"

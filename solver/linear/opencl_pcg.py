@@ -7,14 +7,14 @@ Jacobi preconditioner and the reduced right-hand side are built by kernels
 (`solver.backends.opencl_schur`); each CG iteration is five kernel launches (the point and
 camera products, the latter also giving p^T S p by camera; one fused update of x, r, z = M
 r with r.r and r.z; the p update) and two sums of partials, with three scalars read back;
-dot products sum in acc_real. Same stopping rule as the numpy pcg: |S x - b| <= eta |b|
+dot products sum in acc_real. The loop is the numpy pcg's (`cg.conjugate_gradients`), over
+the device operations of `DeviceCGVectors`; so is the stopping rule: |S x - b| <= eta |b|
 after at least min_linear_iterations, or max_linear_iterations. The arithmetic type is the
 Jacobian's (float64 needs cl_khr_fp64).
 """
 
 from __future__ import annotations
 
-import math
 import time
 
 import numpy as np
@@ -24,20 +24,53 @@ from ..backends.opencl import get_context
 from ..backends.opencl_schur import DeviceSchurStep, DeviceSchurStructure
 from ..jacobian import CAMERA_SIZE, BAJacobian
 from ..options import SolverOptions
-from .base import (
-    FAILURE,
-    MAX_ITERATIONS,
-    SUCCESS,
-    TIME_LIMIT,
-    PerSolveOptions,
-    StepSolverOptions,
-    StepSummary,
-    failed,
-    past,
-    time_limit_message,
-)
-from .cg import CGResult
+from .base import PerSolveOptions, StepSolverOptions, StepSummary, failed
+from .cg import CGResult, conjugate_gradients
 from .mixed_pcg import refine_in_float64
+from .preconditioners import DeviceSchurJacobiPreconditioner
+
+
+class DeviceCGVectors:
+    """`cg.CGVectors` on a step's device buffers x, res, z, p, q: each operation is one or
+    two kernel launches and at most two scalars read back. The update is one fused kernel
+    (x, r, z = M r with r.r and r.z), which applies the Schur-Jacobi M of buffer "m"."""
+
+    def __init__(self, step: DeviceSchurStep,
+                 preconditioner: DeviceSchurJacobiPreconditioner) -> None:
+        self.step, self.st, self.preconditioner = step, step.st, preconditioner
+        self.n = CAMERA_SIZE * step.st.num_cameras
+
+    def rhs_dot(self) -> float:
+        st = self.st
+        st.zero("x", self.n)
+        st.dot("b", "b", self.n, 0)
+        return st.read_scalars(1)[0]
+
+    def start(self) -> float:
+        st = self.st
+        st.copy("b", "res", self.n)
+        self.preconditioner.apply("res", "z")
+        st.copy("z", "p", self.n)
+        st.dot("res", "z", self.n, 0)
+        return st.read_scalars(1)[0]
+
+    def matvec(self) -> float:
+        st = self.st
+        self.step.apply("p", "q")
+        st.sum_partials("xy", st.num_cameras, 1, 0)
+        return st.read_scalars(1)[0]
+
+    def update(self, alpha: float) -> tuple[float, float]:
+        self.st.cg_update(alpha)
+        rr, rz = self.st.read_scalars(2)
+        return rr, rz
+
+    def update_direction(self, beta: float) -> None:
+        st = self.st
+        st.run("update_p", self.n, st.real(beta), st.buffers["z"], st.buffers["p"])
+
+    def solution(self) -> str:
+        return "x"
 
 
 class OpenCLSchurPCGSolver:
@@ -90,12 +123,13 @@ class OpenCLSchurPCGSolver:
         deadline with its iterate)."""
         t0 = time.perf_counter()
         zero = np.zeros(jacobian.shape[1], jacobian.dtype)
-        step = self._prepare(self.structure(jacobian.dtype), jacobian, residual, per_solve.D,
-                             zero)
-        if isinstance(step, StepSummary):
-            return step
+        prepared = self._prepare(self.structure(jacobian.dtype), jacobian, residual,
+                                 per_solve.D, zero)
+        if isinstance(prepared, StepSummary):
+            return prepared
+        step, preconditioner = prepared
         t1 = time.perf_counter()
-        cg = self._cg(step, per_solve.eta, per_solve.deadline)
+        cg = self._cg(step, preconditioner, per_solve.eta, per_solve.deadline)
         t2 = time.perf_counter()
         timings = {"build_s": t1 - t0, "cg": t2 - t1}
         if not cg.ok:
@@ -106,58 +140,27 @@ class OpenCLSchurPCGSolver:
 
     def _prepare(self, structure: DeviceSchurStructure, jacobian: BAJacobian | DeviceJacobian,
                  residual: np.ndarray, diagonal: np.ndarray, zero: np.ndarray, note: str = ""
-                 ) -> DeviceSchurStep | StepSummary:
-        """The step's device system (on `structure`) with its preconditioner, or the failed
+                 ) -> tuple[DeviceSchurStep, DeviceSchurJacobiPreconditioner] | StepSummary:
+        """The step's device system (on `structure`) and its preconditioner, or the failed
         result."""
         step = DeviceSchurStep(structure, jacobian, residual, diagonal)
         if not step.points_ok:
             return failed(zero, f"{step.num_bad_points} point blocks of J^T J + D^2 are not "
                           f"positive definite{note}", iterations=0)
-        if not step.invert_preconditioner():
+        preconditioner = DeviceSchurJacobiPreconditioner()
+        if not preconditioner.update(step):
             return failed(zero, "Schur-Jacobi preconditioner: a diagonal block of S is not "
                           f"positive definite{note}", iterations=0)
-        return step
+        return step, preconditioner
 
-    def _cg(self, step: DeviceSchurStep, eta: float, deadline: float | None = None,
-            cap: int | None = None) -> CGResult:
-        """PCG on S x = b in the device buffers x, res, z, p, q, in at most `cap` iterations
-        (default `max_iterations`); its x is the buffer's name ("x")."""
-        cap = cap or self.max_iterations
-        st = step.st
-        n = CAMERA_SIZE * st.num_cameras
-        st.zero("x", n)
-        st.dot("b", "b", n, 0)
-        b_norm = math.sqrt(max(st.read_scalars(1)[0], 0.0))
-        if b_norm == 0.0:
-            return CGResult("x", 0, SUCCESS, "zero right-hand side", 0.0, b_norm)
-        tolerance = eta * b_norm
-        st.copy("b", "res", n)
-        step.precondition("res", "z")
-        st.copy("z", "p", n)
-        st.dot("res", "z", n, 0)
-        rz = st.read_scalars(1)[0]
-        relative = 1.0
-        for iteration in range(1, cap + 1):
-            step.apply("p", "q")
-            st.sum_partials("xy", st.num_cameras, 1, 0)
-            pq = st.read_scalars(1)[0]
-            if not pq > 0 or not math.isfinite(pq):
-                return CGResult(None, iteration, FAILURE, "S is not positive definite "
-                                "(p^T S p <= 0 in CG)", relative, b_norm)
-            st.cg_update(rz / pq)
-            rr, rz_new = st.read_scalars(2)
-            r_norm = math.sqrt(max(rr, 0.0))
-            relative = r_norm / b_norm
-            if r_norm <= tolerance and iteration >= self.options.min_linear_iterations:
-                return CGResult("x", iteration, SUCCESS, "converged: relative residual "
-                                f"{relative:.3g}", relative, b_norm)
-            if past(deadline):
-                return CGResult("x", iteration, TIME_LIMIT,
-                                time_limit_message(iteration, relative), relative, b_norm)
-            st.run("update_p", n, st.real(rz_new / rz), st.buffers["z"], st.buffers["p"])
-            rz = rz_new
-        return CGResult("x", cap, MAX_ITERATIONS, f"reached {cap} iterations: relative "
-                        f"residual {relative:.3g}", relative, b_norm)
+    def _cg(self, step: DeviceSchurStep, preconditioner: DeviceSchurJacobiPreconditioner,
+            eta: float, deadline: float | None = None, cap: int | None = None) -> CGResult:
+        """PCG (`cg.conjugate_gradients`) on S x = b in the device buffers x, res, z, p, q,
+        in at most `cap` iterations (default `max_iterations`); its x is the buffer's name
+        ("x")."""
+        return conjugate_gradients(DeviceCGVectors(step, preconditioner), eta,
+                                   self.options.min_linear_iterations,
+                                   cap or self.max_iterations, deadline)
 
 
 class MixedPrecisionPCGSolver(OpenCLSchurPCGSolver):
@@ -200,18 +203,19 @@ class MixedPrecisionPCGSolver(OpenCLSchurPCGSolver):
         zero = np.zeros(jacobian.shape[1], np.float64)
         structure = self.structure(np.float32, getattr(jacobian, "block_dtype", jacobian.dtype),
                                    jacobian.dtype)
-        step = self._prepare(structure, jacobian, residual, diagonal, zero, " (float32)")
-        if isinstance(step, StepSummary):
-            return step
+        prepared = self._prepare(structure, jacobian, residual, diagonal, zero, " (float32)")
+        if isinstance(prepared, StepSummary):
+            return prepared
+        step, preconditioner = prepared
         t1 = time.perf_counter()
-        cg = self._cg(step, eta, deadline)
+        cg = self._cg(step, preconditioner, eta, deadline)
         if not cg.ok:
             return cg.summary(zero, {"build_s": t1 - t0, "cg": time.perf_counter() - t1})
         d = step.back_substitute("x").astype(np.float64)
 
         def correct(gradient: np.ndarray, inner_eta: float, cap: int) -> CGResult:
             step.set_gradient(gradient)
-            correction = self._cg(step, inner_eta, deadline, cap)
+            correction = self._cg(step, preconditioner, inner_eta, deadline, cap)
             correction.x = step.back_substitute("x") if correction.ok else None
             return correction
 
