@@ -155,7 +155,9 @@ def random_linearization(dtype: str, seed: int = 0):
 
 
 def ladybug_linearization(dtype: str):
-    evaluator = BundleAdjustmentEvaluator(read_bal(LADYBUG), SolverOptions(precision=dtype))
+    # The numpy evaluator: the float32 bounds below were derived from its rounding.
+    evaluator = BundleAdjustmentEvaluator(read_bal(LADYBUG), SolverOptions(
+        precision=dtype, cpu_kernels="numpy"))
     _, residual, jacobian = evaluator.linearize(evaluator.x0())
     diagonal = np.sqrt(jacobian.column_norms_sq() / 1e4).astype(dtype)
     return jacobian, residual, diagonal
