@@ -5,13 +5,21 @@ them from the disk cache (a fraction of a second). `load_kernels` does either fo
 dtypes and step solvers asked for, and counts the compilations, so a worker's log and the
 CLI's summary can tell a cold start from a warm one. Kernels it did not load compile (or
 load) on their first call.
+
+numba compiles one function at a time per process (a global lock), so on an empty cache
+with a second core the evaluator's kernels compile in a helper process while this one
+compiles the Schur kernels; this process then loads the helper's from the cache.
 """
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import time
 from collections.abc import Collection, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -25,6 +33,9 @@ PRECISION_DTYPES = {
     "float32-then-float64": (np.float32, np.float64),
 }
 ALL_DTYPES = (np.float64, np.float32)
+# The directory holding the `solver` package, for the helper process's imports.
+_ROOT = Path(__file__).resolve().parents[2]
+_HELPER = ("from solver.backends.kernel_load import compile_evaluator; compile_evaluator()")
 
 
 @dataclass(frozen=True)
@@ -40,6 +51,55 @@ class KernelLoad:
             return (f"compiled kernels: compiled in {self.seconds:.1f} s (first run on this "
                     f"cache; {self.compiled} compilations, cached for the next runs)")
         return f"compiled kernels: loaded from cache in {self.seconds:.2f} s"
+
+
+def _count(recorder: object) -> int:
+    return sum(1 for _, e in recorder.buffer if e.is_start)
+
+
+def compile_evaluator() -> None:
+    """The helper process: load or compile the evaluator's kernels in the dtypes named on
+    the command line; prints how many compilations it ran."""
+    from numba.core import event
+
+    from . import numba_camera, numba_jacobian
+
+    dtypes = tuple(np.dtype(name).type for name in sys.argv[1:])
+    with event.install_recorder("numba:compile") as recorder:
+        numba_camera.warm_up(dtypes)
+        numba_jacobian.warm_up(dtypes)
+    print(_count(recorder))
+
+
+def _cache_is_empty(kernel: object) -> bool:
+    """Whether numba's cache has no index file for `kernel` (a first run on this cache)."""
+    try:
+        return not os.path.exists(kernel._cache._cache_file._index_path)
+    except AttributeError:      # another numba's internals: compile in this process
+        return False
+
+
+def _start_helper(dtypes: tuple[type, ...]) -> subprocess.Popen | None:
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(_ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    try:
+        return subprocess.Popen([sys.executable, "-c", _HELPER,
+                                 *(np.dtype(d).name for d in dtypes)], env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    except OSError:
+        return None
+
+
+def _helper_compilations(helper: subprocess.Popen | None) -> int:
+    """Wait for the helper; its compilations (0 where it failed: this process then
+    compiles what it left)."""
+    if helper is None:
+        return 0
+    out, _ = helper.communicate()
+    try:
+        return int(out.split()[-1]) if helper.returncode == 0 else 0
+    except (ValueError, IndexError):
+        return 0
 
 
 def load_kernels(dtypes: Sequence[type] | None = None,
@@ -58,10 +118,12 @@ def load_kernels(dtypes: Sequence[type] | None = None,
     schur = SCHUR_SOLVERS if solvers is None else tuple(s for s in SCHUR_SOLVERS
                                                          if s in solvers)
     start = time.perf_counter()
+    helper = (_start_helper(dtypes) if schur and (os.cpu_count() or 1) > 1
+              and _cache_is_empty(numba_camera.evaluate_kernel) else None)
     with event.install_recorder("numba:compile") as recorder:
-        numba_camera.warm_up(dtypes)
-        numba_jacobian.warm_up(dtypes)
         if schur:
             numba_schur.warm_up(dtypes, schur)
-    compiled = sum(1 for _, e in recorder.buffer if e.is_start)
-    return KernelLoad(time.perf_counter() - start, compiled)
+        compiled = _helper_compilations(helper)
+        numba_camera.warm_up(dtypes)
+        numba_jacobian.warm_up(dtypes)
+    return KernelLoad(time.perf_counter() - start, compiled + _count(recorder))
