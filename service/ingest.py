@@ -48,18 +48,24 @@ class UploadCheck:
         with _as_problem(self.settings.max_decompressed_bytes):
             for piece in self.decompressor.close():
                 self._read(piece)
-            self.reader.finish()
-        self._check_size()
+            try:
+                self.reader.finish()
+            finally:
+                self._check_size()
         ncam, npts, nobs = self.reader.header or (0, 0, 0)
         return {"num_cameras": ncam, "num_points": npts, "num_observations": nobs}
 
     def _read(self, piece: bytes) -> None:
         if self.reader.convert and self.decompressor.total > self.settings.validate_max_bytes:
             self.reader.stop_converting()
-        self.reader.feed(piece)
-        self._check_size()
+        try:
+            self.reader.feed(piece)
+        finally:
+            self._check_size()
 
     def _check_size(self) -> None:
+        """A problem over the size limits is refused as such (413), even when the read of
+        its header's block also found a format error."""
         if not self.sized and self.reader.header is not None:
             check_problem_size(*self.reader.header, self.settings)
             self.sized = True

@@ -135,7 +135,9 @@ def test_scene_errors_are_problem_json(client, solved):
     assert missing.status_code == 404 and "'nope'" in missing.json()["detail"]
     bad = client.get(f"/v1/jobs/{job_id}/scene", params={"source": "later"})
     assert bad.status_code == 422 and bad.json()["errors"][0]["field"] == "source"
-    response = client.post("/v1/jobs", content=b"1 1 1\n0 0 1.0 2.0\n", headers=RAW)
+    # Complete in layout, so the streaming check passes it; a value that is no number.
+    body = b"1 1 1\n0 0 x1.0 2.0\n" + b"1\n" * 12
+    response = client.post("/v1/jobs", content=body, headers=RAW)
     assert response.status_code == 202, response.text
     failed = wait_terminal(client, response.json()["id"])
     assert failed["status"] == "failed"
