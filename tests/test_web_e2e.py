@@ -194,7 +194,7 @@ def test_dropped_bad_file_shows_the_servers_message(browser, web_url, tmp_path):
     browser.find_element("id", "submit-button").click()
     error = wait_until(lambda: text(browser, "submit-error"), 20, 0.1, "the error message")
     assert error == f"400: {expected.json()['detail']}"
-    assert "not a valid BAL problem" in error and "line 3" in error
+    assert "not a valid BAL problem" in error and "line 2: observation 0 x is not a number" in error
     assert browser.find_element("id", "home-view").is_displayed()
     browser.save_screenshot(str(ARTIFACTS / "bad-file.png"))
 
