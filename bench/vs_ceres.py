@@ -232,8 +232,8 @@ def render(results: dict[str, Any], doc: Path, img_dir: Path) -> tuple[str, str 
              f"{_kernels_used(results)}",
              f"- threads: Ceres {results.get('threads', '?')} (`--num_threads`), Faisceau "
              f"every CPU the process may use (num_threads 0: {results.get('cpus', '?')})", "",
-             f"Where issue 17's targets stand (row `{report.DEFAULT_ROW}`, default options; "
-             "medians of interleaved rounds):", "",
+             f"Where the speed and memory targets stand (row `{report.DEFAULT_ROW}`, default "
+             "options; medians of interleaved rounds):", "",
              *report.targets(results["problems"], cli_rows), "",
              *(f"![{Path(r).stem}]({r})" for r in rel), ""]
     if synthetic:

@@ -1,5 +1,5 @@
 """Markdown of a `bench.vs_ceres` run: per-problem tables (medians of interleaved rounds,
-ratios to the fastest `bundle_adjuster` build, named), the scaling table, where issue 17's
+ratios to the fastest `bundle_adjuster` build, named), the scaling table, where the speed and memory
 targets stand, and the whole-process CLI table."""
 
 from __future__ import annotations
@@ -122,7 +122,7 @@ def _verdict(value: float | None, limit: float, unit: str = "") -> str:
 
 
 def targets(problems: list[dict[str, Any]], cli_rows: list[dict[str, Any]]) -> list[str]:
-    """Where issue 17's targets stand in this run, for the default-options row."""
+    """Where the speed and memory targets stand in this run, for the default-options row."""
     out = []
     for p in problems:
         row = next((r for r in p["summary"]["rows"] if r["row"] == DEFAULT_ROW), None)
