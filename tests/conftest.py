@@ -182,6 +182,38 @@ class Workers:
             stop_process(proc)
 
 
+class Keyed:
+    """A service run with API keys: its URL, its log file and clients for each key."""
+
+    def __init__(self, url: str, log: Path) -> None:
+        self.url, self.log = url, log
+
+    def client(self, key: str | None = None, header: str = "bearer") -> httpx.Client:
+        headers = {}
+        if key is not None:
+            headers = ({"Authorization": f"Bearer {key}"} if header == "bearer"
+                       else {"X-API-Key": key})
+        return httpx.Client(base_url=self.url, headers=headers, timeout=30)
+
+
+def keyed_service(redis_url: str, queue: str, keys: str, logdir: Path) -> Iterator[Keyed]:
+    """`python -m service` with FAISCEAU_API_KEYS=`keys`, access logs on, one worker; for
+    a module fixture to yield from."""
+    env = base_env(FAISCEAU_REDIS_URL=redis_url, FAISCEAU_QUEUE=queue)
+    port = free_port()
+    proc = start_service({**env, "FAISCEAU_API_KEYS": keys, "FAISCEAU_LOG_LEVEL": "info"},
+                         port, logdir / "service.log", "/openapi.json")
+    url = f"http://127.0.0.1:{port}"
+    with httpx.Client(base_url=url, timeout=30) as open_api:
+        pool = Workers(env, open_api, logdir)
+        try:
+            pool.ensure(1)
+            yield Keyed(url, logdir / "service.log")
+        finally:
+            pool.stop()
+            stop_process(proc)
+
+
 @pytest.fixture(scope="session")
 def integration_env(redis_url: str) -> dict[str, str]:
     return base_env(FAISCEAU_REDIS_URL=redis_url, FAISCEAU_QUEUE="faisceau-test")

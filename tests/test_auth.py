@@ -10,19 +10,14 @@ import secrets
 import subprocess
 import sys
 from collections.abc import Iterator
-from pathlib import Path
 
-import httpx
 import pytest
 from conftest import (
     DUBROVNIK,
     ROOT,
-    Workers,
+    Keyed,
     accepted_id,
-    base_env,
-    free_port,
-    start_service,
-    stop_process,
+    keyed_service,
     wait_until,
 )
 from websockets.exceptions import ConnectionClosed
@@ -43,38 +38,11 @@ QUEUE = "faisceau-auth"
 SMALL = {"max_iterations": 5}
 
 
-class Keyed:
-    """The keyed service: its URL and log file."""
-
-    def __init__(self, url: str, log: Path) -> None:
-        self.url, self.log = url, log
-
-    def client(self, key: str | None = None, header: str = "bearer") -> httpx.Client:
-        headers = {}
-        if key is not None:
-            headers = ({"Authorization": f"Bearer {key}"} if header == "bearer"
-                       else {"X-API-Key": key})
-        return httpx.Client(base_url=self.url, headers=headers, timeout=30)
-
-
 @pytest.fixture(scope="module")
 def keyed(redis_url, tmp_path_factory) -> Iterator[Keyed]:
     """`python -m service` with three keys (one pre-hashed), access logs on, one worker."""
-    logdir = tmp_path_factory.mktemp("auth")
-    env = base_env(FAISCEAU_REDIS_URL=redis_url, FAISCEAU_QUEUE=QUEUE)
-    port = free_port()
-    service_env = {**env, "FAISCEAU_API_KEYS": f"{ALICE}, {BOB},{hash_key(CAROL)}",
-                   "FAISCEAU_LOG_LEVEL": "info"}
-    proc = start_service(service_env, port, logdir / "service.log", "/openapi.json")
-    url = f"http://127.0.0.1:{port}"
-    with httpx.Client(base_url=url, timeout=30) as open_api:
-        pool = Workers(env, open_api, logdir)
-        try:
-            pool.ensure(1)
-            yield Keyed(url, logdir / "service.log")
-        finally:
-            pool.stop()
-            stop_process(proc)
+    yield from keyed_service(redis_url, QUEUE, f"{ALICE}, {BOB},{hash_key(CAROL)}",
+                             tmp_path_factory.mktemp("auth"))
 
 
 @pytest.fixture(scope="module")

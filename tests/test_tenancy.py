@@ -10,20 +10,16 @@ import json
 import re
 import secrets
 from collections.abc import Iterator
-from pathlib import Path
 
 import httpx
 import pytest
 from conftest import (
     DUBROVNIK,
     LADYBUG,
-    Workers,
+    Keyed,
     accepted_id,
-    base_env,
     fixed_iterations,
-    free_port,
-    start_service,
-    stop_process,
+    keyed_service,
     wait_until,
 )
 from websockets.exceptions import ConnectionClosed
@@ -38,32 +34,10 @@ QUEUE = "faisceau-tenancy"
 JOB_ID = re.compile(r"[0-9a-f]{32}")
 
 
-class Keyed:
-    def __init__(self, url: str, log: Path) -> None:
-        self.url, self.log = url, log
-
-    def client(self, key: str) -> httpx.Client:
-        return httpx.Client(base_url=self.url, headers={"Authorization": f"Bearer {key}"},
-                            timeout=30)
-
-
 @pytest.fixture(scope="module")
 def keyed(redis_url, tmp_path_factory) -> Iterator[Keyed]:
-    logdir = tmp_path_factory.mktemp("tenancy")
-    env = base_env(FAISCEAU_REDIS_URL=redis_url, FAISCEAU_QUEUE=QUEUE)
-    port = free_port()
-    proc = start_service({**env, "FAISCEAU_API_KEYS": f"{ALICE},{BOB}",
-                          "FAISCEAU_LOG_LEVEL": "info"}, port, logdir / "service.log",
-                         "/openapi.json")
-    url = f"http://127.0.0.1:{port}"
-    with httpx.Client(base_url=url, timeout=30) as open_api:
-        pool = Workers(env, open_api, logdir)
-        try:
-            pool.ensure(1)
-            yield Keyed(url, logdir / "service.log")
-        finally:
-            pool.stop()
-            stop_process(proc)
+    yield from keyed_service(redis_url, QUEUE, f"{ALICE},{BOB}",
+                             tmp_path_factory.mktemp("tenancy"))
 
 
 @pytest.fixture(scope="module")
