@@ -13,6 +13,7 @@ commands:
   solve FILE [options]     solve a BAL file locally          (python -m solver solve)
   info FILE                statistics of a BAL file          (python -m solver info)
   devices                  OpenCL devices of this machine    (python -m solver devices)
+  kernels                  compile the CPU kernels now       (python -m solver kernels)
   serve                    run the HTTP API                  (python -m service)
   worker                   run a queue worker                (python -m worker)
   submit|status|result|cancel|list ...   talk to a server     (python -m client)
@@ -26,7 +27,7 @@ def main(argv: list[str] | None = None) -> int:
         print(USAGE)
         return 0 if argv else 2
     command, rest = argv[0], argv[1:]
-    if command in ("solve", "info", "devices"):
+    if command in ("solve", "info", "devices", "kernels"):
         from solver.cli import main as solver_main
         return solver_main([command, *rest])
     if command == "serve":
