@@ -9,7 +9,6 @@ where Ceres has the same option.
 
 from __future__ import annotations
 
-import re
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
@@ -18,7 +17,6 @@ LinearSolverName = Literal["auto", "cholmod", "dense_schur", "pcg", "lsmr", "den
 OrderingName = Literal["amd", "metis", "nesdis", "colamd", "natural"]
 PrecisionName = Literal["float64", "float32", "mixed", "float32-then-float64"]
 CpuKernelsName = Literal["auto", "compiled", "numpy"]
-DEVICE_PATTERN = re.compile(r"cpu|opencl(:[^:]+:[^:]+)?")
 MAX_TEXT = 200  # characters of a text option (a device name, a loss spec)
 
 
@@ -127,7 +125,9 @@ class SolverOptions(BaseModel):
     @classmethod
     def _check_device(cls, value: str) -> str:
         value = value.strip()
-        if not (DEVICE_PATTERN.fullmatch(value) and value.isprintable()):
+        from .backends.registry import is_device
+
+        if not (is_device(value) and value.isprintable()):
             raise ValueError(f"device {value!r}: expected cpu, opencl or opencl:PLATFORM:DEVICE")
         return value
 

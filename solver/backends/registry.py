@@ -77,6 +77,11 @@ BACKENDS: dict[str, Backend] = {
 }
 
 
+def is_device(device: str) -> bool:
+    """Whether `device` is in some backend's grammar (the `device` option's check)."""
+    return any(backend.serves(device) for backend in BACKENDS.values())
+
+
 def backend_for(device: str, cpu_kernels: str = "auto") -> Backend:
     """The backend of a `device` option value (and, on the CPU, of `cpu_kernels`)."""
     if BACKENDS[OPENCL].serves(device):
