@@ -217,8 +217,10 @@ def render(results: dict[str, Any], doc: Path, img_dir: Path) -> tuple[str, str 
                      if p["kind"] == "front-only" or p["source"] not in replaced]
     synthetic = [(p["title"], tuple(p["sizes"]), p["summary"]) for p in results["problems"]
                  if p["kind"] == "synthetic"]
+    files_title = ("BAL files (front-only where points lie behind cameras)" if replaced
+                   else "BAL files")
     pictures = plots.performance_profiles(
-        [("BAL files (front-only where points lie behind cameras)", profile_files),
+        [(files_title, profile_files),
          ("synthetic series", synthetic)], labels, img_dir)
     pictures += plots.cost_curves(entries, labels, img_dir)
     if synthetic:
