@@ -33,11 +33,9 @@ def load_kernels(cpu_kernels: str | None) -> float | None:
     kernels = cpu_kernels or SolverOptions().cpu_kernels
     if not compiled.use_compiled(kernels):
         return None
-    try:
-        from solver.backends.kernel_load import load_kernels as load
-    except ImportError:     # a checkout before kernel_load
-        return compiled.warm_up()
-    return load().seconds
+    from solver.backends.kernel_load import load_kernels
+
+    return load_kernels().seconds
 
 
 def _kernels_used(options: Any) -> str | None:

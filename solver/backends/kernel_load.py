@@ -57,17 +57,22 @@ def _count(recorder: object) -> int:
     return sum(1 for _, e in recorder.buffer if e.is_start)
 
 
+def _warm_evaluator(dtypes: tuple[type, ...]) -> None:
+    """Load or compile the evaluator's kernels (camera model and Jacobian products)."""
+    from . import numba_camera, numba_jacobian
+
+    numba_camera.warm_up(dtypes)
+    numba_jacobian.warm_up(dtypes)
+
+
 def compile_evaluator() -> None:
     """The helper process: load or compile the evaluator's kernels in the dtypes named on
     the command line; prints how many compilations it ran."""
     from numba.core import event
 
-    from . import numba_camera, numba_jacobian
-
     dtypes = tuple(np.dtype(name).type for name in sys.argv[1:])
     with event.install_recorder("numba:compile") as recorder:
-        numba_camera.warm_up(dtypes)
-        numba_jacobian.warm_up(dtypes)
+        _warm_evaluator(dtypes)
     print(_count(recorder))
 
 
@@ -112,7 +117,7 @@ def load_kernels(dtypes: Sequence[type] | None = None,
     from numba.core import event
 
     from ..linear.compiled_schur import SCHUR_SOLVERS
-    from . import numba_camera, numba_jacobian, numba_schur
+    from . import numba_camera, numba_schur
 
     dtypes = ALL_DTYPES if dtypes is None else tuple(dtypes)
     schur = SCHUR_SOLVERS if solvers is None else tuple(s for s in SCHUR_SOLVERS
@@ -124,6 +129,5 @@ def load_kernels(dtypes: Sequence[type] | None = None,
         if schur:
             numba_schur.warm_up(dtypes, schur)
         compiled = _helper_compilations(helper)
-        numba_camera.warm_up(dtypes)
-        numba_jacobian.warm_up(dtypes)
+        _warm_evaluator(dtypes)
     return KernelLoad(time.perf_counter() - start, compiled + _count(recorder))
