@@ -195,6 +195,18 @@ class Keyed:
                        else {"X-API-Key": key})
         return httpx.Client(base_url=self.url, headers=headers, timeout=30)
 
+    def finished_job(self, key: str) -> str:
+        """The id of a job of `key`'s (Dubrovnik, 5 iterations) once it has succeeded."""
+        import json
+
+        with self.client(key) as client:
+            job_id = accepted_id(client.post(
+                "/v1/jobs", files={"file": ("p.bz2", DUBROVNIK.read_bytes())},
+                data={"options": json.dumps({"max_iterations": 5})}))
+            wait_until(lambda: client.get(f"/v1/jobs/{job_id}").json()["status"]
+                       == "succeeded", 60, 0.05, "the job to succeed")
+        return job_id
+
 
 def keyed_service(redis_url: str, queue: str, keys: str, logdir: Path) -> Iterator[Keyed]:
     """`python -m service` with FAISCEAU_API_KEYS=`keys`, access logs on, one worker; for

@@ -48,13 +48,7 @@ def keyed(redis_url, tmp_path_factory) -> Iterator[Keyed]:
 @pytest.fixture(scope="module")
 def alice_job(keyed) -> str:
     """A finished job of Alice's."""
-    with keyed.client(ALICE) as alice:
-        files = {"file": ("p.bz2", DUBROVNIK.read_bytes())}
-        job_id = accepted_id(alice.post("/v1/jobs", files=files,
-                                        data={"options": json.dumps(SMALL)}))
-        wait_until(lambda: alice.get(f"/v1/jobs/{job_id}").json()["status"] == "succeeded",
-                   60, 0.05, "Alice's job to succeed")
-    return job_id
+    return keyed.finished_job(ALICE)
 
 
 def endpoints(job_id: str) -> list[tuple[str, str]]:

@@ -43,12 +43,7 @@ def keyed(redis_url, tmp_path_factory) -> Iterator[Keyed]:
 @pytest.fixture(scope="module")
 def alice_job(keyed) -> str:
     """A finished job of Alice's (its input, events and result keys all exist)."""
-    with keyed.client(ALICE) as alice:
-        job_id = accepted_id(alice.post("/v1/jobs", files=FILES,
-                                        data={"options": json.dumps({"max_iterations": 5})}))
-        wait_until(lambda: alice.get(f"/v1/jobs/{job_id}").json()["status"] == "succeeded",
-                   60, 0.05, "Alice's job to succeed")
-    return job_id
+    return keyed.finished_job(ALICE)
 
 
 def ws_session(url: str, path_and_query: str, headers: dict[str, str] | None = None,
