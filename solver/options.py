@@ -13,8 +13,10 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
-LinearSolverName = Literal["auto", "cholmod", "dense_schur", "pcg", "lsmr", "dense_qr"]
+LinearSolverName = Literal["auto", "cholmod", "dense_schur", "pcg", "lsmr", "dense_qr",
+                           "minres", "sparse_qr"]
 OrderingName = Literal["amd", "metis", "nesdis", "colamd", "natural"]
+CovarianceGaugeName = Literal["refuse", "pseudo-inverse"]
 PrecisionName = Literal["float64", "float32", "mixed", "float32-then-float64"]
 CpuKernelsName = Literal["auto", "compiled", "numpy"]
 MAX_TEXT = 200  # characters of a text option (a device name, a loss spec)
@@ -28,7 +30,9 @@ class SolverOptions(BaseModel):
     linear_solver: LinearSolverName = Field(
         "auto", description="Step solver: cholmod (reduced camera system, sparse "
         "Cholesky), dense_schur (the same, dense LAPACK Cholesky), pcg (implicit Schur), "
-        "lsmr (augmented Jacobian), dense_qr (small general problems), auto.")
+        "lsmr (augmented Jacobian), minres (augmented symmetric system, block "
+        "preconditioned), sparse_qr (SuiteSparseQR on the augmented Jacobian), dense_qr "
+        "(small general problems), auto.")
     ordering: OrderingName = Field(
         "amd", description="Fill-reducing ordering for the cholmod factorization.")
     precision: PrecisionName = Field(
@@ -104,6 +108,44 @@ class SolverOptions(BaseModel):
         "elimination, Schur products): compiled (numba kernels, compiled once and cached on "
         "disk), numpy (the vectorized reference implementation) or auto (compiled where "
         "numba is installed, numpy otherwise).")
+
+    fixed_cameras: tuple[int, ...] = Field(
+        (), description="Indices of cameras held constant, bit for bit (Ceres' "
+        "SetParameterBlockConstant); a list or a comma-separated string such as 0,1.")
+    fixed_points: tuple[int, ...] = Field(
+        (), description="Indices of points held constant, bit for bit; a list or a "
+        "comma-separated string.")
+    refine_focal_length: bool = Field(
+        True, description="Refine the focal length of every camera (COLMAP's option).")
+    refine_principal_point: bool = Field(
+        False, description="Refine the principal point, for camera models that have one.")
+    refine_extra_params: bool = Field(
+        True, description="Refine the distortion parameters (BAL's k1, k2).")
+    covariance: bool = Field(
+        False, description="Compute the covariance of the result: the inverse of J^T J of "
+        "the whitened residuals at the solution, per camera and per point.")
+    covariance_gauge: CovarianceGaugeName = Field(
+        "refuse", description="With a free gauge J^T J is singular: refuse (say which "
+        "cameras to fix) or pseudo-inverse (the minimum-norm covariance).")
+
+    @field_validator("fixed_cameras", "fixed_points", mode="before")
+    @classmethod
+    def _parse_indices(cls, value: object) -> object:
+        if isinstance(value, str):
+            text = value.strip()
+            try:
+                return tuple(int(part) for part in text.split(",")) if text else ()
+            except ValueError:
+                message = f"expected comma-separated indices, got {value[:40]!r}"
+                raise ValueError(message) from None
+        return value
+
+    @field_validator("fixed_cameras", "fixed_points")
+    @classmethod
+    def _check_indices(cls, value: tuple[int, ...]) -> tuple[int, ...]:
+        if any(index < 0 for index in value):
+            raise ValueError("indices must be non-negative")
+        return tuple(sorted(set(value)))
 
     @field_validator("min_trust_region_radius")
     @classmethod

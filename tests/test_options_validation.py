@@ -23,6 +23,8 @@ ROOT = Path(__file__).resolve().parents[1]
 DUBROVNIK = ROOT / "tests" / "data" / "fixture-gtsam-dubrovnik-3-7-pre.txt.bz2"
 FLOAT_FIELDS = [n for n, f in SolverOptions.model_fields.items() if f.annotation is float]
 INT_FIELDS = [n for n, f in SolverOptions.model_fields.items() if f.annotation is int]
+INDEX_FIELDS = [n for n, f in SolverOptions.model_fields.items()
+                if f.annotation == tuple[int, ...]]
 NON_FINITE = [float("inf"), float("-inf"), float("nan"), "inf", "Infinity", "NaN", "1e999"]
 
 
@@ -150,8 +152,17 @@ def test_safe_response_renders_what_the_plain_one_cannot():
 
 
 def test_every_option_type_is_covered():
-    covered = set(FLOAT_FIELDS) | set(INT_FIELDS)
+    covered = set(FLOAT_FIELDS) | set(INT_FIELDS) | set(INDEX_FIELDS)
     for name, field in SolverOptions.model_fields.items():
         if name not in covered:
             assert field.annotation in (bool, str) or typing.get_origin(
                 field.annotation) is typing.Literal, name
+
+
+@pytest.mark.parametrize("field", INDEX_FIELDS)
+def test_index_lists_parse_from_text_and_refuse_what_is_not_an_index(field):
+    assert getattr(SolverOptions.model_validate({field: "3, 1,1"}), field) == (1, 3)
+    assert getattr(SolverOptions.model_validate({field: [7, 2]}), field) == (2, 7)
+    assert getattr(SolverOptions.model_validate({field: ""}), field) == ()
+    for bad in ([-1], "0,x", [1.5], ["a"]):
+        assert refused_fields({field: bad})[0].startswith(field)
