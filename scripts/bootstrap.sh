@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Installs what Faisceau needs on a Debian machine, idempotently: system packages (Python,
 # a C toolchain, SuiteSparse for CHOLMOD with OpenBLAS, a Redis server binary for the tests)
-# and the virtualenv .venv with the project and its extras. Sourced by serve.sh/test.sh.
+# and the virtualenv .venv with the project, its server (solver, API, workers) and its test and
+# opencl extras. Sourced by serve.sh/test.sh.
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 
@@ -36,6 +37,6 @@ fi
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "bootstrap: installing the project into $venv" >&2
   "$venv/bin/python" -m pip install -q --upgrade pip
-  "$venv/bin/python" -m pip install -q -e "$root[test,opencl]"
+  "$venv/bin/python" -m pip install -q -e "$root[server,test,opencl]"
   echo "$want" > "$stamp"
 fi
