@@ -121,8 +121,9 @@ async def receive_raw(chunks: AsyncIterator[bytes], sink: UploadSink) -> None:
 
 
 async def receive_multipart(chunks: AsyncIterator[bytes], content_type: str,
-                            sink: UploadSink) -> str:
-    """Store the `file` part of a multipart body; returns the `options` part's text."""
+                            sink: UploadSink, fields: dict[str, str] | None = None) -> str:
+    """Store the `file` part of a multipart body; returns the `options` part's text.
+    `fields`, when given, receives the `file` part's `filename` and the `name` part."""
     _, params = parse_options_header(content_type)
     boundary = params.get(b"boundary")
     if not boundary:
@@ -151,6 +152,9 @@ async def receive_multipart(chunks: AsyncIterator[bytes], content_type: str,
     if parts.file_parts > 1:
         raise Problem(400, "The multipart body has more than one `file` part; send one BAL "
                       "file per job.", slug="bad-multipart", title="Malformed multipart body")
+    if fields is not None:
+        fields["filename"] = parts.filename
+        fields["name"] = parts.label.decode("utf-8", errors="replace")
     return parts.options.decode("utf-8", errors="replace")
 
 
@@ -191,6 +195,8 @@ class _Parts:
         self.file_data: list[bytes] = []
         self.options = bytearray()
         self.file_parts = 0
+        self.filename = ""
+        self.label = bytearray()
 
     def callbacks(self) -> dict[str, Any]:
         return {"on_part_begin": self._begin, "on_header_field": self._field,
@@ -219,6 +225,7 @@ class _Parts:
         self.name = params.get(b"name", b"").decode("utf-8", errors="replace")
         if self.name == "file":
             self.file_parts += 1
+            self.filename = params.get(b"filename", b"").decode("utf-8", errors="replace")
 
     def _data(self, data: bytes, start: int, end: int) -> None:
         if self.name == "file":
@@ -229,6 +236,8 @@ class _Parts:
                               title="Invalid solver options",
                               errors=[{"field": "options", "message": "too long"}])
             self.options += data[start:end]
+        elif self.name == "name" and len(self.label) < MAX_OPTIONS_BYTES:
+            self.label += data[start:end]
 
 
 @contextmanager
