@@ -21,11 +21,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
 from ..loss import Loss
 from ..parallel import run_parts
-from .compiled import JIT_OPTIONS
+from .compiled import helper, kernel
 
 CHUNK = 2048
 _SERIES_THETA = 0.3
@@ -49,7 +48,7 @@ def loss_parameters(loss: Loss) -> tuple[int, float, float]:
     return code, 0.0, 0.0
 
 
-@njit(**JIT_OPTIONS)
+@helper
 def _rho(code, s, p1, p2, tiny):
     """(rho, rho', rho'') of the loss `code` at s, as `solver.loss` evaluates them."""
     if code == 1:
@@ -78,7 +77,7 @@ def _rho(code, s, p1, p2, tiny):
     return s, 1.0, 0.0
 
 
-@njit(**JIT_OPTIONS)
+@helper
 def _corrector(s, rho1, rho2):
     """Ceres' Corrector: (sqrt(rho'), residual scaling, alpha / s), as `loss.corrector`."""
     sqrt_rho1 = math.sqrt(rho1)
@@ -88,7 +87,7 @@ def _corrector(s, rho1, rho2):
     return sqrt_rho1, sqrt_rho1, 0.0
 
 
-@njit(**JIT_OPTIONS)
+@helper
 def _correct_row(r, jc, jp, i, r0, r1, factor, scaling, alpha_sq):
     """Observation i's corrected blocks and residual (`loss.correct`): J <- sqrt(rho')
     (J - alpha/s r r^T J) with the uncorrected r = (r0, r1), then r <- scaling r."""
@@ -110,7 +109,7 @@ def _correct_row(r, jc, jp, i, r0, r1, factor, scaling, alpha_sq):
     r[i, 1] = r1 * scaling
 
 
-@njit(**JIT_OPTIONS)
+@kernel
 def fill_table(cameras, table):
     """The per-camera table in float64, as `camera.camera_table(..., jacobian=True)`."""
     for c in range(cameras.shape[0]):
@@ -144,7 +143,7 @@ def fill_table(cameras, table):
         table[c, _K2] = cameras[c, 8]
 
 
-@njit(**JIT_OPTIONS)
+@kernel
 def evaluate_kernel(table, points, camera_index, point_index, observations, inv_sigma,
                     code, p1, p2, tiny, partial, first, last, jacobian, r, jc, jp):
     """Chunks [first, last) of `CHUNK` observations: partial[k] = sum of rho(s) over chunk
