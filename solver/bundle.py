@@ -9,9 +9,11 @@ from typing import Any
 
 import numpy as np
 
-from .backends.registry import backend_for
+from .backends.registry import OPENCL, backend_for
 from .bal import BALProblem
+from .errors import SolverError
 from .evaluator import BundleAdjustmentEvaluator
+from .fixed import FixedParameters, ObservationMask
 from .linear.factory import make_step_solver
 from .lm import jacobi_scaling_at, minimize
 from .options import SolverOptions
@@ -33,14 +35,19 @@ def make_evaluator(problem: BALProblem, options: SolverOptions,
 
 
 class _SnapshotEvaluator:
-    """Passes through to the evaluator, remembering the last linearization point.
+    """Passes through to the evaluator, remembering the last linearization point and
+    zeroing the Jacobian columns of fixed parameters (`solver.fixed`).
 
     The LM driver linearizes only at accepted iterates, so that point is the current
-    solution; snapshots read it without the driver knowing about cameras.
+    solution; snapshots read it without the driver knowing about cameras. Every Jacobian
+    the driver sees comes through here, so this is the one place fixed parameters are
+    applied.
     """
 
-    def __init__(self, inner: BundleAdjustmentEvaluator) -> None:
+    def __init__(self, inner: BundleAdjustmentEvaluator,
+                 fixed: ObservationMask | None = None) -> None:
         self.inner = inner
+        self.fixed = fixed
         self.num_parameters = inner.num_parameters
         self.dtype = inner.dtype
         self.current: np.ndarray | None = None
@@ -50,7 +57,10 @@ class _SnapshotEvaluator:
 
     def linearize(self, x: np.ndarray):
         self.current = x
-        return self.inner.linearize(x)
+        cost, residual, jacobian = self.inner.linearize(x)
+        if self.fixed is not None:
+            self.fixed.apply(jacobian)
+        return cost, residual, jacobian
 
 
 def solve(
@@ -80,10 +90,22 @@ def solve(
     checkpoint's IterationReport, skips the phases before that one.
 
     The solver works on the points renumbered for locality (`solver.ordering`); points in
-    and out (`resume_from`, snapshots, the summary) are in the problem's numbering.
+    and out (`resume_from`, snapshots, the summary, `fixed_points`, the covariance) are in
+    the problem's numbering.
+
+    Fixed parameters (`fixed_cameras`, `fixed_points`, `refine_*`; `solver.fixed`) keep
+    their input values bit for bit; an index out of range, or fixed parameters on an
+    OpenCL device (whose Jacobian never leaves the device), is a SolverError. With
+    `options.covariance` the summary carries the covariance of the solution
+    (`solver.covariance`).
     """
     start = time.perf_counter()
     options = options or SolverOptions()
+    fixed = FixedParameters.from_options(options, problem.num_cameras, problem.num_points)
+    if fixed is not None and backend_for(options.device, options.cpu_kernels).name == OPENCL:
+        raise SolverError(f"device={options.device!r} cannot hold parameters fixed "
+                          "(fixed_cameras, fixed_points, refine_focal_length=false, "
+                          "refine_extra_params=false): solve with device='cpu'")
     if resume_from is not None and [np.size(a) for a in resume_from] != [
             problem.cameras.size, problem.points.size]:
         raise ValueError("resume_from does not match the problem's cameras and points")
@@ -92,10 +114,12 @@ def solve(
         problem = order.apply(problem)
         if resume_from is not None:
             resume_from = (resume_from[0], order.points_from_file(resume_from[1]))
+    if fixed is not None:
+        fixed = fixed.renumbered(None if order is None else order.points)
     plan = phases(options)
     first = _phase_index(plan, resume_precision, options) if resume_from is not None else 0
     run = _PhasedRun(problem, options, callback, snapshot_every, snapshot_callback, start,
-                     resume_from, order, plan[0])
+                     resume_from, order, plan[0], fixed)
     for index, phase in enumerate(plan[first:]):
         if index > 0 and not run.should_continue():
             break
@@ -125,8 +149,10 @@ class _PhasedRun:
                  callback: IterationCallback | None, snapshot_every: int,
                  snapshot_callback: SnapshotCallback | None, start: float,
                  resume_from: tuple[np.ndarray, np.ndarray] | None = None,
-                 order: PointOrder | None = None, first_phase: Phase | None = None) -> None:
+                 order: PointOrder | None = None, first_phase: Phase | None = None,
+                 fixed: FixedParameters | None = None) -> None:
         self.problem = problem
+        self.fixed = fixed
         # The solve's first phase, whose start fixes the Jacobi scaling of every phase.
         self.first_phase = first_phase
         self.order = order
@@ -179,7 +205,9 @@ class _PhasedRun:
                 "initial_trust_region_radius": self.radius})
         evaluator = make_evaluator(self.problem, options,
                                    jacobian_block_dtype(phase, self.problem.num_cameras))
-        tracked = _SnapshotEvaluator(evaluator)
+        tracked = _SnapshotEvaluator(evaluator, None if self.fixed is None else
+                                     self.fixed.observations(evaluator.camera_index,
+                                                             evaluator.point_index))
         step_solver = make_step_solver(options, evaluator, phase.precision)
         x0 = evaluator.x0() if self.x is None else self.x.astype(evaluator.dtype)
         if not self.results and self.resume_from is not None:
@@ -217,9 +245,19 @@ class _PhasedRun:
 
     def unpack(self, evaluator: BundleAdjustmentEvaluator, x: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray]:
-        """Cameras and points of x, the points in the problem's own numbering."""
-        cameras, points = evaluator.unpack(x)
+        """Cameras and points of x (fixed parameters at their input values), the points in
+        the problem's own numbering."""
+        cameras, points = self.unpack_internal(evaluator, x)
         return cameras, points if self.order is None else self.order.points_to_file(points)
+
+    def unpack_internal(self, evaluator: BundleAdjustmentEvaluator, x: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray]:
+        """Cameras and points of x in float64 (the solver's numbering), fixed parameters
+        copied from the input (a float32 phase holds them rounded)."""
+        cameras, points = evaluator.unpack(x)
+        if self.fixed is not None:
+            self.fixed.restore(cameras, points, self.problem.cameras, self.problem.points)
+        return cameras, points
 
     def summary(self) -> SolveSummary:
         evaluator, last, first = self.evaluator, self.results[-1], self.results[0]
