@@ -16,17 +16,16 @@ float32); a mixed pair runs the numpy reference (`JacobianKernels.supports`).
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
 from ..parallel import balanced_ranges, run_parts
-from .compiled import JIT_OPTIONS
+from .compiled import kernel
 from .numba_camera import kernel_array
 
 CAMERA_SIZE = 9
 POINT_SIZE = 3
 
 
-@njit(**JIT_OPTIONS)
+@kernel
 def rows_kernel(jc, jp, camera_index, point_index, xc, xp, out, scale, first, last):
     """Rows [first, last) of J x: out[k] = Jc_k xc[camera_index[k]] + Jp_k xp[point_index[k]];
     with `scale` instead J <- J diag(x), each block's columns times its camera's and its
@@ -50,7 +49,7 @@ def rows_kernel(jc, jp, camera_index, point_index, xc, xp, out, scale, first, la
             out[i, d] = acc + pacc
 
 
-@njit(**JIT_OPTIONS)
+@kernel
 def transpose_kernel(jc, jp, order, point_ptr, camera_index, r, square, first, last,
                      acc, out_p):
     """Points [first, last): out_p[p] = sum_k Jp_k^T r_k over p's observations, and

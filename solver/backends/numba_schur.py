@@ -25,12 +25,11 @@ storage type.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
-from .compiled import JIT_OPTIONS
+from .compiled import helper, kernel
 
 
-@njit(**JIT_OPTIONS)
+@kernel
 def eliminate_points(jc, jp, r, point_d2, order, point_ptr, cam, parts, zt, linv, sgp,
                      rhs_parts, first, last):
     """Per point: L^-1 (into linv, rounded to its type), L^-1 g_p (sgp), Zt (zt, formed
@@ -128,7 +127,7 @@ def eliminate_points(jc, jp, r, point_d2, order, point_ptr, cam, parts, zt, linv
     return nbad
 
 
-@njit(**JIT_OPTIONS)
+@kernel
 def camera_hessian(jc, camera_obs, camera_ptr, camera_d2, parts, u, first, last):
     """u[c] = sum over camera c's observations of Jc^T Jc, plus D_c^2 on its diagonal
     (float64); camera_obs lists Jacobian rows camera by camera."""
@@ -150,7 +149,7 @@ def camera_hessian(jc, camera_obs, camera_ptr, camera_d2, parts, u, first, last)
                     uc[j, i] = uc[i, j]
 
 
-@njit(cache=True, fastmath={"reassoc", "contract"}, error_model="numpy", nogil=True)
+@helper(fastmath={"reassoc", "contract"})
 def _pair_sum(zt, pair_a, pair_b, start, end, left, right, tile):
     """tile = sum over pairs e in start..end-1 of Zt_{pair_a[e]}^T Zt_{pair_b[e]} (9x9,
     float64): the pairs' blocks gathered as columns of left and right (9 x 3 per pair),
@@ -201,7 +200,7 @@ def _pair_sum(zt, pair_a, pair_b, start, end, left, right, tile):
             tile[r0 + 2, c0 + 2] = s22
 
 
-@njit(**JIT_OPTIONS)
+@kernel
 def assemble_schur(zt, u, row_parts, row_ptr, row_cols, pair_ptr, pair_a, pair_b,
                    row_offset, row_stride, lefts, rights, tiles, dense_n, out, first, last):
     """Write S's lower block triangle into the flat float64 array `out`, block row by block
@@ -242,7 +241,7 @@ def assemble_schur(zt, u, row_parts, row_ptr, row_cols, pair_ptr, pair_a, pair_b
                             out[off + c * st + r] = tile[r, c]
 
 
-@njit(**JIT_OPTIONS)
+@kernel
 def target_pairs(camera_ptr, camera_major, point_ptr, cam, pt, row_ptr, row_cols, diagonal):
     """(pair_ptr, pair_a, pair_b): the observation pairs (a, b) of one point with
     camera[a] = i, camera[b] = j <= i grouped by block (i, j), in the order of the row
@@ -279,7 +278,7 @@ def target_pairs(camera_ptr, camera_major, point_ptr, cam, pt, row_ptr, row_cols
     return ptr, pair_a, pair_b
 
 
-@njit(**JIT_OPTIONS)
+@kernel
 def row_pattern(camera_ptr, camera_major, point_ptr, cam, pt, num_cameras):
     """(row_ptr, row_cols, pairs per row): for each camera i the cameras j <= i that share
     a point with it (i itself first, the others in the order met; the caller sorts
@@ -320,7 +319,7 @@ def row_pattern(camera_ptr, camera_major, point_ptr, cam, pt, num_cameras):
     return row_ptr, cols, work
 
 
-@njit(**JIT_OPTIONS)
+@kernel
 def camera_terms(zt, x, y, point_ptr, cam, parts, partial, first, last):
     """partial[part] = sum over the part's points p and their observations k of
     Zt_k^T y_p, per camera: with a camera vector x (length > 0) y_p = sum_{k' of p}
@@ -350,7 +349,7 @@ def camera_terms(zt, x, y, point_ptr, cam, parts, partial, first, last):
                     acc[c, j] += zt[k, 0, j] * y0 + zt[k, 1, j] * y1 + zt[k, 2, j] * y2
 
 
-@njit(**JIT_OPTIONS)
+@kernel
 def combine_parts(partial, u, x, out):
     """out[c] = u[c] x[c] - sum of partial[:, c] (S x), or with an empty u the sum alone
     (Zc y); the parts are added in order."""
@@ -368,7 +367,7 @@ def combine_parts(partial, u, x, out):
             out[9 * c + i] = v
 
 
-@njit(**JIT_OPTIONS)
+@kernel
 def point_terms(zt, x, linv, sgp, point_ptr, cam, parts, out, first, last):
     """out[p] = sum over point p's observations of Zt_k x[camera k] (Zp x); with linv and
     sgp (length > 0) instead the back-substitution out[p] = -L_p^-T (Zp x + L_p^-1 g_p),
@@ -399,7 +398,7 @@ def point_terms(zt, x, linv, sgp, point_ptr, cam, parts, out, first, last):
             out[p, 2] = y2
 
 
-@njit(**JIT_OPTIONS)
+@kernel
 def schur_jacobi(zt, u, parts, pair_ptr, pair_a, pair_b, lefts, rights, blocks, work,
                  inverse, first, last):
     """The diagonal blocks of S (blocks, float64: u[c] minus the sum over camera c's
@@ -422,7 +421,7 @@ def schur_jacobi(zt, u, parts, pair_ptr, pair_a, pair_b, lefts, rights, blocks, 
     return nbad
 
 
-@njit(**JIT_OPTIONS)
+@helper
 def _cholesky_inverse(m, out):
     """out = m^-1 for a symmetric positive definite 9x9 m (its lower triangle is read and
     overwritten by L^-1 with m = L L^T); False where m is not positive definite."""
