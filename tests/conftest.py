@@ -74,7 +74,10 @@ def base_env(**extra: str) -> dict[str, str]:
 def start_service(env: dict[str, str], port: int, log: Path,
                   ready_path: str = "/v1/info") -> subprocess.Popen:
     """`python -m service` on `port`; returns once `ready_path` answers 200 (a service
-    with API keys: pass an open path such as /openapi.json)."""
+    with API keys: pass an open path such as /openapi.json). Without a Redis URL or a data
+    directory in `env`, its embedded store lives beside `log` (never in the user's)."""
+    if "FAISCEAU_REDIS_URL" not in env and "FAISCEAU_DATA_DIR" not in env:
+        env = {**env, "FAISCEAU_DATA_DIR": str(log.parent / f"{log.stem}-data")}
     proc = subprocess.Popen([sys.executable, "-m", "service"], cwd=ROOT,
                             env={**env, "FAISCEAU_PORT": str(port)},
                             stdout=log.open("wb"), stderr=subprocess.STDOUT)
