@@ -1,4 +1,5 @@
-"""The `python -m client` command line: submit, follow, status, result, cancel, list.
+"""The `python -m client` command line: submit, follow, status, result, cancel, delete,
+restart, list.
 
 Exit codes: 0 success; 1 the job failed or was cancelled; 2 bad usage or the server
 rejected the request (its problem detail goes to stderr).
@@ -53,11 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     submit.add_argument("file", help="BAL problem (plain, .bz2 or .gz)")
     submit.add_argument("--follow", action="store_true",
                         help="stream the iterations as a table, then print the summary")
-    submit.add_argument("--option", "-O", action="append", default=[], metavar="KEY=VALUE",
-                        help="any SolverOptions key (repeatable); VALUE is read as JSON "
-                        "when it parses, else as a string")
-    for name, kind, text in _OPTION_FLAGS:
-        submit.add_argument("--" + name.replace("_", "-"), dest=name, type=kind, help=text)
+    submit.add_argument("--name", help="label of the job in listings (default: the file name)")
+    _add_option_flags(submit)
 
     follow = command("follow", "stream an existing job's iterations")
     follow.add_argument("id")
@@ -68,13 +66,32 @@ def build_parser() -> argparse.ArgumentParser:
     result.add_argument("-o", "--output", required=True,
                         help="output file; its suffix picks the format (.ply .bal .npz .json)")
     result.add_argument("--format", choices=RESULT_FORMATS, help="override the suffix")
-    cancel = command("cancel", "cancel a queued/running job or delete a finished one")
+    cancel = command("cancel", "cancel a queued or running job (a running solve keeps its "
+                     "last accepted iterate as a partial result)")
     cancel.add_argument("id")
+    delete = command("delete", "delete a job and its data (a running solve is stopped first)")
+    delete.add_argument("id")
+    restart = command("restart", "run a finished job's input again as a new job; options "
+                      "given replace the old job's, the others are kept")
+    restart.add_argument("id")
+    restart.add_argument("--name", help="label of the new job (default: the old job's)")
+    restart.add_argument("--follow", action="store_true",
+                         help="stream the iterations as a table, then print the summary")
+    _add_option_flags(restart)
     listing = command("list", "list recent jobs, newest first")
     listing.add_argument("--limit", type=int, default=20)
     listing.add_argument("--offset", type=int, default=0)
     listing.add_argument("--json", action="store_true", help="print the raw page as JSON")
     return parser
+
+
+def _add_option_flags(parser: argparse.ArgumentParser) -> None:
+    """--option KEY=VALUE and the common SolverOptions flags."""
+    parser.add_argument("--option", "-O", action="append", default=[], metavar="KEY=VALUE",
+                        help="any SolverOptions key (repeatable); VALUE is read as JSON "
+                        "when it parses, else as a string")
+    for name, kind, text in _OPTION_FLAGS:
+        parser.add_argument("--" + name.replace("_", "-"), dest=name, type=kind, help=text)
 
 
 def _add_connection_flags(parser: argparse.ArgumentParser, defaults: bool) -> None:
@@ -137,7 +154,7 @@ def follow_job(job: Job, out: TextIO, err: TextIO) -> int:
 
 def _run(args: argparse.Namespace, client: Client, out: TextIO, err: TextIO) -> int:
     if args.command == "submit":
-        job = client.submit(args.file, **parse_options(args))
+        job = client.submit(args.file, name=args.name, **parse_options(args))
         print(job.id, file=out, flush=True)
         return follow_job(job, out, err) if args.follow else EXIT_OK
     if args.command == "follow":
@@ -153,7 +170,19 @@ def _run(args: argparse.Namespace, client: Client, out: TextIO, err: TextIO) -> 
     if args.command == "cancel":
         record = client.job(args.id).cancel()
         print(f"{record.get('id', args.id)} {record.get('status')}", file=out)
+        if record.get("status") == "cancelling":
+            print("the solve stops at its next iteration and keeps its last accepted "
+                  "iterate as a partial result", file=err)
         return EXIT_OK
+    if args.command == "delete":
+        record = client.job(args.id).delete()
+        print(f"{record['id']} {record['status']}", file=out)
+        return EXIT_OK
+    if args.command == "restart":
+        job = client.job(args.id).restart(name=args.name, **parse_options(args))
+        print(job.id, file=out, flush=True)
+        print(f"job {args.id} restarted as {job.id}", file=err, flush=True)
+        return follow_job(job, out, err) if args.follow else EXIT_OK
     page = client.jobs(limit=args.limit, offset=args.offset)
     if args.json:
         print(json.dumps(page, indent=2), file=out)

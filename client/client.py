@@ -1,4 +1,5 @@
-"""`Client`: the Faisceau HTTP API over httpx — submit, list, health, info.
+"""`Client`: the Faisceau HTTP API over httpx — submit, list, health, info (and, through
+`Job`, cancel, delete and restart).
 
 Server from `base_url` or `$FAISCEAU_URL` (default http://127.0.0.1:8000), key from
 `api_key` or `$FAISCEAU_API_KEY` (sent as `Authorization: Bearer <key>`). Errors come back
@@ -89,11 +90,14 @@ class Client:
             raise self._unreachable(exc) from exc
 
     def submit(self, source: str | os.PathLike[str] | bytes | BinaryIO | Any,
-               **options: Any) -> Job:
+               name: str | None = None, **options: Any) -> Job:
         """Upload a BAL problem — a path (plain, .bz2, .gz; streamed), bytes, a binary
         file object, or a problem-like object — with SolverOptions keys as keyword
-        arguments (validated by the server). Returns the queued `Job`."""
-        data = {"options": json.dumps(options, default=_json_default)} if options else None
+        arguments (validated by the server). `name` labels the job in listings (default:
+        the file's name). Returns the queued `Job`."""
+        data = {"options": json.dumps(options, default=json_default)} if options else {}
+        if name:
+            data["name"] = name
         if isinstance(source, str | os.PathLike):
             path = Path(source)
             with open(path, "rb") as handle:
@@ -127,10 +131,10 @@ class Client:
         """Version, embedded mode, workers and queue lengths."""
         return self.request("GET", "/v1/info").json()
 
-    def _post_job(self, data: dict[str, str] | None, file: tuple[str, Any]) -> Job:
+    def _post_job(self, data: dict[str, str], file: tuple[str, Any]) -> Job:
         name, content = file
         files = {"file": (name, content, "application/octet-stream")}
-        body = self.request("POST", "/v1/jobs", data=data, files=files).json()
+        body = self.request("POST", "/v1/jobs", data=data or None, files=files).json()
         return Job(self, str(body["id"]), submitted=body)
 
     def _unreachable(self, exc: httpx.TransportError) -> ServerUnavailable:
@@ -148,7 +152,7 @@ def _upload_name(payload: bytes) -> str:
     return "problem.txt"
 
 
-def _json_default(value: Any) -> Any:
+def json_default(value: Any) -> Any:
     """JSON for numpy scalars and paths given as option values."""
     if isinstance(value, np.generic):
         return value.item()

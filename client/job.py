@@ -1,7 +1,9 @@
-"""`Job`: a handle on one submitted solve — status, events, stream, wait, result, cancel."""
+"""`Job`: a handle on one submitted solve — status, events, stream, wait, result, cancel,
+delete, restart."""
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -88,12 +90,29 @@ class Job:
         return target
 
     def cancel(self) -> dict[str, Any]:
-        """Cancel a queued/running job (`status` cancelled or cancelling), or delete a
-        finished one and its data (`status` deleted)."""
-        response = self.client.request("DELETE", self.path)
-        if response.status_code == 204 or not response.content:
-            return {"id": self.id, "status": "deleted"}
-        return response.json()
+        """Cancel a queued job (`status` cancelled) or ask a running one to stop
+        (`status` cancelling: it ends cancelled, its last accepted iterate kept as a
+        partial result). A job that already finished is left alone: `Conflict`."""
+        return self.client.request("POST", f"{self.path}/cancel").json()
+
+    def delete(self) -> dict[str, Any]:
+        """Remove the job and all its data (a running solve is stopped first); returns
+        `{"id", "status": "deleted"}`. The job is gone afterwards (`NotFound`)."""
+        self.client.request("DELETE", self.path)
+        return {"id": self.id, "status": "deleted"}
+
+    def restart(self, name: str | None = None, **options: Any) -> Job:
+        """Run this finished job's input again as a new job: its options, with those given
+        here (SolverOptions keys) replacing theirs; its name unless `name` is given.
+        Returns the new, queued `Job` (`Conflict` while this one is still active)."""
+        from .client import json_default
+
+        params = {"name": name} if name else None
+        body = json.dumps(options, default=json_default) if options else None
+        view = self.client.request(
+            "POST", f"{self.path}/restart", params=params, content=body,
+            headers={"Content-Type": "application/json"} if body else None).json()
+        return Job(self.client, str(view["id"]), submitted=view)
 
     def _follow(self, after: int, points_every: int,
                 deadline: float | None) -> Iterator[dict[str, Any]]:

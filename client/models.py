@@ -12,6 +12,10 @@ import numpy as np
 JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 TERMINAL_STATUSES = frozenset({"succeeded", "failed", "cancelled"})
 
+ResultKind = Literal["final", "partial"]
+# Solver terminations whose solution is the last accepted iterate of an interrupted solve.
+PARTIAL_TERMINATIONS = frozenset({"cancelled", "max_wall_time"})
+
 ResultFormat = Literal["json", "bal", "ply", "npz"]
 RESULT_FORMATS: tuple[str, ...] = ("json", "bal", "ply", "npz")
 _SUFFIX_FORMATS = {".json": "json", ".bal": "bal", ".txt": "bal", ".ply": "ply", ".npz": "npz"}
@@ -30,12 +34,18 @@ def format_from_suffix(path: str | Path) -> str:
 
 @dataclass
 class Result:
-    """The solution of a finished job: cameras (n×9), points (m×3) and the summary record."""
+    """The solution of a finished job: cameras (n×9), points (m×3) and the summary record.
+    For a cancelled or time-limited solve it is the last accepted iterate (`partial`)."""
 
     id: str
     cameras: np.ndarray
     points: np.ndarray
     summary: dict[str, Any] | None = field(default=None)
+
+    @property
+    def partial(self) -> bool:
+        """Whether the solve was stopped early (cancelled, or out of wall time)."""
+        return (self.summary or {}).get("status") in PARTIAL_TERMINATIONS
 
     @classmethod
     def from_json(cls, body: dict[str, Any]) -> Result:

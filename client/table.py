@@ -60,16 +60,54 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
     return lines
 
 
+_JOB_COLUMNS = (
+    ("id", 32), ("name", 24), ("status", 17), ("cameras/points/obs", 22),
+    ("final_cost", 13), ("iterations", 10), ("duration", 10),
+)
+
+
 def job_rows(jobs: list[dict[str, Any]]) -> list[str]:
-    """Lines of the `list` command: id, status, created and finished times, problem size."""
-    lines = [f"{'id':<32}  {'status':<9}  {'created_at':<24}  {'finished_at':<24}  "
-             "cameras/points/observations"]
+    """Lines of the `list` command: id, name, status (`/partial` when the result is the
+    last iterate of a stopped solve), problem size, final cost, iterations, duration."""
+    lines = ["  ".join(name.ljust(width) for name, width in _JOB_COLUMNS).rstrip()]
     for job in jobs:
-        problem = job.get("problem") or {}
-        size = "/".join(str(problem.get(k, "?")) for k in
-                        ("num_cameras", "num_points", "num_observations"))
-        lines.append(
-            f"{str(job.get('id')):<32}  {str(job.get('status')):<9}  "
-            f"{str(job.get('created_at') or '-'):<24}  {str(job.get('finished_at') or '-'):<24}  "
-            f"{size}")
+        cells = (str(job.get("id")), _clip(job.get("name") or "-", 24), _status(job),
+                 _size(job.get("problem") or {}), _number(job.get("final_cost"), ".6e"),
+                 _text(job.get("iterations")), _duration(job.get("duration_s")))
+        lines.append("  ".join(cell.ljust(width) for cell, (_, width)
+                               in zip(cells, _JOB_COLUMNS, strict=True)).rstrip())
     return lines
+
+
+def _status(job: dict[str, Any]) -> str:
+    status = str(job.get("status"))
+    return f"{status}/partial" if job.get("partial") else status
+
+
+def _size(problem: dict[str, Any]) -> str:
+    return "/".join(str(problem.get(k, "?")) for k in
+                    ("num_cameras", "num_points", "num_observations"))
+
+
+def _clip(text: str, width: int) -> str:
+    return text if len(text) <= width else text[:width - 1] + "…"
+
+
+def _text(value: Any) -> str:
+    return "-" if value is None else str(value)
+
+
+def _number(value: Any, spec: str) -> str:
+    return "-" if value is None else format(float(value), spec)
+
+
+def _duration(seconds: Any) -> str:
+    """`12.3 s`, `4 min 05 s`, `2 h 03 min`; `-` before the job started."""
+    if seconds is None:
+        return "-"
+    s = float(seconds)
+    if s < 60:
+        return f"{s:.1f} s"
+    if s < 3600:
+        return f"{int(s // 60)} min {int(s % 60):02d} s"
+    return f"{int(s // 3600)} h {int(s % 3600 // 60):02d} min"

@@ -1,4 +1,5 @@
-"""Routes of `/v1/jobs`: submit, poll, events (long-poll), result, cancel/delete, list."""
+"""Routes of `/v1/jobs`: submit, poll, events (long-poll), result, cancel, delete, restart,
+list."""
 
 from __future__ import annotations
 
@@ -9,15 +10,15 @@ from fastapi import APIRouter, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
-from worker.devices import check_device
-from worker.queue import enqueue, queue_position, queue_position_async, remove_queued
+from worker.queue import enqueue, queue_position, queue_position_async
 from worker.store import TERMINAL, current_attempt_events, decode_event
 
 from . import quotas
 from .auth import CallerDep
 from .backend import Backend
 from .deps import BackendDep, StoreDep, require_job, require_job_async
-from .ingest import UploadCheck, UploadSink, receive_multipart, receive_raw
+from .ingest import MAX_OPTIONS_BYTES, UploadCheck, UploadSink, receive_multipart, receive_raw
+from .job_actions import cancel_job, delete_job, job_name, require_device, restart_job
 from .option_parsing import parse_options, parse_options_json
 from .problems import Problem
 from .results import ResultFormat, result_response
@@ -40,23 +41,28 @@ async def submit(request: Request, backend: BackendDep, caller: CallerDep) -> JS
     content_type = request.headers.get("content-type", "")
     media = content_type.split(";")[0].strip().lower()
     store, settings = backend.store, backend.settings
+    query = dict(request.query_params)
+    query_name = query.pop("name", None)
     job_id = store.new_id()
     await run_in_threadpool(quotas.admit, store, settings, caller.owner, job_id)
     sink = UploadSink(backend.aredis, store.keys.input(job_id), settings, UploadCheck(settings))
     try:
         if media == "multipart/form-data":
-            if request.query_params:
-                parse_options(dict(request.query_params))
+            if query:
+                parse_options(query)
+            parts: dict[str, str] = {}
             options = parse_options_json(
-                await receive_multipart(request.stream(), content_type, sink))
+                await receive_multipart(request.stream(), content_type, sink, parts))
+            name = job_name(parts.get("name"), query_name, parts.get("filename"))
         elif media in RAW_TYPES:
-            options = parse_options(dict(request.query_params))
+            options = parse_options(query)
             await receive_raw(request.stream(), sink)
+            name = job_name(query_name, _disposition_filename(request))
         else:
             raise Problem(415, f"Content-Type {media or '(none)'!r} is not supported: send "
                           "multipart/form-data with a `file` part, or the file itself as "
                           "application/octet-stream.", slug="unsupported-media-type")
-        await run_in_threadpool(_require_device, store, options.device)
+        await run_in_threadpool(require_device, store, options.device)
         if sink.total == 0:
             raise Problem(400, "The uploaded file is empty.", slug="empty-file",
                           title="Empty file")
@@ -69,21 +75,26 @@ async def submit(request: Request, backend: BackendDep, caller: CallerDep) -> JS
     options_record = options.model_dump(mode="json")
 
     def accept() -> dict[str, Any]:
-        store.create_job(job_id, problem, options_record, sink.total, owner=caller.owner)
+        store.create_job(job_id, problem, options_record, sink.total, owner=caller.owner,
+                         name=name)
         enqueue(backend.queue, store, job_id, settings)
-        body = {"id": job_id, "status": "queued", "links": links(job_id)}
+        body = {"id": job_id, "name": name, "status": "queued", "links": links(job_id)}
         return {**body, "notices": notices} if notices else body
 
     body = await run_in_threadpool(accept)
     return JSONResponse(body, status_code=202, headers={"Location": f"/v1/jobs/{job_id}"})
 
 
-def _require_device(store, device: str) -> None:
-    """422 unless a live worker has the OpenCL device the options ask for."""
-    reason = check_device(store.redis, store.keys, device)
-    if reason is not None:
-        raise Problem(422, f"The job cannot run: {reason}.", slug="device-unavailable",
-                      title="Device unavailable", device=device)
+def _disposition_filename(request: Request) -> str | None:
+    """The `filename` of a raw upload's Content-Disposition header, if it has one."""
+    from python_multipart.multipart import parse_options_header
+
+    header = request.headers.get("content-disposition")
+    if not header:
+        return None
+    _, params = parse_options_header(header)
+    value = params.get(b"filename")
+    return value.decode("utf-8", errors="replace") if value else None
 
 
 @router.get("", summary="Recent jobs, newest first")
@@ -148,32 +159,66 @@ async def _events_after(request: Request, backend: Backend, record: dict[str, An
                                          "application/x-ply": {}, "application/x-npz": {}}}})
 def get_result(job_id: str, store: StoreDep, caller: CallerDep,
                format: ResultFormat = "json") -> Response:
+    """A succeeded job's solution, or the last accepted iterate of a solve that was
+    cancelled (`result_kind` `partial` in the job object)."""
     record = require_job(store, job_id, caller)
     status = record["status"]
-    if status != "succeeded":
+    if not record.get("result_kind"):
         why = {"queued": "is still queued", "running": "is still running",
                "failed": f"failed: {record.get('error')}",
-               "cancelled": "was cancelled"}.get(status, status)
+               "cancelled": "was cancelled before its solve began"}.get(status, status)
         raise Problem(409, f"Job {job_id} has no result: it {why}.", slug="no-result",
                       title="No result", job_status=status)
     solution = store.load_result(job_id)
     if solution is None:
-        raise Problem(409, f"Job {job_id} succeeded but its result has expired.",
+        raise Problem(409, f"Job {job_id} {status} but its result has expired.",
                       slug="no-result", title="No result", job_status=status)
     return result_response(store, record, *solution, format)
 
 
-@router.delete("/{job_id}", status_code=202, summary="Cancel a job, or delete a finished one",
-               responses={204: {"description": "Deleted."}})
-def delete_job(job_id: str, backend: BackendDep, caller: CallerDep) -> Response:
-    store, settings = backend.store, backend.settings
-    record = require_job(store, job_id, caller)
-    if record["status"] in TERMINAL:
-        store.delete_job(job_id)
-        return Response(status_code=204)
-    store.request_cancel(job_id, settings.result_ttl_s)
-    if record["status"] == "queued" and store.finish(
-            job_id, "cancelled", ttl_s=settings.result_ttl_s, only_from=frozenset({"queued"})):
-        remove_queued(backend.queue, record)
-        return JSONResponse({"id": job_id, "status": "cancelled"}, status_code=202)
-    return JSONResponse({"id": job_id, "status": "cancelling"}, status_code=202)
+@router.post("/{job_id}/cancel", status_code=202, summary="Cancel a queued or running job",
+             responses={202: {"description": "Cancelled (queued) or cancelling (running)."},
+                        409: {"description": "The job already finished; nothing changed."}})
+def cancel(job_id: str, backend: BackendDep, caller: CallerDep) -> JSONResponse:
+    """A queued job ends `cancelled` at once; a running one stops at its next iteration
+    and keeps its last accepted iterate as a partial result."""
+    record = require_job(backend.store, job_id, caller)
+    return JSONResponse({**cancel_job(backend, record), "links": links(job_id)},
+                        status_code=202)
+
+
+@router.delete("/{job_id}", status_code=204, summary="Delete a job and its data",
+               responses={204: {"description": "Deleted (a running solve was stopped)."}})
+def delete(job_id: str, backend: BackendDep, caller: CallerDep) -> Response:
+    delete_job(backend, require_job(backend.store, job_id, caller))
+    return Response(status_code=204)
+
+
+@router.post("/{job_id}/restart", status_code=202, summary="Run a finished job again",
+             responses={202: {"description": "The new job (queued)."},
+                        409: {"description": "The job is still queued or running."}})
+async def restart(job_id: str, request: Request, backend: BackendDep,
+                  caller: CallerDep) -> JSONResponse:
+    """A new job on the same input. New options, if any, as a JSON object body (the
+    multipart `options` field's rules) or as query parameters; they replace the old
+    job's values of the options they name. `?name=` renames it."""
+    query = dict(request.query_params)
+    name = job_name(query.pop("name", None))
+    given = parse_options(query).model_dump(mode="json", exclude_unset=True) if query else {}
+    text = await _small_body(request)
+    if text.strip():
+        given.update(parse_options_json(text).model_dump(mode="json", exclude_unset=True))
+    record = await require_job_async(backend, job_id, caller)
+    view = await run_in_threadpool(restart_job, backend, record, caller, given, name)
+    return JSONResponse(view, status_code=202, headers={"Location": view["links"]["self"]})
+
+
+async def _small_body(request: Request) -> str:
+    """The request body as text, refused past the options field's size."""
+    body = bytearray()
+    async for chunk in request.stream():
+        body += chunk
+        if len(body) > MAX_OPTIONS_BYTES:
+            raise Problem(413, "The restart body is too long for a JSON object of options.",
+                          slug="payload-too-large", limit=MAX_OPTIONS_BYTES)
+    return body.decode("utf-8", errors="replace")

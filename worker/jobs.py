@@ -2,7 +2,8 @@
 
 Loads the input blob, parses it (a format error fails the job with the parser's message,
 line included), runs `solver.solve`, appends every iteration to the job's stream, checks
-the cancel flag and the time limit between iterations, stores the result. Whatever
+the cancel flag and the time limit between iterations, stores the result (for a cancelled
+or time-limited solve, its last accepted iterate, marked `partial`). Whatever
 happens, the job leaves `running`. Every write of the attempt is fenced by its attempt
 number (`JobStore.owned_write`): an attempt the watchdog gave up on (its worker was
 stopped, not dead) stops at its next write and writes nothing more.
@@ -37,6 +38,8 @@ log = logging.getLogger(__name__)
 # timeout (`worker.queue.HARD_TIMEOUT_GRACE_S` later) covers an iteration that never ends.
 BACKSTOP_GRACE_S = 1.0
 MIN_SOLVE_BUDGET_S = 1e-3
+# Solver terminations whose solution is the last accepted iterate of an interrupted solve.
+PARTIAL_TERMINATIONS = frozenset({"cancelled", "max_wall_time"})
 
 
 class JobTimeLimitExceeded(Exception):
@@ -126,11 +129,13 @@ class JobRun:
             fields["summary"].update(resumed_from_iteration=self.offset,
                                      iterations=self.offset + summary.iterations,
                                      initial_cost=self.initial_cost)
-        if summary.status == "cancelled":
-            return "cancelled", fields
         if summary.status == "failure":
             return "failed", {**fields, "error": f"the solver failed: {summary.message}"}
-        return "succeeded", {**fields, "cameras": summary.cameras, "points": summary.points}
+        # A solve stopped by a cancel or its time limit still returns its last accepted
+        # iterate (as Ceres does on USER_FAILURE/termination): it is kept as the result.
+        fields.update(cameras=summary.cameras, points=summary.points,
+                      result_kind=result_kind(summary.status))
+        return ("cancelled" if summary.status == "cancelled" else "succeeded"), fields
 
     def _resume(self, problem: Any, options: Any) -> tuple[Any, tuple | None, str | None]:
         """From the last checkpoint of an earlier attempt, if there is one that fits: the
@@ -225,6 +230,12 @@ class JobRun:
         finally:
             stop.set()
             thread.join()
+
+
+def result_kind(termination: str) -> str:
+    """`partial` for a solution a solve was stopped at before it met its own criteria
+    (cancelled, or out of wall time), `final` otherwise."""
+    return "partial" if termination in PARTIAL_TERMINATIONS else "final"
 
 
 def within_budget(options: Any, remaining_s: float) -> Any:

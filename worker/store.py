@@ -110,16 +110,32 @@ class JobStore:
     def discard_input(self, job_id: str) -> None:
         self.redis.delete(self.keys.input(job_id))
 
+    def copy_input(self, source_id: str, job_id: str) -> int:
+        """Copy job `source_id`'s stored input to `job_id`, chunk by chunk (one chunk in
+        memory at a time); returns the bytes copied (0 when the source has none left)."""
+        total = 0
+        for chunk in self.iter_input(source_id):
+            self.redis.rpush(self.keys.input(job_id), chunk)
+            total += len(chunk)
+        return total
+
     # -- records -----------------------------------------------------------------------
 
     def create_job(self, job_id: str, problem: dict[str, int], options: dict[str, Any],
-                   input_bytes: int, owner: str | None = None) -> dict[str, Any]:
-        """Write a new `queued` record and index it (also under its owner, if any)."""
+                   input_bytes: int, owner: str | None = None, *, name: str | None = None,
+                   restarted_from: str | None = None) -> dict[str, Any]:
+        """Write a new `queued` record and index it (also under its owner, if any).
+        `name` labels the job in listings (the upload's file name by default, chosen by
+        the API); `restarted_from` is the job whose input and options it reran."""
         created = utc_now()
         record = {"id": job_id, "status": "queued", "created_at": created, "attempts": 0,
                   "problem": problem, "options": options, "input_bytes": input_bytes}
         if owner is not None:
             record["owner"] = owner
+        if name:
+            record["name"] = name
+        if restarted_from:
+            record["restarted_from"] = restarted_from
         now = time.time()
         with self.redis.pipeline() as pipe:
             pipe.hset(self.keys.job(job_id), mapping=_encode(record))
@@ -242,14 +258,20 @@ class JobStore:
     def finish(self, job_id: str, status: str, *, attempt: int | None = None,
                summary: dict[str, Any] | None = None, error: str | None = None,
                cameras: np.ndarray | None = None, points: np.ndarray | None = None,
-               ttl_s: int | None = None, only_from: frozenset[str] | None = None) -> bool:
+               ttl_s: int | None = None, only_from: frozenset[str] | None = None,
+               result_kind: str | None = None) -> bool:
         """Move a job to a terminal status, with its result, in one step: from `running`
-        with the given attempt, else from `only_from` (default: queued or running)."""
+        with the given attempt, else from `only_from` (default: queued or running).
+        `result_kind` says what the stored solution is: `final` (the solve ended on its
+        own terms) or `partial` (the last accepted iterate of a solve stopped early, by a
+        cancel or its time limit); it defaults to `final` when a solution is given."""
         fields: dict[str, Any] = {"status": status, "finished_at": utc_now()}
         if summary is not None:
             fields["summary"] = summary
         if error is not None:
             fields["error"] = error
+        if cameras is not None and points is not None:
+            fields["result_kind"] = result_kind or "final"
 
         def write(pipe: Pipeline, before: dict[str, Any]) -> None:
             # The marker wakes every reader blocked on the stream (websocket, long-poll)
