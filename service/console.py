@@ -16,7 +16,8 @@ commands:
   kernels                  compile the CPU kernels now       (python -m solver kernels)
   serve                    run the HTTP API                  (python -m service)
   worker                   run a queue worker                (python -m worker)
-  submit|status|result|cancel|list ...   talk to a server     (python -m client)
+  submit|follow|status|result|cancel|delete|restart|list ...
+                           talk to a server                  (python -m client)
 """
 
 
@@ -36,7 +37,8 @@ def main(argv: list[str] | None = None) -> int:
     if command == "worker":
         from worker.__main__ import main as worker_main
         return worker_main(rest) or 0
-    if command in ("submit", "status", "result", "cancel", "list"):
+    if command in ("submit", "follow", "status", "result", "cancel", "delete", "restart",
+                   "list"):
         from client.cli import main as client_main
         return client_main([command, *rest])
     print(f"faisceau: unknown command {command!r}\n\n{USAGE}", file=sys.stderr)

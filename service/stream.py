@@ -178,13 +178,14 @@ class _Streamer:
     async def _finish(self, status: str) -> None:
         store = self.backend.store
         record = await run_in_threadpool(store.get_job, self.job_id) or {}
-        if status == "succeeded":
+        if status == "succeeded" or record.get("result_kind"):
+            # A cancelled solve's last accepted iterate comes as a succeeded one's does.
             await self._send({**(record.get("summary") or {}), "type": "summary"})
             solution = await run_in_threadpool(store.load_result, self.job_id)
             if solution is not None:
                 for message in solution_parts(*solution):
                     await self._send(message)
-            await self._send({"type": "end", "status": "succeeded"})
+            await self._send({"type": "end", "status": status})
         elif status == "failed":
             await self._send({"type": "end", "status": "failed",
                                      "error": record.get("error") or "the job failed"})
