@@ -1,4 +1,4 @@
-"""`python -m solver`: solve a BAL file or print its statistics.
+"""`python -m solver`: solve a BAL file or a COLMAP model, or print its statistics.
 
 Exit codes: 0 finished solve, 2 bad file or bad options, 1 other failures.
 """
@@ -10,12 +10,17 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from .backends.kernel_load import PRECISION_DTYPES, KernelLoad, load_kernels
 from .bal import BALProblem, read_bal, write_bal
+from .colmap_format import ColmapFormatError
 from .errors import BALFormatError, DeviceError
 from .options_cli import add_option_flags, options_from_args
 from .report import IterationReport, SolveSummary
+
+if TYPE_CHECKING:
+    from .colmap_convert import ColmapMapping
 
 TABLE_HEADER = (f"{'iter':>4} {'cost':>13} {'cost_change':>11} {'|gradient|':>10} {'|step|':>10} "
                 f"{'tr_ratio':>9} {'tr_radius':>9} {'ls_iter':>7} {'iter_time':>9} "
@@ -51,17 +56,59 @@ def summary_text(s: SolveSummary) -> str:
     return "\n".join(lines)
 
 
-def write_solution(problem: BALProblem, summary: SolveSummary, out: Path) -> None:
-    """Write the solution in the format named by the file suffix (.bal/.txt, .ply, .npz)."""
+OUT_FORMATS = ("bal", "ply", "npz", "colmap-text", "colmap-bin")
+
+
+def out_format(out: Path, given: str | None, mapping: ColmapMapping | None) -> str:
+    """The format to write: `given`, else from the suffix (.ply, .npz, .bal/.txt/.bz2/.gz:
+    BAL), else a COLMAP model in the input's own format for a COLMAP input, else BAL."""
+    if given:
+        return given
+    suffixes = "".join(out.suffixes).lower()
+    for suffix, fmt in ((".ply", "ply"), (".npz", "npz")):
+        if suffixes.endswith(suffix):
+            return fmt
+    if mapping is None or suffixes.endswith((".bal", ".txt", ".bz2", ".gz")):
+        return "bal"
+    return "colmap-bin" if mapping.model.format == "binary" else "colmap-text"
+
+
+def write_solution(problem: BALProblem, summary: SolveSummary, out: Path,
+                   fmt: str | None = None, mapping: ColmapMapping | None = None) -> None:
+    """Write the solution to `out` in `fmt` (see out_format): a file for bal, ply and npz,
+    a folder of cameras, images and points3D for colmap-text and colmap-bin (written back
+    into the model it came from when the input was one)."""
+    fmt = out_format(out, fmt, mapping)
+    if fmt in ("colmap-text", "colmap-bin"):
+        from .colmap import solution_model, write_model
+
+        write_model(solution_model(problem, summary.cameras, summary.points, mapping,
+                                   "text" if fmt == "colmap-text" else "binary"), out)
+        return
     from .export import npz_bytes, ply_bytes  # scipy.spatial: ~0.3 s, only for --out
 
-    suffixes = "".join(out.suffixes).lower()
-    if suffixes.endswith(".ply"):
+    if fmt == "ply":
         out.write_bytes(ply_bytes(summary.points, summary.cameras))
-    elif suffixes.endswith(".npz"):
+    elif fmt == "npz":
         out.write_bytes(npz_bytes(summary.cameras, summary.points))
     else:
         write_bal(problem.with_solution(summary.cameras, summary.points), out)
+
+
+def read_problem(path: str) -> tuple[BALProblem, ColmapMapping | None]:
+    """A BAL file, or the COLMAP model in a folder with its mapping back."""
+    if not Path(path).is_dir():
+        return read_bal(path), None
+    from .colmap import read_problem as read_colmap
+    from .colmap_convert import behind_camera
+
+    problem, mapping = read_colmap(path)
+    behind = int(behind_camera(problem).sum())
+    if behind:
+        print(f"warning: {behind} of {problem.num_observations} observations have their "
+              "point behind the camera: COLMAP counts their residuals as zero, Faisceau "
+              "counts them (docs/colmap.md)", file=sys.stderr)
+    return problem, mapping
 
 
 def _solve(args: argparse.Namespace) -> int:
@@ -73,7 +120,7 @@ def _solve(args: argparse.Namespace) -> int:
     if options.device != "cpu":
         from .backends.opencl import select_device
         select_device(options.device)  # a DeviceError before any output, not mid-table
-    problem = read_bal(args.file)
+    problem, mapping = read_problem(args.file)
     from .backends.compiled import use_compiled
     from .bundle import solve
     from .linear.factory import resolve_name
@@ -103,12 +150,12 @@ def _solve(args: argparse.Namespace) -> int:
     else:
         print(summary_text(summary))
     if args.out:
-        write_solution(problem, summary, Path(args.out))
+        write_solution(problem, summary, Path(args.out), args.out_format, mapping)
     return 1 if summary.status == "failure" else 0
 
 
 def _info(args: argparse.Namespace) -> int:
-    info = read_bal(args.file).info()
+    info = read_problem(args.file)[0].info()
     print(json.dumps(info, indent=2) if args.json else "\n".join(
         f"{key}: {value}" for key, value in info.items()))
     return 0
@@ -147,14 +194,19 @@ def _devices(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m solver", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-    p_solve = sub.add_parser("solve", help="bundle-adjust a BAL file (plain, .bz2 or .gz)")
-    p_solve.add_argument("file")
-    p_solve.add_argument("--out", help="write the solution: .bal/.txt, .ply or .npz")
+    p_solve = sub.add_parser("solve", help="bundle-adjust a BAL file (plain, .bz2 or .gz) "
+                             "or a COLMAP model (a folder of cameras, images, points3D)")
+    p_solve.add_argument("file", help="a BAL file or a COLMAP model folder (.txt or .bin)")
+    p_solve.add_argument("--out", help="write the solution: a file (.bal/.txt, .ply, .npz) "
+                         "or a COLMAP model folder")
+    p_solve.add_argument("--out-format", choices=OUT_FORMATS, default=None,
+                         help="format of --out (default: from its suffix; a COLMAP input "
+                         "without one is written back as a model in its own format)")
     p_solve.add_argument("--report", choices=["table", "jsonl"], default="table")
     add_option_flags(p_solve)
     p_solve.set_defaults(run=_solve)
     p_info = sub.add_parser("info", help="counts and observation statistics of a BAL file")
-    p_info.add_argument("file")
+    p_info.add_argument("file", help="a BAL file or a COLMAP model folder")
     p_info.add_argument("--json", action="store_true")
     p_info.set_defaults(run=_info)
     p_kernels = sub.add_parser(
@@ -175,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
     except BALFormatError as err:
         print(f"error: {getattr(args, 'file', '')}: {err}", file=sys.stderr)
         return 2
-    except DeviceError as err:
+    except (ColmapFormatError, DeviceError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except BrokenPipeError:
