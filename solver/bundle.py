@@ -109,6 +109,7 @@ def solve(
     if resume_from is not None and [np.size(a) for a in resume_from] != [
             problem.cameras.size, problem.points.size]:
         raise ValueError("resume_from does not match the problem's cameras and points")
+    file_problem, file_fixed = problem, fixed
     order = locality_order(problem)
     if order is not None:
         problem = order.apply(problem)
@@ -124,7 +125,28 @@ def solve(
         if index > 0 and not run.should_continue():
             break
         run.run_phase(phase)
-    return run.summary()
+    summary = run.summary()
+    if options.covariance:
+        summary = _with_covariance(summary, file_problem, file_fixed, options)
+    return summary
+
+
+def _with_covariance(summary: SolveSummary, problem: BALProblem,
+                     fixed: FixedParameters | None, options: SolverOptions) -> SolveSummary:
+    """The summary with the covariance of its solution (`solver.covariance`), computed in
+    float64 on the CPU in the problem's own numbering, and its variance factor."""
+    from .covariance import compute_covariance
+    from .parallel import resolve_threads
+
+    cpu = options.model_copy(update={"precision": "float64", "device": "cpu"})
+    evaluator = BundleAdjustmentEvaluator(problem, cpu)
+    x = np.concatenate([summary.cameras.ravel(), summary.points.ravel()])
+    covariance = compute_covariance(evaluator, x, fixed, options.covariance_gauge,
+                                    summary.chi2, resolve_threads(options.num_threads))
+    return summary.model_copy(update={
+        "covariance": covariance, "variance_factor": covariance.variance_factor,
+        "covariance_info": covariance.record(),
+        "wall_time_s": summary.wall_time_s + covariance.wall_time_s})
 
 
 def _phase_index(plan: list[Phase], precision: str | None, options: SolverOptions) -> int:
@@ -278,7 +300,8 @@ class _PhasedRun:
             wall_time_s=time.perf_counter() - self.start,
             rms_reprojection_error_px=stats["rms_reprojection_error_px"],
             chi2=stats["chi2"],
-            degrees_of_freedom=stats["degrees_of_freedom"],
+            degrees_of_freedom=stats["degrees_of_freedom"] + (
+                0 if self.fixed is None else self.fixed.num_fixed),
             num_outliers=stats["num_outliers"],
             linear_solver=self.step_solver.name,
             precision=self.options.precision,

@@ -87,8 +87,17 @@ class SolveSummary(BaseModel):
     kernels_compiled: int | None = Field(
         default=None, description="Compilations numba ran during that load: 0 on a warm "
         "start (every kernel from the disk cache), more on a cold one.")
+    variance_factor: float | None = Field(
+        default=None, description="With options.covariance: chi2 / (2 observations - rank "
+        "of J^T J), the factor the covariance is not multiplied by (Ceres' convention); "
+        "near 1 when the observation sigmas describe the residuals.")
+    covariance_info: dict[str, Any] | None = Field(
+        default=None, description="With options.covariance: how it was computed: method "
+        "(schur-dense, schur-cholmod or pseudo-inverse), rank, num_free_parameters, "
+        "degrees_of_freedom, variance_factor, reciprocal_condition_number, wall_time_s.")
     cameras: Any = Field(default=None, exclude=True, repr=False)
     points: Any = Field(default=None, exclude=True, repr=False)
+    covariance: Any = Field(default=None, exclude=True, repr=False)
 
     def record(self) -> dict[str, Any]:
         """The JSON-ready record of DESIGN.md (solution excluded)."""
