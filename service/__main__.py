@@ -1,13 +1,17 @@
 """`python -m service` (also `faisceau serve`): the API under uvicorn with the
-`FAISCEAU_*` settings (embedded queue and worker unless `FAISCEAU_REDIS_URL` is set)."""
+`FAISCEAU_*` settings. Without `FAISCEAU_REDIS_URL` it runs its own redis-server (data in
+`FAISCEAU_DATA_DIR`) and an in-process worker; the server stops when the service does."""
 
 from __future__ import annotations
 
 import argparse
 import logging
+import sys
+from pathlib import Path
 
 import uvicorn
 
+from worker.embedded import EmbeddedStoreError
 from worker.settings import get_settings
 
 from .app import create_app
@@ -18,13 +22,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--host", help="listen address (FAISCEAU_HOST)")
     parser.add_argument("--port", type=int, help="listen port (FAISCEAU_PORT)")
     parser.add_argument("--redis-url", help="queue Redis (FAISCEAU_REDIS_URL); unset: embedded")
+    parser.add_argument("--data-dir", type=Path,
+                        help="embedded store's directory (FAISCEAU_DATA_DIR)")
     args = parser.parse_args(argv)
     overrides = {k: v for k, v in vars(args).items() if v is not None}
     settings = get_settings().model_copy(update=overrides)
     logging.basicConfig(level=settings.log_level.upper(),
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port,
-                log_level=settings.log_level.lower())
+    try:
+        app = create_app(settings)
+    except EmbeddedStoreError as exc:
+        print(f"python -m service: {exc}", file=sys.stderr)
+        return 1
+    try:
+        # uvicorn turns SIGINT and SIGTERM into a shutdown that runs the app's lifespan
+        # end: the worker stops, then the embedded redis-server.
+        uvicorn.run(app, host=settings.host, port=settings.port,
+                    log_level=settings.log_level.lower())
+    finally:
+        app.state.backend.close()
     return 0
 
 

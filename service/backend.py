@@ -1,6 +1,7 @@
 """What the routes talk to: the Redis clients (sync and async), the job store and the queue,
-for a real Redis or the embedded one, the event tail and the stream slots. Built once per
-app and injected into routes.
+the event tail and the stream slots. Built once per app and injected into routes. One code
+path for both modes: the clients are built from a URL, `FAISCEAU_REDIS_URL`'s or, without
+it, that of the embedded store's private redis-server (`worker.embedded`), started here.
 
 The async client's pool is a blocking one: past `ASYNC_POOL_CONNECTIONS` commands in flight,
 a request waits (up to `ASYNC_POOL_TIMEOUT_S`) for a connection instead of failing with "Too
@@ -49,27 +50,32 @@ class Backend:
             self.watchdog = Watchdog(self.store, self.queue, self.settings).start()
 
     async def stop(self) -> None:
+        """Stop the worker or watchdog, close the clients, then stop the embedded server."""
         if self.embedded is not None:
             self.embedded.stop()
         if self.watchdog is not None:
             self.watchdog.stop()
         await self.tail.aclose()
         await self.aredis.aclose()
+        self.close()
+
+    def close(self) -> None:
+        """Stop the embedded redis-server if it still runs (idempotent): also for an app
+        whose lifespan never ran or failed."""
+        if self.embedded is not None:
+            self.embedded.close()
 
 
 def open_backend(settings: Settings) -> Backend:
-    """A backend on `settings.redis_url`, or the embedded one when it is unset."""
+    """A backend on `settings.redis_url`, or on the embedded store when it is unset (its
+    redis-server starts now; `EmbeddedStoreError` says why it cannot)."""
     configure(settings)
-    if settings.redis_url:
-        redis = Redis.from_url(settings.redis_url, health_check_interval=30)
-        aredis = AsyncRedis.from_pool(BlockingConnectionPool.from_url(
-            settings.redis_url, max_connections=ASYNC_POOL_CONNECTIONS,
-            timeout=ASYNC_POOL_TIMEOUT_S))
-        tail_redis = AsyncRedis.from_url(settings.redis_url)
-        embedded = None
-    else:
-        embedded = EmbeddedBackend(settings)
-        redis, aredis, tail_redis = embedded.redis, embedded.async_redis(), embedded.async_redis()
+    embedded = None if settings.redis_url else EmbeddedBackend(settings)
+    url = settings.redis_url or embedded.url
+    redis = embedded.redis if embedded else Redis.from_url(url, health_check_interval=30)
+    aredis = AsyncRedis.from_pool(BlockingConnectionPool.from_url(
+        url, max_connections=ASYNC_POOL_CONNECTIONS, timeout=ASYNC_POOL_TIMEOUT_S))
+    tail_redis = AsyncRedis.from_url(url)
     store = JobStore(redis, settings.queue)
     return Backend(settings, redis, aredis, store, rq_queue(redis, settings),
                    EventTail(tail_redis), StreamSlots(settings.max_streams_per_key), embedded)

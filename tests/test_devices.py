@@ -255,11 +255,12 @@ def test_queued_device_job_fails_when_its_last_worker_goes(device_service):
     assert [w["name"] for w in workers] == [names["cpu"]]
 
 
-def test_embedded_worker_advertises_its_devices():
+def test_embedded_worker_advertises_its_devices(tmp_path):
     from worker.embedded import EmbeddedBackend
 
-    backend = EmbeddedBackend(Settings(queue="emb"))
+    backend = EmbeddedBackend(Settings(queue="emb", data_dir=tmp_path))
     described = backend.presence.describe()
+    backend.close()
     assert described["devices"] == list(dev.local_devices())
     expected = (["emb-opencl"] if dev.local_devices() else []) + ["emb"]
     assert described["queues"] == expected == backend.worker.queue_names()

@@ -1,5 +1,5 @@
-"""Unit tests of the API in-process: the embedded app (fakeredis and a worker thread)
-under Starlette's TestClient."""
+"""Unit tests of the API in-process: the embedded app (its own redis-server in a temporary
+data directory, and a worker thread) under Starlette's TestClient."""
 
 from __future__ import annotations
 
@@ -20,8 +20,9 @@ RAW = {"Content-Type": "application/octet-stream"}
 
 
 @pytest.fixture(scope="module")
-def client():
-    app = create_app(Settings(redis_url=None, heartbeat_s=0.2, max_upload_bytes=200_000))
+def client(tmp_path_factory):
+    app = create_app(Settings(redis_url=None, heartbeat_s=0.2, max_upload_bytes=200_000,
+                              data_dir=tmp_path_factory.mktemp("store")))
 
     async def boom() -> None:
         raise RuntimeError("unexpected")
@@ -99,9 +100,10 @@ def test_job_lifecycle_events_points_and_metrics(client):
     problem(client.get(f"/v1/jobs/{job_id}"), 404)
 
 
-def test_health_is_503_without_a_worker():
-    app = create_app(Settings(redis_url=None))
+def test_health_is_503_without_a_worker(tmp_path):
+    app = create_app(Settings(redis_url=None, data_dir=tmp_path))
     body = problem(TestClient(app).get("/v1/health"), 503)
+    app.state.backend.close()
     assert "No worker" in body["detail"] and body["workers"] == 0
 
 

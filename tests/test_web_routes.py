@@ -23,9 +23,10 @@ RAW = {"Content-Type": "application/octet-stream"}
 
 
 @pytest.fixture(scope="module")
-def client():
+def client(tmp_path_factory):
     # validate_max_bytes=0: the API checks only the header, so a bad body fails in the worker.
-    app = create_app(Settings(redis_url=None, heartbeat_s=0.2, validate_max_bytes=0))
+    app = create_app(Settings(redis_url=None, heartbeat_s=0.2, validate_max_bytes=0,
+                              data_dir=tmp_path_factory.mktemp("store")))
     with TestClient(app) as client:
         yield client
 

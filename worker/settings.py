@@ -6,6 +6,8 @@ service imports this module; workers never import the service.
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
 from typing import Annotated, Any
 
 from pydantic import Field, field_validator
@@ -25,6 +27,10 @@ class Settings(BaseSettings):
 
     redis_url: str | None = Field(
         None, description="Redis URL; unset runs the embedded queue and an in-process worker.")
+    data_dir: Path | None = Field(
+        None, description="Without a Redis URL: the directory of the embedded store (a "
+        "private redis-server with its append-only file); unset: `$XDG_DATA_HOME/faisceau`, "
+        "else `~/.local/share/faisceau`. One service at a time may use a directory.")
     host: str = Field("127.0.0.1", description="Address the API listens on.")
     port: int = Field(8000, ge=0, le=65535, description="Port the API listens on.")
     queue: str = Field("faisceau", description="Name of the RQ queue (and key prefix).")
@@ -76,6 +82,22 @@ class Settings(BaseSettings):
     @classmethod
     def _hash_api_keys(cls, value: Any) -> tuple[str, ...]:
         return parse_keys(value)
+
+    @field_validator("data_dir", mode="before")
+    @classmethod
+    def _blank_data_dir_is_unset(cls, value: Any) -> Any:
+        return None if isinstance(value, str) and not value.strip() else value
+
+    @property
+    def embedded_data_dir(self) -> Path:
+        """The embedded store's directory, absolute: `data_dir`, else the XDG data home's
+        `faisceau` (outside any checkout, and the same whatever directory the service is
+        started from)."""
+        if self.data_dir is not None:
+            return self.data_dir.expanduser().absolute()
+        xdg = os.environ.get("XDG_DATA_HOME", "").strip()
+        base = Path(xdg) if xdg and Path(xdg).is_absolute() else Path.home() / ".local" / "share"
+        return (base / "faisceau").absolute()
 
     @property
     def auth_enabled(self) -> bool:
