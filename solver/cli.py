@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from .backends.compiled import aot_manifest, numba_available
 from .backends.kernel_load import PRECISION_DTYPES, KernelLoad, load_kernels
 from .bal import BALProblem, read_bal, write_bal
 from .colmap_format import ColmapFormatError
@@ -49,7 +50,8 @@ def summary_text(s: SolveSummary) -> str:
         f"jacobians {s.jacobian_time_s:.3f} s, linear solver {s.linear_solver_time_s:.3f} s",
     ]
     if s.kernel_load_time_s is not None:
-        lines.append(KernelLoad(s.kernel_load_time_s, s.kernels_compiled or 0).describe())
+        lines.append(KernelLoad(s.kernel_load_time_s, s.kernels_compiled or 0,
+                                ahead_of_time=aot_manifest() is not None).describe())
     if s.rms_reprojection_error_px is not None:
         lines.append(f"RMS reprojection error {s.rms_reprojection_error_px:.4f} px, "
                      f"chi2 {s.chi2:.6e}, dof {s.degrees_of_freedom}, outliers {s.num_outliers}")
@@ -162,12 +164,18 @@ def _info(args: argparse.Namespace) -> int:
 
 
 def _kernels(args: argparse.Namespace) -> int:
-    """Load the compiled CPU kernels into numba's disk cache, compiling what is missing."""
-    load = load_kernels()
-    if load is None:
+    """Build the ahead-of-time kernel module; where that fails, fill numba's disk cache."""
+    if not numba_available():
         print("numba is not installed: the CPU runs the numpy kernels (pip install numba)")
         return 0
-    print(load.describe())
+    from .backends.aot_build import build
+
+    built = build()
+    print(built.describe())
+    aot_manifest.cache_clear()
+    if built.error:
+        load = load_kernels()
+        print(load.describe() if load else "no compiled kernels can run here")
     return 0
 
 
@@ -210,8 +218,8 @@ def build_parser() -> argparse.ArgumentParser:
     p_info.add_argument("--json", action="store_true")
     p_info.set_defaults(run=_info)
     p_kernels = sub.add_parser(
-        "kernels", help="compile the CPU kernels into numba's cache now (an image build, "
-        "a CI step), so that no solve or worker start pays for it")
+        "kernels", help="compile the CPU kernels ahead of time now (an install, an image "
+        "build, a CI step), so that no solve or worker start pays for it")
     p_kernels.set_defaults(run=_kernels)
     p_devices = sub.add_parser("devices", help="OpenCL platforms and devices (for --device)")
     p_devices.add_argument("--json", action="store_true")

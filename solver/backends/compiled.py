@@ -50,10 +50,20 @@ MODE_VARIABLE = "FAISCEAU_KERNELS"
 ENTRY_POINTS: list[Any] = []
 
 
+def _cpu_flags() -> bytes:
+    """This CPU's feature flags (Linux), since the module is compiled for this CPU."""
+    try:
+        with open("/proc/cpuinfo", "rb") as info:
+            return next((line for line in info if line.startswith(b"flags")), b"")
+    except OSError:
+        return b""
+
+
 def source_digest() -> str:
-    """sha256 of everything the ahead-of-time module is compiled from: the kernel modules,
-    this module (the compile options) and numpy's version (its C ABI)."""
-    digest = hashlib.sha256(np.__version__.encode())
+    """sha256 of everything the ahead-of-time module is compiled from and for: the kernel
+    modules, this module (the compile options), numpy's version (its C ABI) and the CPU's
+    features (the code uses every instruction this CPU has)."""
+    digest = hashlib.sha256(np.__version__.encode() + _cpu_flags())
     for name in (*KERNEL_MODULES, "compiled"):
         digest.update((PACKAGE_DIR / f"{name}.py").read_bytes())
     return digest.hexdigest()

@@ -1,6 +1,7 @@
 """Loading the compiled kernels ahead of a solve, and saying what it cost.
 
-The first process on an empty numba cache compiles the kernels (seconds); later ones load
+Where the ahead-of-time module is current (`solver.backends.compiled`), loading is
+importing it: nothing compiles. Under numba's JIT, the first process on an empty numba cache compiles the kernels (seconds); later ones load
 them from the disk cache (a fraction of a second). `load_kernels` does either for the
 dtypes and step solvers asked for, and counts the compilations, so a worker's log and the
 CLI's summary can tell a cold start from a warm one. Kernels it did not load compile (or
@@ -23,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .compiled import numba_available
+from .compiled import AOT_MODULE, aot_manifest, numba_available
 
 # The kernels' dtypes each precision runs (the solver's float32 phases and float32 steps).
 PRECISION_DTYPES = {
@@ -44,9 +45,12 @@ class KernelLoad:
 
     seconds: float
     compiled: int
+    ahead_of_time: bool = False
 
     def describe(self) -> str:
         """One line for a log or a summary."""
+        if self.ahead_of_time:
+            return f"compiled kernels: ahead-of-time build loaded in {self.seconds:.3f} s"
         if self.compiled:
             return (f"compiled kernels: compiled in {self.seconds:.1f} s (first run on this "
                     f"cache; {self.compiled} compilations, cached for the next runs)")
@@ -63,6 +67,15 @@ def _warm_evaluator(dtypes: tuple[type, ...]) -> None:
 
     numba_camera.warm_up(dtypes)
     numba_jacobian.warm_up(dtypes)
+
+
+def warm_all() -> None:
+    """Run every kernel in every dtype and step solver under the JIT (the ahead-of-time
+    build's list of signatures)."""
+    from . import numba_schur
+
+    numba_schur.warm_up(ALL_DTYPES)
+    _warm_evaluator(ALL_DTYPES)
 
 
 def compile_evaluator() -> None:
@@ -111,7 +124,13 @@ def load_kernels(dtypes: Sequence[type] | None = None,
                  solvers: Collection[str] | None = None) -> KernelLoad | None:
     """Load or compile the evaluator's kernels and the Schur kernels of `solvers`
     (`linear_solver` names; the others have none) in `dtypes`; None: every dtype, every
-    solver. Returns None where numba is missing."""
+    solver. Returns None where no compiled kernels can run."""
+    if aot_manifest() is not None:
+        import importlib
+
+        start = time.perf_counter()
+        importlib.import_module(f"{__package__}.{AOT_MODULE}")
+        return KernelLoad(time.perf_counter() - start, 0, ahead_of_time=True)
     if not numba_available():
         return None
     from numba.core import event
