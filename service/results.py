@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import bz2
+import gzip
 from typing import Any, Literal
 
 import numpy as np
@@ -11,11 +13,21 @@ from worker.store import JobStore
 
 from .encoding import SafeJSONResponse, json_safe
 
-ResultFormat = Literal["json", "bal", "ply", "npz"]
+ResultFormat = Literal["json", "bal", "bal.gz", "bal.bz2", "ply", "npz"]
+
+# The BAL download compressed (`solver.read_bal` and `python -m solver solve` read both):
+# (media type, file name extension, compressor).
+COMPRESSED_BAL = {
+    "bal.gz": ("application/gzip", "bal.txt.gz",
+               lambda data: gzip.compress(data, compresslevel=6, mtime=0)),
+    "bal.bz2": ("application/x-bzip2", "bal.txt.bz2",
+                lambda data: bz2.compress(data, compresslevel=9)),
+}
 
 
 def result_response(store: JobStore, record: dict[str, Any], cameras: np.ndarray,
                     points: np.ndarray, fmt: ResultFormat) -> Response:
+    """The solution as `fmt`: JSON inline, the other formats as a named attachment."""
     job_id = record["id"]
     if fmt == "json":
         return SafeJSONResponse({"id": job_id, "cameras": cameras.tolist(),
@@ -24,6 +36,10 @@ def result_response(store: JobStore, record: dict[str, Any], cameras: np.ndarray
     if fmt == "bal":
         return Response(_bal_text(store, job_id, cameras, points), media_type="text/plain",
                         headers=_attachment(job_id, "bal.txt"))
+    if fmt in COMPRESSED_BAL:
+        media_type, ext, compress = COMPRESSED_BAL[fmt]
+        return Response(compress(_bal_text(store, job_id, cameras, points)),
+                        media_type=media_type, headers=_attachment(job_id, ext))
     if fmt == "ply":
         from solver.export import ply_bytes
 

@@ -1,15 +1,23 @@
-"""Health, info and Prometheus metrics.
+"""Health, info, Prometheus metrics, and the API description pages.
 
 With API keys, `/v1/info` names only the caller's own jobs (a worker busy with another
 key's job shows `current_job: null`), and `/metrics` carries only aggregates, never a job
-id or an owner."""
+id or an owner.
+
+`/docs` (Swagger UI) and `/redoc` (ReDoc) load their scripts, style sheet and icon from
+this server, under `/docs/assets/`: the files the fastapi-offline package ships, so the
+pages work without a network. A Content-Security-Policy keeps the browser from fetching
+anything from elsewhere (ReDoc's bundle links its logo from a CDN)."""
 
 from __future__ import annotations
 
+from importlib.resources import files
 from typing import Any
 
-from fastapi import APIRouter
-from fastapi.responses import PlainTextResponse
+from fastapi import APIRouter, FastAPI, Request
+from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
+from fastapi.responses import HTMLResponse, PlainTextResponse
+from fastapi.staticfiles import StaticFiles
 from redis.exceptions import RedisError
 from rq import Queue
 
@@ -22,6 +30,44 @@ from .deps import BackendDep
 from .problems import Problem
 
 router = APIRouter(tags=["system"])
+
+DOCS_ASSETS_URL = "/docs/assets"
+# Inline script and styles are the pages' own (the Swagger UI configuration, ReDoc's
+# styled components); images may be data: URLs; ReDoc's search runs in a blob: worker.
+DOCS_CSP = ("default-src 'self'; script-src 'self' 'unsafe-inline'; "
+            "style-src 'self' 'unsafe-inline'; img-src 'self' data:; "
+            "worker-src 'self' blob:; connect-src 'self'; frame-ancestors 'self'")
+
+
+def install_docs(app: FastAPI) -> None:
+    """`/docs` and `/redoc` with their assets served locally; create `app` with
+    `docs_url=None, redoc_url=None` so FastAPI's CDN-loading pages are not there."""
+    assets = files("fastapi_offline") / "static"
+    app.mount(DOCS_ASSETS_URL, StaticFiles(directory=str(assets)), name="docs-assets")
+
+    @app.get("/docs", include_in_schema=False)
+    def swagger_ui(request: Request) -> HTMLResponse:
+        root = request.scope.get("root_path", "")
+        page = get_swagger_ui_html(
+            openapi_url=f"{root}{app.openapi_url}", title=f"{app.title} - Swagger UI",
+            swagger_js_url=f"{root}{DOCS_ASSETS_URL}/swagger-ui-bundle.js",
+            swagger_css_url=f"{root}{DOCS_ASSETS_URL}/swagger-ui.css",
+            swagger_favicon_url=f"{root}{DOCS_ASSETS_URL}/favicon.png",
+            # No validation badge fetched from swagger.io.
+            swagger_ui_parameters={"validatorUrl": None})
+        page.headers["Content-Security-Policy"] = DOCS_CSP
+        return page
+
+    @app.get("/redoc", include_in_schema=False)
+    def redoc(request: Request) -> HTMLResponse:
+        root = request.scope.get("root_path", "")
+        page = get_redoc_html(
+            openapi_url=f"{root}{app.openapi_url}", title=f"{app.title} - ReDoc",
+            redoc_js_url=f"{root}{DOCS_ASSETS_URL}/redoc.standalone.js",
+            redoc_favicon_url=f"{root}{DOCS_ASSETS_URL}/favicon.png",
+            with_google_fonts=False)
+        page.headers["Content-Security-Policy"] = DOCS_CSP
+        return page
 
 
 @router.get("/v1/health", summary="Redis reachable and at least one worker alive")
