@@ -39,7 +39,8 @@ def scene(job_id: str, backend: BackendDep, caller: CallerDep,
           source: Literal["initial", "result"] = "initial",
           max_points: Annotated[int, Query(ge=1, le=1_000_000)] = MAX_SCENE_POINTS,
           ) -> JSONResponse:
-    """`initial`: the uploaded problem; `result`: the solution of a succeeded job. Points
+    """`initial`: the uploaded problem; `result`: the solution of a succeeded job, or the
+    partial one of a cancelled solve. Points
     are decimated to every `stride`-th one so at most `max_points` are sent."""
     from solver import BALFormatError, read_bal
 
@@ -52,7 +53,7 @@ def scene(job_id: str, backend: BackendDep, caller: CallerDep,
         raise Problem(409, f"Job {job_id}'s input cannot be shown: invalid BAL file: {exc}",
                       slug="no-scene", title="No scene") from None
     if source == "result":
-        solution = store.load_result(job_id) if record["status"] == "succeeded" else None
+        solution = store.load_result(job_id) if record.get("result_kind") else None
         if solution is None:
             raise Problem(409, f"Job {job_id} has no solution to show (it is "
                           f"{record['status']}).", slug="no-result", title="No result",
