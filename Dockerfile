@@ -2,6 +2,8 @@
 # Faisceau: API (`python -m service`) and workers (`python -m worker`) from one image.
 #   docker build -t faisceau .                         # CHOLMOD + numpy backends
 #   docker build -t faisceau --build-arg EXTRAS=opencl .   # plus pyopencl + PoCL CPU device
+# The image installs the project with its `server` extra (solver, API, workers); EXTRAS
+# adds more extras, comma-separated.
 
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
 
@@ -18,7 +20,7 @@ COPY solver ./solver
 COPY worker ./worker
 COPY service ./service
 COPY client ./client
-RUN pip wheel --wheel-dir /wheels ".${EXTRAS:+[$EXTRAS]}"
+RUN pip wheel --wheel-dir /wheels ".[server${EXTRAS:+,$EXTRAS}]"
 
 # --- runtime: only the shared libraries CHOLMOD needs, no compiler, non-root user ---
 FROM ${PYTHON_IMAGE}
@@ -37,7 +39,7 @@ RUN apt-get update \
          apt-get install -y --no-install-recommends pocl-opencl-icd;; esac \
     && rm -rf /var/lib/apt/lists/*
 RUN --mount=type=bind,from=builder,source=/wheels,target=/wheels \
-    pip install --no-index --find-links=/wheels "faisceau${EXTRAS:+[$EXTRAS]}"
+    pip install --no-index --find-links=/wheels "faisceau[server${EXTRAS:+,$EXTRAS}]"
 # The CPU kernels compiled into the image: containers start without compiling (numba
 # recompiles by itself where the host's CPU differs from the build's).
 RUN python -m solver kernels && chmod -R a+rwX /opt/faisceau/numba-cache
