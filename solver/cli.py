@@ -16,7 +16,7 @@ from .backends.compiled import aot_manifest, numba_available
 from .backends.kernel_load import PRECISION_DTYPES, KernelLoad, load_kernels
 from .bal import BALProblem, read_bal, write_bal
 from .colmap_format import ColmapFormatError
-from .errors import BALFormatError, DeviceError
+from .errors import BALFormatError, DeviceError, SolverError
 from .options_cli import add_option_flags, options_from_args
 from .report import IterationReport, SolveSummary
 
@@ -55,6 +55,11 @@ def summary_text(s: SolveSummary) -> str:
     if s.rms_reprojection_error_px is not None:
         lines.append(f"RMS reprojection error {s.rms_reprojection_error_px:.4f} px, "
                      f"chi2 {s.chi2:.6e}, dof {s.degrees_of_freedom}, outliers {s.num_outliers}")
+    if s.covariance_info is not None:
+        info = s.covariance_info
+        lines.append(f"covariance ({info['method']}, rank {info['rank']}) in "
+                     f"{info['wall_time_s']:.3f} s; variance factor {s.variance_factor:.6g} "
+                     "(not applied)")
     return "\n".join(lines)
 
 
@@ -115,7 +120,8 @@ def read_problem(path: str) -> tuple[BALProblem, ColmapMapping | None]:
 
 def _solve(args: argparse.Namespace) -> int:
     try:
-        options = options_from_args(args)
+        options = options_from_args(args, **(
+            {"covariance": True} if args.covariance_file else {}))
     except ValueError as err:
         print(f"error: invalid options: {err}", file=sys.stderr)
         return 2
@@ -124,7 +130,13 @@ def _solve(args: argparse.Namespace) -> int:
         select_device(options.device)  # a DeviceError before any output, not mid-table
     problem, mapping = read_problem(args.file)
     from .backends.compiled import use_compiled
-    from .bundle import solve
+    from .bundle import fixed_parameters, solve, with_covariance
+
+    try:
+        fixed_parameters(problem, options)
+    except SolverError as err:
+        print(f"error: invalid options: {err}", file=sys.stderr)
+        return 2
     from .linear.factory import resolve_name
 
     # The kernels of this precision and step solver load (or compile, on an empty cache)
@@ -143,7 +155,14 @@ def _solve(args: argparse.Namespace) -> int:
         def emit(r: IterationReport) -> None:
             print(table_line(r), flush=True)
 
-    summary = solve(problem, options, emit)
+    summary = solve(problem, options.model_copy(update={"covariance": False}), emit)
+    refused = None
+    if options.covariance:
+        # After the solve, so that a refused covariance still leaves the solution.
+        try:
+            summary = with_covariance(summary, problem, options)
+        except SolverError as err:
+            refused = err
     if load is not None:
         summary = summary.model_copy(update={"kernel_load_time_s": load.seconds,
                                              "kernels_compiled": load.compiled})
@@ -153,6 +172,11 @@ def _solve(args: argparse.Namespace) -> int:
         print(summary_text(summary))
     if args.out:
         write_solution(problem, summary, Path(args.out), args.out_format, mapping)
+    if refused is not None:
+        print(f"error: {refused}", file=sys.stderr)
+        return 2
+    if args.covariance_file:
+        Path(args.covariance_file).write_bytes(summary.covariance.npz_bytes())
     return 1 if summary.status == "failure" else 0
 
 
@@ -211,7 +235,11 @@ def build_parser() -> argparse.ArgumentParser:
                          help="format of --out (default: from its suffix; a COLMAP input "
                          "without one is written back as a model in its own format)")
     p_solve.add_argument("--report", choices=["table", "jsonl"], default="table")
-    add_option_flags(p_solve)
+    p_solve.add_argument(
+        "--covariance", dest="covariance_file", metavar="FILE.npz",
+        help="compute the covariance of the solution (options.covariance) and write it: "
+        "cameras (n, 9, 9) and points (m, 3, 3), see docs/covariance.md")
+    add_option_flags(p_solve, exclude=("covariance",))
     p_solve.set_defaults(run=_solve)
     p_info = sub.add_parser("info", help="counts and observation statistics of a BAL file")
     p_info.add_argument("file", help="a BAL file or a COLMAP model folder")
