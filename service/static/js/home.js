@@ -3,7 +3,7 @@
 
 import { apiJson, ApiError } from "./api.js";
 import { buildOptionsForm } from "./options-form.js";
-import { formatTime } from "./format.js";
+import { formatDuration, formatNumber, formatTime } from "./format.js";
 
 const REFRESH_MS = 2000;
 let chosenFile = null;
@@ -46,7 +46,11 @@ async function submit(event) {
 
 function problemText(problem) {
   if (!problem) return "";
-  return `${problem.num_cameras} cameras, ${problem.num_points} points, ${problem.num_observations} observations`;
+  return `${problem.num_cameras} / ${problem.num_points} / ${problem.num_observations}`;
+}
+
+function statusText(job) {
+  return job.partial ? `${job.status} (partial)` : job.status;
 }
 
 async function refreshJobs() {
@@ -57,11 +61,14 @@ async function refreshJobs() {
     $("jobs-body").replaceChildren(...listing.jobs.map((job) => {
       const row = document.createElement("tr");
       row.dataset.id = job.id;
-      const cells = [job.id.slice(0, 12), job.status, problemText(job.problem),
-        formatTime(job.created_at), formatTime(job.finished_at)];
+      const cells = [job.id.slice(0, 12), job.name || "", statusText(job),
+        problemText(job.problem), formatNumber(job.final_cost), job.iterations ?? "",
+        formatDuration(job.duration_s), formatTime(job.created_at)];
       for (const [i, text] of cells.entries()) {
         const cell = row.insertCell();
-        if (i === 1) {
+        if (i >= 4 && i <= 6) cell.className = "num";
+        if (i === 1) cell.title = job.name || "";
+        if (i === 2) {
           const badge = document.createElement("span");
           badge.className = `status ${job.status}`;
           badge.textContent = text;

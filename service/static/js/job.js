@@ -1,6 +1,7 @@
 // The job view: status (polled), the live iteration table and convergence plot and the 3D
 // view's live points (websocket /v1/jobs/{id}/stream, resumed with ?after= on a drop),
-// cancel (DELETE), downloads of each result format, the error of a failed job.
+// cancel (POST .../cancel), delete (DELETE), downloads of each result format (a cancelled
+// solve's partial result included), the error of a failed job.
 
 import { apiFetch, apiJson, askForKey, streamUrl } from "./api.js";
 import { formatNumber } from "./format.js";
@@ -35,6 +36,11 @@ function showError(message) {
   $("job-error").hidden = !message;
 }
 
+function partialText(job) {
+  if (job.result_kind !== "partial") return "";
+  return " The result is the last accepted iterate of the stopped solve.";
+}
+
 function summaryText(s) {
   if (!s || s.final_cost === undefined) return "";
   const rms = s.rms_reprojection_error_px !== undefined ? `, RMS reprojection error ${formatNumber(s.rms_reprojection_error_px)} px` : "";
@@ -47,6 +53,7 @@ class JobPage {
     this.last = -1;
     this.stride = null;
     this.status = null;
+    this.resultKind = null;
     this.ended = false;
     this.stopped = false;
     this.socket = null;
@@ -93,7 +100,8 @@ class JobPage {
     if (job.status === "queued" && job.queue_position !== null) {
       $("job-progress").textContent = `position ${job.queue_position} in the queue`;
     }
-    if (job.summary) $("job-summary").textContent = summaryText(job.summary);
+    this.resultKind = job.result_kind || null;
+    if (job.summary) $("job-summary").textContent = summaryText(job.summary) + partialText(job);
     if (job.status === "failed") showError(job.error || "The job failed.");
     if (TERMINAL.has(job.status)) clearInterval(this.timer);
     this.enableActions();
@@ -102,8 +110,9 @@ class JobPage {
   enableActions() {
     const done = TERMINAL.has(this.status);
     $("cancel-button").disabled = done || this.status === "cancelling" || !this.status || this.status === "loading";
+    $("delete-button").disabled = !this.status || this.status === "loading" || this.status === "deleted";
     for (const button of document.querySelectorAll("button.download")) {
-      button.disabled = this.status !== "succeeded";
+      button.disabled = !this.resultKind;
     }
   }
 
@@ -191,7 +200,7 @@ class JobPage {
         this.status = message.status;
         setStatus(message.status);
         if (message.status === "failed") showError(message.error || "The job failed.");
-        if (message.status === "succeeded") this.loadAfter();
+        if (message.status === "succeeded" || message.status === "cancelled") this.loadAfter();
         this.enableActions();
         this.poll();
         break;
@@ -218,8 +227,7 @@ class JobPage {
   async cancel() {
     $("cancel-button").disabled = true;
     try {
-      const response = await apiFetch(`/v1/jobs/${this.id}`, { method: "DELETE" });
-      const body = response.status === 204 ? null : await response.json();
+      const body = await apiJson(`/v1/jobs/${this.id}/cancel`, { method: "POST" });
       if (body && body.status) {
         this.status = body.status;
         setStatus(body.status);
@@ -229,6 +237,19 @@ class JobPage {
     }
     this.enableActions();
     this.poll();
+  }
+
+  async remove() {
+    if (!window.confirm(`Delete job ${this.id} and its result?`)) return;
+    $("delete-button").disabled = true;
+    try {
+      await apiFetch(`/v1/jobs/${this.id}`, { method: "DELETE" });
+      this.stop();
+      location.hash = "#/";
+    } catch (error) {
+      showError(`Delete failed: ${error.message}`);
+      this.enableActions();
+    }
   }
 
   async download(format) {
@@ -255,6 +276,7 @@ function wire() {
   plot = new ConvergencePlot($("plot"));
   viewer = new PointView($("viewer"));
   $("cancel-button").addEventListener("click", () => page && page.cancel());
+  $("delete-button").addEventListener("click", () => page && page.remove());
   for (const button of document.querySelectorAll("button.download")) {
     button.addEventListener("click", () => page && page.download(button.dataset.format));
   }
