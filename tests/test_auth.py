@@ -55,6 +55,7 @@ def endpoints(job_id: str) -> list[tuple[str, str]]:
     base = f"/v1/jobs/{job_id}"
     return [("GET", "/v1/jobs"), ("POST", "/v1/jobs"), ("GET", base), ("GET", base + "/events"),
             ("GET", base + "/result"), ("GET", base + "/scene"), ("DELETE", base),
+            ("POST", base + "/cancel"), ("POST", base + "/restart"),
             ("GET", "/v1/info"), ("GET", "/metrics")]
 
 
@@ -115,7 +116,8 @@ def test_another_key_gets_404_on_every_job_endpoint(keyed, alice_job):
         unknown = bob.get(f"/v1/jobs/{secrets.token_hex(16)}").json()
         for method, path in [("GET", base), ("GET", base + "/events"),
                              ("GET", base + "/result"), ("GET", base + "/result?format=npz"),
-                             ("GET", base + "/scene"), ("DELETE", base)]:
+                             ("GET", base + "/scene"), ("DELETE", base),
+                             ("POST", base + "/cancel"), ("POST", base + "/restart")]:
             r = bob.request(method, path)
             assert r.status_code == 404, (method, path, r.text)
             assert r.json()["type"] == unknown["type"] and r.json()["title"] == unknown["title"]
@@ -150,11 +152,13 @@ def test_another_key_cannot_cancel_or_delete(keyed):
         job_id = accepted_id(alice.post("/v1/jobs", params=SMALL, content=DUBROVNIK.read_bytes(),
                                         headers={"Content-Type": "application/octet-stream"}))
         assert bob.delete(f"/v1/jobs/{job_id}").status_code == 404
+        assert bob.post(f"/v1/jobs/{job_id}/cancel").status_code == 404
         job = wait_until(lambda: (lambda j: j if j["status"] in ("succeeded", "failed",
                                                                   "cancelled") else None)(
             alice.get(f"/v1/jobs/{job_id}").json()), 60, 0.05, "the job to finish")
         assert job["status"] == "succeeded"
         assert bob.delete(f"/v1/jobs/{job_id}").status_code == 404
+        assert bob.post(f"/v1/jobs/{job_id}/restart").status_code == 404
         assert alice.delete(f"/v1/jobs/{job_id}").status_code == 204
         assert alice.get(f"/v1/jobs/{job_id}").status_code == 404
 

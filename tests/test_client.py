@@ -219,12 +219,29 @@ def test_download_picks_format_from_suffix_and_leaves_nothing_on_conflict(tmp_pa
         job.download(tmp_path / "x.xyz")
 
 
-def test_cancel_running_and_delete_finished():
+def test_cancel_delete_and_restart_are_separate_requests():
+    seen = []
     replies = iter([httpx.Response(202, json={"id": JOB, "status": "cancelling"}),
-                    httpx.Response(204)])
-    job = make_client(lambda request: next(replies)).job(JOB)
+                    httpx.Response(409, json={"status": 409, "detail": "already finished"}),
+                    httpx.Response(204),
+                    httpx.Response(202, json={"id": "f" * 32, "status": "queued"})])
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        seen.append((request.method, request.url.path, request.url.query.decode(),
+                     request.content.decode()))
+        return next(replies)
+
+    job = make_client(handler).job(JOB)
     assert job.cancel()["status"] == "cancelling"
-    assert job.cancel() == {"id": JOB, "status": "deleted"}
+    with pytest.raises(faisceau.Conflict, match="already finished"):
+        job.cancel()
+    assert job.delete() == {"id": JOB, "status": "deleted"}
+    again = job.restart(name="again", max_iterations=3)
+    assert again.id == "f" * 32 and again.submitted["status"] == "queued"
+    base = f"/v1/jobs/{JOB}"
+    assert seen == [("POST", base + "/cancel", "", ""), ("POST", base + "/cancel", "", ""),
+                    ("DELETE", base, "", ""),
+                    ("POST", base + "/restart", "name=again", '{"max_iterations": 3}')]
 
 
 def test_format_from_suffix():
@@ -509,12 +526,24 @@ def test_table_row_columns_align_with_header():
     assert [line.split()[-1] for line in lines] == ["function_tolerance", "1.334424e+04", "12"]
 
 
-def test_job_rows_show_status_times_and_size():
-    rows = job_rows([{"id": "abc", "status": "queued", "created_at": "2026-01-01T00:00:00Z",
-                      "finished_at": None, "problem": {"num_cameras": 49, "num_points": 7776,
-                                                       "num_observations": 31843}}])
-    assert rows[0].split()[:2] == ["id", "status"]
-    assert rows[1].split() == ["abc", "queued", "2026-01-01T00:00:00Z", "-", "49/7776/31843"]
+def test_job_rows_show_name_status_size_cost_iterations_and_duration():
+    rows = job_rows([
+        {"id": "abc", "name": "ladybug-49.txt.bz2", "status": "succeeded",
+         "problem": {"num_cameras": 49, "num_points": 7776, "num_observations": 31843},
+         "final_cost": 13344.24, "iterations": 12, "duration_s": 75.5, "partial": False},
+        {"id": "def", "name": "a" * 30, "status": "cancelled", "partial": True,
+         "problem": {"num_cameras": 3, "num_points": 7, "num_observations": 19},
+         "final_cost": 1.5, "iterations": 4, "duration_s": 3.25},
+        {"id": "ghi", "name": None, "status": "queued", "problem": None}])
+    assert rows[0].split() == ["id", "name", "status", "cameras/points/obs", "final_cost",
+                               "iterations", "duration"]
+    assert rows[1].split() == ["abc", "ladybug-49.txt.bz2", "succeeded", "49/7776/31843",
+                               "1.334424e+04", "12", "1", "min", "15", "s"]
+    assert rows[2].split() == ["def", "a" * 23 + "…", "cancelled/partial", "3/7/19",
+                               "1.500000e+00", "4", "3.2", "s"]
+    assert rows[3].split() == ["ghi", "-", "queued", "?/?/?", "-", "-", "-"]
+    column = rows[0].index("final_cost")
+    assert rows[1].index("1.334424e+04") == rows[2].index("1.500000e+00") == column
 
 
 def test_client_imports_none_of_the_server_packages():

@@ -216,9 +216,12 @@ def test_cancel_running_job_then_delete_it(api):
     record = job.wait(progress=False, timeout=60)
     assert record["status"] == "cancelled"
     assert list(job.stream())[-1] == {"type": "end", "status": "cancelled"}
-    with pytest.raises(faisceau.Conflict, match="cancel"):
-        job.result()
-    assert job.cancel()["status"] == "deleted"
+    result = job.result()
+    assert result.partial and result.points.shape == (7776, 3)
+    assert result.summary["final_cost"] <= result.summary["initial_cost"]
+    with pytest.raises(faisceau.Conflict, match="already finished"):
+        job.cancel()
+    assert job.delete()["status"] == "deleted"
     with pytest.raises(faisceau.NotFound):
         job.status()
 
@@ -278,7 +281,9 @@ def test_cli_end_to_end(server, tmp_path):
     missing = run_cli(server, "status", "no-such-job")
     assert missing.returncode == 2 and "error:" in missing.stderr
 
-    deleted = run_cli(server, "cancel", job_id)
+    refused = run_cli(server, "cancel", job_id)
+    assert refused.returncode == 2 and "already finished (succeeded)" in refused.stderr
+    deleted = run_cli(server, "delete", job_id)
     assert deleted.returncode == 0 and deleted.stdout.split() == [job_id, "deleted"]
 
 

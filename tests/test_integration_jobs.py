@@ -91,9 +91,9 @@ def test_cancel_running_job_then_worker_takes_next(api, workers):
     polled = wait_until(lambda: api.get(f"/v1/jobs/{job_id}/events",
                                         params={"after": 1, "wait": 5}).json()["events"],
                         60, 0.05, "two iterations")
-    response = api.delete(f"/v1/jobs/{job_id}")
+    response = api.post(f"/v1/jobs/{job_id}/cancel")
     assert response.status_code == 202
-    assert response.json() == {"id": job_id, "status": "cancelling"}
+    assert response.json()["status"] == "cancelling"
     at_cancel = polled[-1]["iteration"]
     job = wait_terminal(api, job_id, timeout=30)
     assert job["status"] == "cancelled"
@@ -101,8 +101,9 @@ def test_cancel_running_job_then_worker_takes_next(api, workers):
     last = api.get(f"/v1/jobs/{job_id}/events").json()["events"][-1]["iteration"]
     # the events poll may lag the solve by one iteration; the solve then stops at the next
     assert last <= at_cancel + 3
-    result = api.get(f"/v1/jobs/{job_id}/result")
-    assert result.status_code == 409 and "cancelled" in result.json()["detail"]
+    # the last accepted iterate is kept as a partial result
+    assert job["result_kind"] == "partial"
+    assert api.get(f"/v1/jobs/{job_id}/result").status_code == 200
 
     follow = accepted_id(submit_raw(api, DUBROVNIK.read_bytes(), max_iterations=5))
     assert wait_terminal(api, follow, timeout=30)["status"] == "succeeded"
@@ -114,10 +115,10 @@ def test_cancel_queued_and_delete_finished(api, workers):
     queued = accepted_id(submit_raw(api, DUBROVNIK.read_bytes()))
     job = api.get(f"/v1/jobs/{queued}").json()
     assert job["status"] == "queued" and job["queue_position"] is not None
-    response = api.delete(f"/v1/jobs/{queued}")
-    assert response.json() == {"id": queued, "status": "cancelled"}
+    response = api.post(f"/v1/jobs/{queued}/cancel")
+    assert response.json()["status"] == "cancelled"
     for blocker in blockers:
-        api.delete(f"/v1/jobs/{blocker}")
+        api.post(f"/v1/jobs/{blocker}/cancel")
     for blocker in blockers:
         assert wait_terminal(api, blocker, timeout=30)["status"] == "cancelled"
     assert api.get(f"/v1/jobs/{queued}").json()["status"] == "cancelled"

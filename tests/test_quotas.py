@@ -76,18 +76,18 @@ def test_active_job_quota(service):
         assert int(refused.headers["retry-after"]) >= 1
         assert body["limit"] == 2 and body["limit_name"] == "max_active_jobs_per_key"
         assert "already has 2 queued or running jobs" in body["detail"]
-        assert client.delete(f"/v1/jobs/{first}").json()["status"] == "cancelled"
+        assert client.post(f"/v1/jobs/{first}/cancel").json()["status"] == "cancelled"
         third = accepted_id(submit(client))
         problem(submit(client), 429, "too-many-active-jobs")
         for job_id in (second, third):
-            assert client.delete(f"/v1/jobs/{job_id}").status_code == 202
+            assert client.post(f"/v1/jobs/{job_id}/cancel").status_code == 202
 
 
 def test_submission_rate_is_shared_by_api_processes(service, quota_env, tmp_path):
     with api(service, "rate") as client:
         for _ in range(3):
             job_id = accepted_id(submit(client))
-            assert client.delete(f"/v1/jobs/{job_id}").json()["status"] == "cancelled"
+            assert client.post(f"/v1/jobs/{job_id}/cancel").json()["status"] == "cancelled"
         refused = submit(client)
         body = problem(refused, 429, "rate-limited")
         retry = int(refused.headers["retry-after"])
@@ -101,7 +101,7 @@ def test_submission_rate_is_shared_by_api_processes(service, quota_env, tmp_path
         stop_process(second)
     with api(service, "other") as other:
         job_id = accepted_id(submit(other))
-        assert other.delete(f"/v1/jobs/{job_id}").status_code == 202
+        assert other.post(f"/v1/jobs/{job_id}/cancel").status_code == 202
 
 
 def test_camera_point_and_observation_limits_from_the_header(service):
@@ -138,7 +138,7 @@ def test_max_wall_time_is_capped_by_the_job_time_limit(service):
             job_id = accepted_id(response)
             assert response.json().get("notices") == notices
             assert client.get(f"/v1/jobs/{job_id}").json()["options"]["max_wall_time_s"] == stored
-            assert client.delete(f"/v1/jobs/{job_id}").status_code == 202
+            assert client.post(f"/v1/jobs/{job_id}/cancel").status_code == 202
 
 
 def test_finished_job_keys_expire_after_result_ttl(service, redis_url):

@@ -68,7 +68,8 @@ def test_strings_that_are_not_job_ids_are_404_for_every_key(keyed, alice_job):
                 base = f"/v1/jobs/{alice_job}{suffix}"
                 for method, path in [("GET", base), ("GET", base + "/events"),
                                      ("GET", base + "/events?wait=1"), ("GET", base + "/result"),
-                                     ("GET", base + "/scene"), ("DELETE", base)]:
+                                     ("GET", base + "/scene"), ("DELETE", base),
+                                     ("POST", base + "/cancel"), ("POST", base + "/restart")]:
                     r = client.request(method, path)
                     assert r.status_code == 404, (method, path, r.status_code, r.text)
                     assert r.headers["content-type"] == "application/problem+json"
@@ -106,7 +107,7 @@ def test_info_shows_only_the_callers_jobs_and_metrics_only_aggregates(keyed, ali
                 assert not JOB_ID.search(metrics), "metrics carry no job ids"
                 assert 'faisceau_jobs{status="running"} 1' in metrics
         finally:
-            alice.delete(f"/v1/jobs/{running}")
+            alice.post(f"/v1/jobs/{running}/cancel")
             wait_until(lambda: alice.get(f"/v1/jobs/{running}").json()["status"] == "cancelled",
                        60, 0.1, "the running job to be cancelled")
 

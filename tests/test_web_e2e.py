@@ -173,8 +173,10 @@ def test_cancel_a_running_job_from_the_page(browser, web_url):
     assert job["status"] == "cancelled"
     assert 3 <= job["summary"]["iterations"] < 100000
     assert not browser.find_element("id", "cancel-button").is_enabled()
-    assert not any(b.is_enabled() for b in browser.find_elements("css selector",
-                                                                 "button.download"))
+    # the last accepted iterate is the job's partial result: it downloads
+    assert job["result_kind"] == "partial"
+    wait_until(lambda: all(b.is_enabled() for b in browser.find_elements(
+        "css selector", "button.download")), 10, 0.1, "the downloads of the partial result")
     browser.save_screenshot(str(ARTIFACTS / "job-cancelled.png"))
 
 
