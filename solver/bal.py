@@ -5,6 +5,12 @@ per observation; then 9 values per camera (angle-axis rx ry rz, tx ty tz, f, k1,
 per point, whitespace separated (one per line in the published files). Blank lines are
 allowed anywhere. Input may be plain text, bzip2 or gzip, told apart by magic bytes.
 
+Faisceau's extension: an observation line may carry its uncertainty, ``camera point x y
+sigma`` (standard deviation in pixels, the same in x and y) or ``camera point x y sxx sxy
+syy`` (a 2x2 covariance in pixels squared). The first observation line decides the form
+(4, 5 or 7 fields) for the whole file; a line with another count is an error, as are a
+sigma that is not positive and a covariance that is not positive definite.
+
 Reading streams: the decompressed text is parsed block by block as it arrives, so memory
 and work follow the sizes the header declares, not the length of the text. A body longer
 than its header allows is refused at its first token past the declared end; a number may
@@ -44,6 +50,8 @@ __all__ = [
     "parse_header",
     "read_bal",
     "text_budget",
+    "whitening",
+    "whitening_is_valid",
     "write_bal",
 ]
 
@@ -54,6 +62,11 @@ MAX_OBSERVATIONS = 10**9
 CAMERA_FIELDS = ("rx", "ry", "rz", "tx", "ty", "tz", "f", "k1", "k2")
 POINT_FIELDS = ("x", "y", "z")
 OBSERVATION_FIELDS = ("camera index", "point index", "x", "y")
+# Fields of an observation line by its width: plain BAL, with sigma, with a covariance.
+OBSERVATION_FORMS = {4: OBSERVATION_FIELDS, 5: (*OBSERVATION_FIELDS, "sigma"),
+                     7: (*OBSERVATION_FIELDS, "sxx", "sxy", "syy")}
+_FORM_TEXT = {4: "'camera point x y'", 5: "'camera point x y sigma'",
+              7: "'camera point x y sxx sxy syy'"}
 _HEADER = (("num_cameras", MAX_CAMERAS), ("num_points", MAX_POINTS),
            ("num_observations", MAX_OBSERVATIONS))
 _HEADER_TEXT = "'num_cameras num_points num_observations'"
@@ -62,6 +75,7 @@ MAX_TOKEN_BYTES = 1024  # longest number accepted (17 significant digits need ab
 MAX_BYTES_PER_VALUE = 64  # text allowed per declared value, whitespace included (BAL: ~25)
 TEXT_SLACK_BYTES = 1 << 20  # text allowed on top of that (blank lines, a long header line)
 _HEADER_MAX = 4096  # longest header line, its newline not yet seen
+_FIRST_LINE_MAX = 1 << 20  # longest first observation line, its newline not yet seen
 _READ_CHUNK = 1 << 22  # bytes read per call from a file
 _OUT_STEP = 1 << 20  # most decompressed bytes produced per decompressor call
 _BLOCK = 1 << 20  # bytes of text per block of the parser (about; cut at a line end)
@@ -80,7 +94,10 @@ class BALProblem:
 
     cameras: n x 9 (angle-axis rx ry rz, translation tx ty tz, focal f, radial k1 k2);
     points: m x 3; camera_index, point_index: per observation; observations: nobs x 2
-    pixel coordinates; observation_sigma: optional per-observation std dev in pixels.
+    pixel coordinates. At most one of: observation_sigma, the per-observation standard
+    deviation in pixels (nobs,); observation_covariance, the per-observation 2x2 covariance
+    in pixels squared (nobs x 2 x 2, symmetric). Without either every sigma is
+    `SolverOptions.observation_sigma_px`.
     """
 
     cameras: np.ndarray
@@ -89,6 +106,7 @@ class BALProblem:
     point_index: np.ndarray
     observations: np.ndarray
     observation_sigma: np.ndarray | None = None
+    observation_covariance: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.cameras = np.asarray(self.cameras, dtype=np.float64)
@@ -98,7 +116,16 @@ class BALProblem:
         self.observations = np.asarray(self.observations, dtype=np.float64)
         if self.observation_sigma is not None:
             self.observation_sigma = np.asarray(self.observation_sigma, dtype=np.float64)
+        if self.observation_covariance is not None:
+            self.observation_covariance = np.asarray(self.observation_covariance,
+                                                     dtype=np.float64)
         self._check_shapes()
+        if self.observation_sigma is not None and self.observation_covariance is not None:
+            raise ValueError("BALProblem takes observation_sigma or observation_covariance, "
+                             "not both")
+        cov = self.observation_covariance
+        if cov is not None and not np.array_equal(cov[:, 0, 1], cov[:, 1, 0]):
+            raise ValueError("BALProblem.observation_covariance must be symmetric")
 
     def _check_shapes(self) -> None:
         nobs = self.camera_index.shape[0] if self.camera_index.ndim == 1 else -1
@@ -111,6 +138,8 @@ class BALProblem:
         }
         if self.observation_sigma is not None:
             expected["observation_sigma"] = (self.observation_sigma, (nobs,))
+        if self.observation_covariance is not None:
+            expected["observation_covariance"] = (self.observation_covariance, (nobs, 2, 2))
         for name, (array, shape) in expected.items():
             if array.shape != shape:
                 raise ValueError(f"BALProblem.{name} has shape {array.shape}, expected {shape}")
@@ -137,7 +166,16 @@ class BALProblem:
                 f"{self.cameras.shape}, {self.points.shape}"
             )
         return BALProblem(cameras, points, self.camera_index, self.point_index,
-                          self.observations, self.observation_sigma)
+                          self.observations, self.observation_sigma,
+                          self.observation_covariance)
+
+    @property
+    def observation_width(self) -> int:
+        """Fields of this problem's BAL observation lines: 4, 5 with sigma, 7 with a
+        covariance."""
+        if self.observation_covariance is not None:
+            return 7
+        return 5 if self.observation_sigma is not None else 4
 
     def info(self) -> dict[str, Any]:
         """Counts and observations-per-camera / per-point statistics (JSON-ready)."""
@@ -433,10 +471,12 @@ class BALReader:
     so at most a block of text is held, and the arrays grow as values arrive up to the
     sizes the header declares. Every error is raised at the first block that shows it,
     with its line: a body longer than the header allows ("extra data after the last
-    point") before any more is read. keep=False checks without storing values;
-    convert=False (or `stop_converting()`) checks the layout only (header, printable text,
-    4 fields per observation line, integer indices, token length and count, text size),
-    not the numbers.
+    point") before any more is read. The first observation line fixes the fields of every
+    observation line (4; 5 with sigma; 7 with a covariance), and with them the values the
+    header declares. keep=False checks without storing values; convert=False (or
+    `stop_converting()`) checks the layout only (header, printable text, fields per
+    observation line, integer indices, token length and count, text size), not the numbers
+    (nor the sigmas and covariances).
     """
 
     def __init__(self, *, keep: bool = True, convert: bool = True) -> None:
@@ -452,6 +492,9 @@ class BALReader:
         self._newline_after_last = False  # whether a newline follows the last token read
         self._last_line = 0  # line of the last token read (the header's at first)
         self._prev_line = (0, b"")  # that line's number and start, while in observations
+        self._width = 4  # fields per observation line
+        self._width_known = False  # whether the first observation line has set it
+        self._carry = np.zeros(0)  # values of an observation whose covariance is split
         self._finished = False
 
     def stop_converting(self) -> None:
@@ -487,12 +530,19 @@ class BALReader:
             raise ValueError("problem() needs a finished reader that keeps the values")
         n = self._num_cameras
         params = self._params.array
+        covariance = None
+        if self._width == 7:
+            xx, xy, yy = self._covariance.array.T
+            covariance = np.stack([np.stack([xx, xy], axis=1), np.stack([xy, yy], axis=1)],
+                                  axis=1)
         return BALProblem(
             cameras=params[: 9 * n].reshape(n, 9),
             points=params[9 * n :].reshape(self._num_points, 3),
             camera_index=self._camera_index.array,
             point_index=self._point_index.array,
             observations=self._observations.array,
+            observation_sigma=self._sigma.array if self._width == 5 else None,
+            observation_covariance=covariance,
         )
 
     # -- blocks ------------------------------------------------------------------------
@@ -503,10 +553,24 @@ class BALReader:
             buf = self._read_header(buf, final)
             if self.header is None or not buf:
                 return buf
+        if not (final or self._width_known or self._holds_first_line(buf)):
+            return buf
         cut = len(buf) if final else _cut(buf)
         if cut:
             self._block(buf, cut)
         return buf[cut:]
+
+    def _holds_first_line(self, buf: bytes) -> bool:
+        """Whether `buf` holds the first observation line whole, or no token of it (else
+        the text is kept until its end arrives, up to _FIRST_LINE_MAX bytes)."""
+        first = _NOT_SPACE.search(buf)
+        if first is None or buf.find(b"\n", first.start()) >= 0:
+            return True
+        if len(buf) - first.start() > _FIRST_LINE_MAX:
+            raise BALFormatError(self._line + buf.count(b"\n", 0, first.start()) + 1,
+                                 f"the first observation line is longer than "
+                                 f"{_FIRST_LINE_MAX} bytes")
+        return False
 
     def _read_header(self, buf: bytes, final: bool) -> bytes:
         """Skip leading blank lines and read the header line; returns the text after it
@@ -533,14 +597,49 @@ class BALReader:
         self._offset += len(line)
         n, m, k = self.header
         self._num_cameras, self._num_points, self._num_obs = n, m, k
-        self._expected = 4 * k + 9 * n + 3 * m
-        self._budget = text_budget(self._expected)
+        self._set_width(4)
+        self._width_known = k == 0
         if self.keep:
             self._camera_index = _Growing(np.int64, k)
             self._point_index = _Growing(np.int64, k)
             self._observations = _Growing(np.float64, k, 2)
             self._params = _Growing(np.float64, 9 * n + 3 * m)
         return buf[start + len(line) :]
+
+    def _set_width(self, width: int) -> None:
+        """Fields per observation line, and with them the values and text the header
+        allows."""
+        n, m, k = self.header or (0, 0, 0)
+        self._width = width
+        self._width_known = True
+        self._expected = width * k + 9 * n + 3 * m
+        self._budget = text_budget(self._expected)
+        if self.keep and width == 5:
+            self._sigma = _Growing(np.float64, k)
+        if self.keep and width == 7:
+            self._covariance = _Growing(np.float64, k, 3)
+
+    def _decide_width(self, block: _Block) -> None:
+        """The first observation line (token 0 of the block starts it, and the block holds
+        it whole unless the text ends within it) holds 4, 5 or 7 fields, and every
+        observation line holds as many. A file that ends within it is left to
+        `_truncated`."""
+        starts, newlines = block.starts, block.newlines
+        after = int(np.searchsorted(newlines, starts[0]))
+        line = block.token_line(0)
+        if after < len(newlines):
+            found = int(np.searchsorted(starts, newlines[after]))
+        else:
+            found = len(starts)
+        if found in OBSERVATION_FORMS:
+            self._set_width(found)
+        elif after == len(newlines) and found < 7:
+            self._set_width(min(w for w in OBSERVATION_FORMS if w >= found))
+        else:
+            raise BALFormatError(
+                line, f"an observation line must have 4 fields {_FORM_TEXT[4]}, 5 "
+                f"{_FORM_TEXT[5]} or 7 {_FORM_TEXT[7]}, found {found}: "
+                f"{_show(self._line_head(block, line).strip())}")
 
     def _block(self, buf: bytes, cut: int) -> None:
         """Check (and convert, and store) the tokens of buf[:cut], which ends between
@@ -560,6 +659,8 @@ class BALReader:
         starts = np.flatnonzero(start)
         block = _Block(buf, cut, starts, newlines, self._line)
         ntok = len(starts)
+        if ntok and not self._width_known:
+            self._decide_width(block)
         if ntok:
             self._check_observation_lines(block)
             if self._count + ntok > self._expected:
@@ -575,9 +676,11 @@ class BALReader:
         if ntok:
             values = self._numbers(block) if self.convert else None
             self._check_indices(block, values)
+            if values is not None and self._width > 4:
+                self._check_uncertainty(block, values)
             if self.keep and values is not None:
                 self._store(values)
-            if self._count < 4 * self._num_obs + 1:
+            if self._count < self._width * self._num_obs + 1:
                 line = block.token_line(ntok - 1)
                 self._prev_line = (line, self._line_head(block, line))
             self._last_line = block.token_line(ntok - 1)
@@ -589,10 +692,12 @@ class BALReader:
         self._offset += cut
 
     def _check_observation_lines(self, block: _Block) -> None:
-        """The first num_observations non-blank lines after the header hold 4 fields each:
-        body token k starts a line exactly when k % 4 == 0, up to the token after the
-        last observation. A short last line of the file is left to `_truncated`."""
-        j = min(len(block.starts), 4 * self._num_obs + 1 - self._count)
+        """The first num_observations non-blank lines after the header hold `width` fields
+        each: body token k starts a line exactly when k % width == 0, up to the token
+        after the last observation. A short last line of the file is left to
+        `_truncated`."""
+        width = self._width
+        j = min(len(block.starts), width * self._num_obs + 1 - self._count)
         if j <= 0:
             return
         starts, newlines = block.starts[:j], block.newlines
@@ -601,25 +706,58 @@ class BALReader:
         first[np.searchsorted(starts, newlines[:upto])] = True
         first[0] |= self._newline_after_last
         want = np.zeros(j, dtype=bool)
-        want[(-self._count) % 4 :: 4] = True
+        want[(-self._count) % width :: width] = True
         if np.array_equal(first, want):
             return
         t = int(np.argmax(first != want))
         k = self._count + t
         if first[t]:  # the line of token k - 1 ended early
             line, text = ((block.token_line(t - 1), None) if t else self._prev_line)
-            fields = f"{k % 4}"
-        else:  # the line of tokens k - 4 .. k goes on
+            fields = f"{k % width}"
+        else:  # the line of tokens k - width .. k goes on
             line, text = block.token_line(t), None
             after = np.searchsorted(newlines, block.starts[t])
             if after < len(newlines):
-                fields = f"{int(np.searchsorted(block.starts, newlines[after])) - t + 4}"
+                fields = (f"{int(np.searchsorted(block.starts, newlines[after])) - t + width}")
             else:
-                fields = f"at least {len(block.starts) - t + 4}"
+                fields = f"at least {len(block.starts) - t + width}"
         if text is None:
             text = self._line_head(block, line)
-        raise BALFormatError(line, "an observation line must have 4 fields 'camera point x y',"
-                             f" found {fields}: {_show(text.strip())}")
+        like = "" if width == 4 else " as the first observation line has"
+        raise BALFormatError(line, f"an observation line must have {width} fields "
+                             f"{_FORM_TEXT[width]}{like}, found {fields}: "
+                             f"{_show(text.strip())}")
+
+    def _check_uncertainty(self, block: _Block, values: np.ndarray) -> None:
+        """Every sigma positive and every covariance 'sxx sxy syy' positive definite, with
+        a finite whitening (`whitening`). An observation whose covariance is split between
+        blocks is checked in the block that completes it."""
+        count, width = self._count, self._width
+        j = min(len(values), width * self._num_obs - count)
+        if j <= 0:
+            return
+        if width == 5:
+            tokens = np.arange((4 - count) % 5, j, 5)
+            with np.errstate(divide="ignore"):
+                bad = ~np.isfinite(1.0 / values[tokens]) | ~(values[tokens] > 0)
+            if bad.any():
+                t = int(tokens[np.argmax(bad)])
+                self._fail(block, t, f"{self._describe(count + t)} must be positive (and "
+                           "not so small that 1/sigma overflows)")
+            return
+        start = count - len(self._carry)  # the body token of combined[0], a line's first
+        combined = np.concatenate([self._carry, values[:j]])
+        whole = len(combined) // 7
+        self._carry = combined[7 * whole :].copy()
+        cov = combined[: 7 * whole].reshape(whole, 7)[:, 4:]
+        bad = ~whitening_is_valid(whitening(cov[:, 0], cov[:, 1], cov[:, 2]))
+        if bad.any():
+            row = int(np.argmax(bad))
+            t = start + 7 * row + 6 - count  # its syy, in this block
+            shown = " ".join(repr(float(v)) for v in cov[row])
+            raise BALFormatError(
+                block.token_line(t), f"observation {(start + 7 * row) // 7} covariance "
+                f"'sxx sxy syy' = '{shown}' is not positive definite")
 
     def _line_head(self, block: _Block, line: int) -> bytes:
         """The start of a line of the block, the part in earlier blocks included."""
@@ -674,20 +812,21 @@ class BALReader:
     def _check_indices(self, block: _Block, values: np.ndarray | None) -> None:
         """Camera and point indices are integers ([+-]digits, as in the header) and, when
         converted, within the header's counts."""
-        starts, count = block.starts, self._count
-        j = min(len(starts), 4 * self._num_obs - count)
+        starts, count, width = block.starts, self._count, self._width
+        j = min(len(starts), width * self._num_obs - count)
         if j <= 0:
             return
-        first = (-count) % 4  # the block's first camera index (token 0 is a point's if 3)
-        if first == 0 and j % 4 == 0:  # whole observations, the usual block: slices
-            tokens = np.arange(j).reshape(-1, 4)[:, :2].ravel()
+        first = (-count) % width  # the block's first camera index (token 0: a point's if
+        # first is width - 1)
+        if first == 0 and j % width == 0:  # whole observations, the usual block: slices
+            tokens = np.arange(j).reshape(-1, width)[:, :2].ravel()
         else:
-            cameras = np.arange(first, j, 4)
+            cameras = np.arange(first, j, width)
             tokens = np.stack([cameras, cameras + 1], axis=1).ravel()
-            if first == 3:
+            if first == width - 1:
                 tokens = np.append(0, tokens)
             tokens = tokens[tokens < j]
-        is_camera = (tokens - first) % 4 == 0
+        is_camera = (tokens - first) % width == 0
         bad = _not_integers(block.text, starts[tokens])
         if values is not None:
             column = values[tokens]
@@ -709,32 +848,37 @@ class BALReader:
 
     def _store(self, values: np.ndarray) -> None:
         """Put a block's values in place: fields of observations, then parameters."""
-        count, nobs = self._count, self._num_obs
-        j = max(0, min(len(values), 4 * nobs - count))
+        count, nobs, width = self._count, self._num_obs, self._width
+        j = max(0, min(len(values), width * nobs - count))
         if j:
-            rows = (count + j + 3) // 4
-            columns = (self._camera_index.reserve(rows), self._point_index.reserve(rows),
+            rows = (count + j + width - 1) // width
+            columns = [self._camera_index.reserve(rows), self._point_index.reserve(rows),
                        self._observations.reserve(rows)[:, 0],
-                       self._observations.array[:, 1])
+                       self._observations.array[:, 1]]
+            if width == 5:
+                columns.append(self._sigma.reserve(rows))
+            elif width == 7:
+                covariance = self._covariance.reserve(rows)
+                columns += [covariance[:, 0], covariance[:, 1], covariance[:, 2]]
             for field, column in enumerate(columns):
-                t0 = (field - count) % 4
-                part = values[t0:j:4]
-                r0 = (count + t0) // 4
+                t0 = (field - count) % width
+                part = values[t0:j:width]
+                r0 = (count + t0) // width
                 column[r0 : r0 + len(part)] = part
         if j < len(values):
-            p0 = count + j - 4 * nobs
+            p0 = count + j - width * nobs
             self._params.reserve(p0 + len(values) - j)[p0 : p0 + len(values) - j] = values[j:]
 
     def _truncated(self) -> NoReturn:
-        found, nobs, last_line = self._count, self._num_obs, self._last_line
-        if found < 4 * nobs:
-            rows, partial = divmod(found, 4)
+        found, nobs, last_line, width = self._count, self._num_obs, self._last_line, self._width
+        if found < width * nobs:
+            rows, partial = divmod(found, width)
             raise BALFormatError(
                 last_line if partial else last_line + 1,
                 f"truncated file: the header declares {nobs} observations, the file ends "
                 f"after {rows}" + (f" and {partial} field(s) of the next" if partial else ""),
             )
-        found_cams = found - 4 * nobs
+        found_cams = found - width * nobs
         ncam, npts = self._num_cameras, self._num_points
         if found_cams < 9 * ncam:
             raise BALFormatError(
@@ -748,10 +892,11 @@ class BALReader:
 
     def _describe(self, k: int) -> str:
         """What body token k is, in words: 'observation 3 (x)', 'camera 0 value 6 (f)'."""
-        if k < 4 * self._num_obs:
-            i, j = divmod(k, 4)
-            return f"observation {i} {OBSERVATION_FIELDS[j]}"
-        k -= 4 * self._num_obs
+        width = self._width
+        if k < width * self._num_obs:
+            i, j = divmod(k, width)
+            return f"observation {i} {OBSERVATION_FORMS[width][j]}"
+        k -= width * self._num_obs
         if k < 9 * self._num_cameras:
             i, j = divmod(k, 9)
             return f"camera {i} value {j} ({CAMERA_FIELDS[j]})"
@@ -781,13 +926,22 @@ def bal_bytes(problem: BALProblem) -> bytes:
 
 
 def _observation_lines(problem: BALProblem) -> Iterator[bytes]:
-    """Observation lines in blocks, one %-operation per block (much faster than per row)."""
+    """Observation lines in blocks, one %-operation per block (much faster than per row),
+    with the problem's sigma or covariance 'sxx sxy syy' when it has one."""
+    extra: list[np.ndarray] = []
+    if problem.observation_sigma is not None:
+        extra = [problem.observation_sigma]
+    elif problem.observation_covariance is not None:
+        cov = problem.observation_covariance
+        extra = [cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]]
+    row_format = "%d %d" + " %.16e" * (2 + len(extra)) + "\n"
     for a in range(0, problem.num_observations, _WRITE_BLOCK):
         b = a + _WRITE_BLOCK
         columns = (problem.camera_index[a:b].tolist(), problem.point_index[a:b].tolist(),
-                   problem.observations[a:b, 0].tolist(), problem.observations[a:b, 1].tolist())
+                   problem.observations[a:b, 0].tolist(), problem.observations[a:b, 1].tolist(),
+                   *(column[a:b].tolist() for column in extra))
         flat = tuple(v for row in zip(*columns, strict=True) for v in row)
-        yield (("%d %d %.16e %.16e\n" * len(columns[0])) % flat).encode("ascii")
+        yield ((row_format * len(columns[0])) % flat).encode("ascii")
 
 
 def _value_lines(values: np.ndarray) -> Iterator[bytes]:
@@ -811,6 +965,30 @@ def write_bal(problem: BALProblem, dest: str | os.PathLike | BinaryIO | io.TextI
 def _open_for_writing(path: Path) -> BinaryIO:
     openers: dict[str, Callable[..., Any]] = {".bz2": bz2.open, ".gz": gzip.open}
     return openers.get(path.suffix.lower(), open)(path, "wb")
+
+
+def whitening(sxx: np.ndarray, sxy: np.ndarray, syy: np.ndarray) -> np.ndarray:
+    """The whitening of 2x2 covariances Sigma = [[sxx, sxy], [sxy, syy]]: per observation
+    (w00, w10, w11), the lower-triangular W = L^-1 where Sigma = L L^T (Cholesky), so that
+    |W r|^2 = r^T Sigma^-1 r. Sigma = sigma^2 I gives W = I / sigma exactly (the square
+    root of a rounded square is exact), the 1-field sigma's whitening. Where Sigma is not
+    positive definite an entry is NaN, infinite or a diagonal not positive
+    (`whitening_is_valid`)."""
+    sxx, sxy, syy = (np.asarray(a, dtype=np.float64) for a in (sxx, sxy, syy))
+    with np.errstate(all="ignore"):
+        l11 = np.sqrt(sxx)
+        l21 = sxy / l11
+        l22 = np.sqrt(syy - l21 * l21)
+        w00 = 1.0 / l11
+        w11 = 1.0 / l22
+        w10 = -(l21 * w00) * w11
+    return np.stack([w00, w10, w11], axis=-1)
+
+
+def whitening_is_valid(w: np.ndarray) -> np.ndarray:
+    """Per row of `whitening`'s result: whether its covariance was positive definite and
+    its whitening finite."""
+    return np.isfinite(w).all(axis=-1) & (w[..., 0] > 0) & (w[..., 2] > 0)
 
 
 def _not_integers(text: bytes, starts: np.ndarray) -> np.ndarray:

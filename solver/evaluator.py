@@ -2,8 +2,12 @@
 
 Residuals are whitened by the observation standard deviation (one value from
 `SolverOptions.observation_sigma_px`, or `problem.observation_sigma` per observation when
-given), so each observation's s = |r_k / sigma_k|^2 is a chi^2; the robust loss acts on s
-and the corrected residual and Jacobian follow Ceres' `Corrector` (see `solver.loss`).
+given), so each observation's s = |r_k / sigma_k|^2 is a chi^2; or, where the problem has
+a 2x2 covariance Sigma_k per observation (`problem.observation_covariance`), by
+W_k = L_k^-1 with Sigma_k = L_k L_k^T (`solver.bal.whitening`), so that
+s = |W_k r_k|^2 = r_k^T Sigma_k^-1 r_k. The Jacobian rows are whitened alike. The robust
+loss acts on s and the corrected residual and Jacobian follow Ceres' `Corrector` (see
+`solver.loss`). The 2x2 whitening runs on the CPU only (numpy or compiled kernels).
 
 Buffers are allocated once and reused: `cost` and `linearize` each fill their own.
 The residual and `BAJacobian` returned by `linearize` alias the linearization buffers, so
@@ -24,7 +28,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from .backends.compiled import use_compiled
+from .bal import whitening, whitening_is_valid
 from .camera import CameraWorkspace, check_indices, residuals, residuals_and_jacobian
+from .errors import SolverError
 from .jacobian import CAMERA_SIZE, POINT_SIZE, BAJacobian, ObservationGrouping
 from .loss import correct, make_loss
 from .options import SolverOptions
@@ -60,6 +66,7 @@ class BundleAdjustmentEvaluator:
         self._grouping: ObservationGrouping | None = None
         self.observations = np.ascontiguousarray(problem.observations, dtype=self.dtype)
         self.inv_sigma = self._inverse_sigma(problem, options)
+        self.whitening = self._covariance_whitening(problem, options)
         nobs, dtype = self.num_observations, self.dtype
         self._workspace = CameraWorkspace(nobs, dtype, threads=threads)
         self._cost_residual = np.empty((nobs, 2), dtype=dtype)
@@ -73,7 +80,8 @@ class BundleAdjustmentEvaluator:
             from .backends.numba_jacobian import JacobianKernels
 
             self._camera_kernels = CameraKernels(
-                self.camera_index, self.point_index, self.observations, self.inv_sigma,
+                self.camera_index, self.point_index, self.observations,
+                self.inv_sigma if self.whitening is None else self.whitening,
                 self.loss, self.num_cameras, dtype, threads)
             self._jacobian_kernels = JacobianKernels(
                 self.camera_index, self.point_index, self.num_cameras, self.num_points,
@@ -103,6 +111,33 @@ class BundleAdjustmentEvaluator:
             raise ValueError("observation_sigma must be positive and finite")
         return (1.0 / sigma).astype(self.dtype)
 
+    def _covariance_whitening(self, problem: Any, options: SolverOptions
+                              ) -> np.ndarray | None:
+        """Per-observation (w00, w10, w11) of the 2x2 whitening (nobs x 3), or None when
+        the problem has no covariances."""
+        cov = getattr(problem, "observation_covariance", None)
+        if cov is None:
+            return None
+        if options.device != "cpu":
+            raise SolverError(
+                f"per-observation 2x2 covariances are supported on the CPU only, not on "
+                f"device {options.device!r}: solve with device 'cpu', or give one sigma per "
+                "observation")
+        if getattr(problem, "observation_sigma", None) is not None:
+            raise ValueError("give observation_sigma or observation_covariance, not both")
+        self.inv_sigma = None  # the covariances replace observation_sigma_px
+        cov = np.asarray(cov, dtype=np.float64)
+        if cov.shape != (self.num_observations, 2, 2):
+            raise ValueError(f"observation_covariance has shape {cov.shape}, expected "
+                             f"({self.num_observations}, 2, 2)")
+        w = whitening(cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1])
+        valid = whitening_is_valid(w)
+        if not valid.all():
+            k = int(np.argmin(valid))
+            raise ValueError(f"observation_covariance of observation {k} is not positive "
+                             "definite")
+        return np.ascontiguousarray(w, dtype=self.dtype)
+
     def x0(self) -> np.ndarray:
         """The problem's initial cameras and points as one parameter vector in `dtype`."""
         return np.concatenate([
@@ -128,6 +163,8 @@ class BundleAdjustmentEvaluator:
     def _whiten(self, r: np.ndarray) -> np.ndarray:
         if self.inv_sigma is not None:
             r *= self.inv_sigma[:, None]
+        elif self.whitening is not None:
+            _whiten_rows(self.whitening, r[:, :, None])
         return r
 
     @staticmethod
@@ -167,6 +204,9 @@ class BundleAdjustmentEvaluator:
             r *= w[:, None]
             jc *= w[:, None, None]
             jp *= w[:, None, None]
+        elif self.whitening is not None:
+            for block in (jc, jp, r[:, :, None]):
+                _whiten_rows(self.whitening, block)
         s = self._squared_norms(r)
         cost = self._cost_from(s)
         if not self.loss.is_trivial:
@@ -186,6 +226,10 @@ class BundleAdjustmentEvaluator:
         r = self._raw_residuals(x, self._cost_residual)
         raw = self._squared_norms(r).astype(np.float64)
         s = raw if self.inv_sigma is None else raw * self.inv_sigma.astype(np.float64) ** 2
+        if self.whitening is not None:
+            whitened = r.astype(np.float64)
+            _whiten_rows(self.whitening.astype(np.float64), whitened[:, :, None])
+            s = self._squared_norms(whitened)
         return {
             "cost": self._cost_from(s),
             "rms_reprojection_error_px": float(np.sqrt(np.mean(raw))) if len(raw) else 0.0,
@@ -193,3 +237,13 @@ class BundleAdjustmentEvaluator:
             "degrees_of_freedom": 2 * self.num_observations - self.num_parameters,
             "num_outliers": self.loss.num_outliers(s),
         }
+
+
+def _whiten_rows(w: np.ndarray, block: np.ndarray) -> None:
+    """block (nobs x 2 x p) <- W block in place, W per observation the lower-triangular
+    (w00, w10, w11) of `w` (nobs x 3): row 0 scaled by w00, row 1 = w10 row 0 + w11 row 1
+    (the compiled kernels' order of operations)."""
+    row1 = w[:, 1, None] * block[:, 0, :]
+    row1 += w[:, 2, None] * block[:, 1, :]
+    block[:, 0, :] *= w[:, 0, None]
+    block[:, 1, :] = row1

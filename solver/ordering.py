@@ -37,11 +37,13 @@ class PointOrder:
         inverse[self.points] = np.arange(len(self.points))
         obs = self.observations
         sigma = problem.observation_sigma
+        covariance = problem.observation_covariance
         return BALProblem(problem.cameras, np.take(problem.points, self.points, axis=0),
                           np.take(problem.camera_index, obs),
                           np.take(inverse, np.take(problem.point_index, obs)),
                           np.take(problem.observations, obs, axis=0),
-                          None if sigma is None else np.take(sigma, obs))
+                          None if sigma is None else np.take(sigma, obs),
+                          None if covariance is None else np.take(covariance, obs, axis=0))
 
     def points_to_file(self, points: np.ndarray) -> np.ndarray:
         """Internal points (m x 3) in the file's numbering."""

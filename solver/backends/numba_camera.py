@@ -144,16 +144,20 @@ def fill_table(cameras, table):
 
 
 @kernel
-def evaluate_kernel(table, points, camera_index, point_index, observations, inv_sigma,
+def evaluate_kernel(table, points, camera_index, point_index, observations, whitening,
                     code, p1, p2, tiny, partial, first, last, jacobian, r, jc, jp):
     """Chunks [first, last) of `CHUNK` observations: partial[k] = sum of rho(s) over chunk
-    k, where s = |r / sigma|^2 (inv_sigma of length 0: every sigma is 1). With `jacobian`
-    also fills r (nobs x 2), jc (nobs x 2 x 9), jp (nobs x 2 x 3) with the whitened and
+    k, where s = |W r|^2 is the squared whitened residual. `whitening` (1-D, so that one
+    signature serves every form) holds nothing (W = I), 1/sigma per observation
+    (length nobs: W = I / sigma) or (w00, w10, w11) per observation (length 3 nobs: the
+    lower-triangular W of a 2x2 covariance, `solver.bal.whitening`). With `jacobian` also
+    fills r (nobs x 2), jc (nobs x 2 x 9), jp (nobs x 2 x 3) with the whitened and
     robustly corrected residuals and blocks; without it writes neither (the cost path
     forms the prediction as `camera.project` does, the other as `residuals_and_jacobian`).
     """
     nobs = camera_index.shape[0]
-    weighted = inv_sigma.shape[0] > 0
+    full = nobs > 0 and whitening.shape[0] == 3 * nobs
+    weighted = not full and whitening.shape[0] > 0
     for k in range(first, last):
         total = 0.0
         for i in range(k * CHUNK, min(nobs, (k + 1) * CHUNK)):
@@ -168,12 +172,16 @@ def evaluate_kernel(table, points, camera_index, point_index, observations, inv_
             px, py = qx * row, qy * row
             r2 = px * px + py * py
             lf = (k2 * r2 + k1) * r2 + 1.0
-            w = np.float64(inv_sigma[i]) if weighted else 1.0
+            w = np.float64(whitening[i]) if weighted else 1.0
             if not jacobian:
                 r0 = (lf * f) * px - observations[i, 0]
                 r1 = (lf * f) * py - observations[i, 1]
                 if weighted:
                     r0, r1 = r0 * w, r1 * w
+                elif full:
+                    r0, r1 = (np.float64(whitening[3 * i]) * r0,
+                              np.float64(whitening[3 * i + 1]) * r0
+                              + np.float64(whitening[3 * i + 2]) * r1)
                 s = r0 * r0 + r1 * r1
                 total += s if code == 0 else _rho(code, s, p1, p2, tiny)[0]
                 continue
@@ -214,8 +222,24 @@ def evaluate_kernel(table, points, camera_index, point_index, observations, inv_
                 jc[i, d, 6] = (u6 if d == 0 else v6) * w
                 jc[i, d, 7] = fr2 * pd * w
                 jc[i, d, 8] = fr4 * pd * w
-            r[i, 0] = r0 * w
-            r[i, 1] = r1 * w
+            if full:
+                # The reference whitens the stored blocks: W J row by row, then W r.
+                w00 = np.float64(whitening[3 * i])
+                w10 = np.float64(whitening[3 * i + 1])
+                w11 = np.float64(whitening[3 * i + 2])
+                for q in range(jc.shape[2]):
+                    v0, v1 = np.float64(jc[i, 0, q]), np.float64(jc[i, 1, q])
+                    jc[i, 0, q] = w00 * v0
+                    jc[i, 1, q] = w10 * v0 + w11 * v1
+                for q in range(jp.shape[2]):
+                    v0, v1 = np.float64(jp[i, 0, q]), np.float64(jp[i, 1, q])
+                    jp[i, 0, q] = w00 * v0
+                    jp[i, 1, q] = w10 * v0 + w11 * v1
+                r[i, 0] = w00 * r0
+                r[i, 1] = w10 * r0 + w11 * r1
+            else:
+                r[i, 0] = r0 * w
+                r[i, 1] = r1 * w
             # The reference squares and corrects the stored (working-dtype) residual.
             s0, s1 = np.float64(r[i, 0]), np.float64(r[i, 1])
             s = s0 * s0 + s1 * s1
@@ -242,18 +266,21 @@ def kernel_array(a: np.ndarray, dtype: np.dtype | None = None) -> np.ndarray:
 
 class CameraKernels:
     """The compiled cost and linearization of one problem: its indices, observations,
-    weights and loss, the scratch buffers (camera table, cost partials) set up once, and
-    the runs of chunks the threads take."""
+    whitening and loss, the scratch buffers (camera table, cost partials) set up once, and
+    the runs of chunks the threads take. `whitening`: None (every sigma 1), 1/sigma per
+    observation (nobs,) or the 2x2 whitening (w00, w10, w11) per observation (nobs x 3,
+    `solver.bal.whitening`)."""
 
     def __init__(self, camera_index: np.ndarray, point_index: np.ndarray,
-                 observations: np.ndarray, inv_sigma: np.ndarray | None, loss: Loss,
+                 observations: np.ndarray, whitening: np.ndarray | None, loss: Loss,
                  num_cameras: int, dtype: np.dtype, threads: int = 1) -> None:
         dtype = np.dtype(dtype)
         self.dtype = dtype
         self.camera_index = kernel_array(camera_index, np.intp)
         self.point_index = kernel_array(point_index, np.intp)
         self.observations = kernel_array(observations, dtype)
-        self.inv_sigma = kernel_array(np.zeros(0) if inv_sigma is None else inv_sigma, dtype)
+        self.whitening = kernel_array(
+            np.zeros(0) if whitening is None else np.ravel(whitening), dtype)
         self.code, self.p1, self.p2 = loss_parameters(loss)
         self.tiny = float(np.finfo(dtype).tiny)
         self.table = np.empty((max(int(num_cameras), 1), TABLE_WIDTH))
@@ -269,7 +296,7 @@ class CameraKernels:
         fill_table(kernel_array(cameras, self.dtype), self.table)
         points = kernel_array(points, self.dtype)
         args = (self.table, points, self.camera_index, self.point_index, self.observations,
-                self.inv_sigma, self.code, self.p1, self.p2, self.tiny, self.partial)
+                self.whitening, self.code, self.p1, self.p2, self.tiny, self.partial)
         run_parts(lambda _, part: evaluate_kernel(*args, *part, jacobian, *out), self.parts)
         return 0.5 * float(np.sum(self.partial))
 
@@ -296,7 +323,7 @@ def warm_up(dtypes: tuple[type, ...] = (np.float64, np.float32)) -> None:
         obs = np.zeros((2, 2), dtype)
         r = np.empty((2, 2), dtype)
         jc, jp = np.empty((2, 2, 9), dtype), np.empty((2, 2, 3), dtype)
-        for sigma in (None, np.ones(2, dtype)):
-            kernels = CameraKernels(ci, pi, obs, sigma, make_loss("huber"), 1, dtype)
+        for whitening in (None, np.ones(2, dtype), np.ones((2, 3), dtype)):
+            kernels = CameraKernels(ci, pi, obs, whitening, make_loss("huber"), 1, dtype)
             kernels.cost(cameras, points)
             kernels.linearize(cameras, points, r, jc, jp)
