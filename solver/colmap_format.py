@@ -82,6 +82,10 @@ class ColmapFormatError(SolverError, ValueError):
         where = f"{file} line {line}" if line > 0 else file
         super().__init__(f"{where}: {reason}")
 
+    def within(self, folder: str | os.PathLike) -> ColmapFormatError:
+        """The same error with the file named inside `folder` (for messages)."""
+        return ColmapFormatError(str(Path(folder) / self.file), self.line, self.reason)
+
 
 @dataclass(eq=False)
 class ColmapCamera:
@@ -166,7 +170,10 @@ def model_files(folder: str | os.PathLike) -> tuple[ModelFormat, dict[str, Path]
 def read_model(folder: str | os.PathLike) -> ColmapModel:
     """Read the COLMAP model in `folder` (.bin preferred over .txt, as COLMAP does)."""
     fmt, paths = model_files(folder)
-    return parse_model({kind: path.read_bytes() for kind, path in paths.items()}, fmt)
+    try:
+        return parse_model({kind: path.read_bytes() for kind, path in paths.items()}, fmt)
+    except ColmapFormatError as err:
+        raise err.within(folder) from None
 
 
 def parse_model(data: dict[str, bytes], fmt: ModelFormat) -> ColmapModel:
@@ -243,6 +250,20 @@ def _integer(token: str, what: str, file: str, line: int, low: int, high: int) -
     if not low <= value <= high:
         raise ColmapFormatError(file, line, f"{what} {value} is out of range [{low}, {high}]")
     return value
+
+
+def _int_array(tokens: list[str], what: str, file: str, line: int, low: int,
+               high: int) -> np.ndarray:
+    """Integers in [low, high] (high < 2^63) as int64, in one numpy call; on a bad token,
+    the error of the first one."""
+    try:
+        values = np.array(tokens, dtype=np.int64)
+    except (ValueError, OverflowError):
+        values = None
+    if values is None or (len(values) and (values.min() < low or values.max() > high)):
+        for token in tokens:
+            _integer(token, what, file, line, low, high)
+    return values
 
 
 def _floats(tokens: list[str], what: str, file: str, line: int) -> np.ndarray:
@@ -322,10 +343,12 @@ def _images_text(data: bytes) -> dict[int, ColmapImage]:
             raise ColmapFormatError(
                 file, number + 1, "the keypoint line of an image must be 'X Y POINT3D_ID' "
                 f"repeated, found {len(keypoints)} fields (not a multiple of 3)")
-        xys = _floats([t for k, t in enumerate(keypoints) if k % 3 != 2], "a keypoint "
-                      "coordinate", file, number + 1).reshape(-1, 2)
-        ids = np.array([_integer(t, "POINT3D_ID", file, number + 1, -1, 2**63 - 1)
-                        for t in keypoints[2::3]], dtype=np.int64)
+        ids = _int_array(keypoints[2::3], "POINT3D_ID", file, number + 1, -1, 2**63 - 1)
+        try:
+            xys = np.array(keypoints, dtype=np.float64).reshape(-1, 3)[:, :2].copy()
+        except ValueError:
+            xys = _floats([t for k, t in enumerate(keypoints) if k % 3 != 2],
+                          "a keypoint coordinate", file, number + 1)
         _unique(images, image_id, "IMAGE_ID", file, number)
         images[image_id] = ColmapImage(image_id, pose[:4], pose[4:], camera_id, name, xys,
                                        ids, number)
@@ -348,11 +371,10 @@ def _points_text(data: bytes) -> dict[int, ColmapPoint]:
         rgb = np.array([_integer(t, "a colour", file, number, 0, 255) for t in fields[4:7]],
                        dtype=np.uint8)
         error = float(_floats(fields[7:8], "ERROR", file, number)[0])
-        track = [_integer(t, "a track entry", file, number, *_INT32) for t in fields[8:]]
+        track = _int_array(fields[8:], "a track entry", file, number, *_INT32)
         _unique(points, point_id, "POINT3D_ID", file, number)
-        points[point_id] = ColmapPoint(point_id, xyz, rgb, error,
-                                       np.array(track[0::2], dtype=np.int64),
-                                       np.array(track[1::2], dtype=np.int64), number)
+        points[point_id] = ColmapPoint(point_id, xyz, rgb, error, track[0::2].copy(),
+                                       track[1::2].copy(), number)
     return points
 
 
@@ -545,7 +567,9 @@ def _where(model: ColmapModel, kind: str, line: int) -> tuple[str, int]:
 
 
 def _check_model(model: ColmapModel) -> None:
-    """The cross-file checks of parse_model (also run before writing)."""
+    """The cross-file checks of parse_model (also run before writing), on arrays: every
+    track element is a keypoint (in range) that names the point back, no keypoint is in
+    two tracks, and every keypoint that names a point is in that point's track."""
     for im in model.images.values():
         if im.camera_id not in model.cameras:
             raise ColmapFormatError(*_where(model, "images", im.line),
@@ -554,31 +578,61 @@ def _check_model(model: ColmapModel) -> None:
         if im.name == "" or "\0" in im.name or "\n" in im.name:
             raise ColmapFormatError(*_where(model, "images", im.line),
                                     f"image {im.image_id} has an invalid name {im.name!r}")
-    seen: dict[tuple[int, int], int] = {}
-    for p in model.points.values():
-        for image_id, idx in zip(p.image_ids.tolist(), p.point2D_idxs.tolist(), strict=True):
-            im = model.images.get(image_id)
-            problem = None
-            if im is None:
-                problem = f"image {image_id}, which {model.file_name('images')} does not hold"
-            elif not 0 <= idx < len(im.point3D_ids):
-                problem = (f"keypoint {idx} of image {image_id}, which has "
-                           f"{len(im.point3D_ids)} keypoints")
-            elif im.point3D_ids[idx] != p.point3D_id:
-                problem = (f"keypoint {idx} of image {image_id}, whose POINT3D_ID is "
-                           f"{im.point3D_ids[idx]}")
-            elif (image_id, idx) in seen:
-                problem = f"keypoint {idx} of image {image_id} twice"
-            if problem:
-                raise ColmapFormatError(*_where(model, "points3D", p.line),
-                                        f"the track of point {p.point3D_id} names {problem}")
-            seen[(image_id, idx)] = p.point3D_id
-    for im in model.images.values():
-        for idx in np.flatnonzero(im.point3D_ids != -1).tolist():
-            point_id = int(im.point3D_ids[idx])
-            if (im.image_id, idx) not in seen:
-                raise ColmapFormatError(
-                    *_where(model, "images", im.line + 1 if im.line else 0),
-                    f"keypoint {idx} of image {im.image_id} names point {point_id}, whose "
-                    f"track in {model.file_name('points3D')} does not list it"
-                    + ("" if point_id in model.points else " (there is no such point)"))
+    images = list(model.images.values())
+    points = list(model.points.values())
+    counts = np.array([len(im.point3D_ids) for im in images], dtype=np.int64)
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    keypoint_ids = (np.concatenate([im.point3D_ids for im in images]) if images
+                    else np.zeros(0, dtype=np.int64))
+    order = np.argsort([im.image_id for im in images]).astype(np.int64)
+    sorted_ids = np.array([im.image_id for im in images], dtype=np.int64)[order]
+    lengths = np.array([len(p.image_ids) for p in points], dtype=np.int64)
+    owner = np.repeat(np.arange(len(points)), lengths)
+    track_images = (np.concatenate([p.image_ids for p in points]) if points
+                    else np.zeros(0, dtype=np.int64)).astype(np.int64)
+    track_idxs = (np.concatenate([p.point2D_idxs for p in points]) if points
+                  else np.zeros(0, dtype=np.int64)).astype(np.int64)
+    point_ids = np.array([p.point3D_id for p in points], dtype=np.uint64)[owner]
+
+    at = np.minimum(np.searchsorted(sorted_ids, track_images), max(len(images) - 1, 0))
+    known = (sorted_ids[at] == track_images) if len(images) else np.zeros(len(owner), bool)
+    image_pos = np.where(known, order[at] if len(images) else 0, 0)
+    in_range = known & (track_idxs >= 0) & (track_idxs < counts[image_pos] if len(images)
+                                            else False)
+    flat = np.where(in_range, offsets[image_pos] + track_idxs, 0)
+    names_back = in_range & (keypoint_ids[flat].astype(np.uint64) == point_ids
+                             if len(keypoint_ids) else False)
+    first = np.zeros(len(flat), dtype=bool)
+    if len(flat):
+        _, first_at = np.unique(np.where(names_back, flat, -1 - np.arange(len(flat))),
+                                return_index=True)
+        first[first_at] = True
+    bad = ~names_back | ~first
+    if bad.any():
+        k = int(np.argmax(bad))
+        image_id, idx = int(track_images[k]), int(track_idxs[k])
+        if not known[k]:
+            what = f"image {image_id}, which {model.file_name('images')} does not hold"
+        elif not in_range[k]:
+            what = (f"keypoint {idx} of image {image_id}, which has "
+                    f"{counts[image_pos[k]]} keypoints")
+        elif not names_back[k]:
+            what = (f"keypoint {idx} of image {image_id}, whose POINT3D_ID is "
+                    f"{keypoint_ids[flat[k]]}")
+        else:
+            what = f"keypoint {idx} of image {image_id} twice"
+        point = points[owner[k]]
+        raise ColmapFormatError(*_where(model, "points3D", point.line),
+                                f"the track of point {point.point3D_id} names {what}")
+    covered = np.zeros(len(keypoint_ids), dtype=bool)
+    covered[flat] = True
+    missing = (keypoint_ids != -1) & ~covered
+    if missing.any():
+        k = int(np.argmax(missing))
+        pos = int(np.searchsorted(offsets, k, side="right") - 1)
+        im, idx, point_id = images[pos], k - int(offsets[pos]), int(keypoint_ids[k])
+        raise ColmapFormatError(
+            *_where(model, "images", im.line + 1 if im.line else 0),
+            f"keypoint {idx} of image {im.image_id} names point {point_id}, whose "
+            f"track in {model.file_name('points3D')} does not list it"
+            + ("" if point_id in model.points else " (there is no such point)"))

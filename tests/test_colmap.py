@@ -248,6 +248,11 @@ def test_binary_wins_and_mixed_folders_are_refused(tmp_path):
      "POINT3D_ID is -1"),
     ("images.txt", lambda s: s.replace(" 3 dir/img 42.jpg", " 9 dir/img 42.jpg"),
      "image 42 names camera 9, which cameras.txt does not hold"),
+    ("images.txt", lambda s: s.replace(" 1.5 2.5 -1 ", " 1.5 2.5 37 ", 1),
+     r"images.txt line 6: keypoint 1 of image 11 names point 37, whose track in "
+     "points3D.txt does not list it"),
+    ("points3D.txt", lambda s: s.replace(" 11 4 5 4 ", " 11 4 11 4 ", 1),
+     "the track of point 37 names keypoint 4 of image 11 twice"),
 ])
 def test_text_errors_name_the_file_and_line(tmp_path, file, edit, message):
     write_model(small_model(), tmp_path, "text")
