@@ -738,7 +738,7 @@ class BALReader:
             return
         if width == 5:
             tokens = np.arange((4 - count) % 5, j, 5)
-            with np.errstate(divide="ignore"):
+            with np.errstate(divide="ignore", over="ignore"):
                 bad = ~np.isfinite(1.0 / values[tokens]) | ~(values[tokens] > 0)
             if bad.any():
                 t = int(tokens[np.argmax(bad)])
