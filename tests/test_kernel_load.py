@@ -24,7 +24,7 @@ print(json.dumps({"compiled": load.compiled, "seconds": load.seconds,
 
 
 def _load(cache: Path) -> dict:
-    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache), "FAISCEAU_KERNELS": "jit"}
     done = subprocess.run([sys.executable, "-c", LOAD], cwd=ROOT, env=env, check=True,
                           capture_output=True, text=True, timeout=600)
     return json.loads(done.stdout.strip().splitlines()[-1])

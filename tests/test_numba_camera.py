@@ -191,7 +191,7 @@ print(json.dumps({"seconds": time.perf_counter() - start, "compiled": compiled})
 
 
 def _load_in_fresh_process(cache: Path) -> dict:
-    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache), "FAISCEAU_KERNELS": "jit"}
     done = subprocess.run([sys.executable, "-c", LOAD], cwd=ROOT, env=env, check=True,
                           capture_output=True, text=True, timeout=600)
     return json.loads(done.stdout.strip().splitlines()[-1])

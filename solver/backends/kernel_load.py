@@ -1,11 +1,11 @@
 """Loading the compiled kernels ahead of a solve, and saying what it cost.
 
 Where the ahead-of-time module is current (`solver.backends.compiled`), loading is
-importing it: nothing compiles. Under numba's JIT, the first process on an empty numba cache compiles the kernels (seconds); later ones load
-them from the disk cache (a fraction of a second). `load_kernels` does either for the
-dtypes and step solvers asked for, and counts the compilations, so a worker's log and the
-CLI's summary can tell a cold start from a warm one. Kernels it did not load compile (or
-load) on their first call.
+importing it: nothing compiles. Under numba's JIT, the first process on an empty numba
+cache compiles the kernels (seconds); later ones load them from the disk cache (a fraction
+of a second). `load_kernels` does either for the dtypes and step solvers asked for, and
+counts the compilations, so a worker's log and the CLI's summary can tell a cold start
+from a warm one. Kernels it did not load compile (or load) on their first call.
 
 numba compiles one function at a time per process (a global lock), so on an empty cache
 with a second core the evaluator's kernels compile in a helper process while this one
