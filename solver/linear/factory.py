@@ -32,18 +32,20 @@ AUTO_CHOLMOD_MAX_CAMERAS = 4000
 # Solvers of bundle-adjustment problems (built from the problem's structure) and of
 # general ones (built from the options alone).
 SCHUR_SOLVERS = ("cholmod", "dense_schur", "pcg")
-GENERAL_SOLVERS = ("dense_qr", "lsmr")
+GENERAL_SOLVERS = ("dense_qr", "lsmr", "minres", "sparse_qr")
 PRECISIONS = ("float64", "float32", "mixed")
 CPU = (NUMPY, COMPILED)
 
 
 def _table() -> dict[tuple[str, str, str], str]:
     """(linear solver, backend, precision) -> "module:Class" under solver.linear. The
-    direct solvers and lsmr run their float64 path under `mixed` (docs/precision.md)."""
+    direct solvers, lsmr and minres run their float64 path under `mixed`
+    (docs/precision.md); sparse_qr factors in float64 whatever the precision (as cholmod)."""
     table: dict[tuple[str, str, str], str] = {}
     classes = {"cholmod": "cholmod:CholmodSchurSolver",
                "dense_schur": "dense_schur:DenseSchurSolver",
-               "dense_qr": "dense_qr:DenseQRSolver", "lsmr": "lsmr:LSMRSolver"}
+               "dense_qr": "dense_qr:DenseQRSolver", "lsmr": "lsmr:LSMRSolver",
+               "minres": "minres:MinresSolver", "sparse_qr": "sparse_qr:SparseQRSolver"}
     for backend in CPU:
         for precision in PRECISIONS:
             for name, path in classes.items():
