@@ -36,7 +36,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     try:
         # uvicorn turns SIGINT and SIGTERM into a shutdown that runs the app's lifespan
-        # end: the worker stops, then the embedded redis-server.
+        # end (the worker stops, then the embedded redis-server), then re-raises the
+        # signal; `close` covers a return without the lifespan's end (a port in use).
         uvicorn.run(app, host=settings.host, port=settings.port,
                     log_level=settings.log_level.lower())
     finally:

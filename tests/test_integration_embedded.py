@@ -1,5 +1,6 @@
 """Embedded mode: `python -m service` with no FAISCEAU_REDIS_URL runs the whole service
-(fakeredis queue, in-process worker running the same job function) with no Redis server."""
+(its own redis-server, an in-process worker running the same job function) with nothing
+else started. Restarts and the data directory: tests/test_embedded_store.py."""
 
 from __future__ import annotations
 

@@ -280,8 +280,9 @@ class EmbeddedBackend:
         with suppress(RedisError):
             current = self.worker.get_current_job_id()
             if current:
-                log.warning("stopping while job %s runs: it is re-queued at the next start",
-                            current.rsplit("-", 1)[0])
+                log.warning("stopping while job %s runs: the next start on %s re-queues it "
+                            "(or fails it, after its last attempt)",
+                            current.rsplit("-", 1)[0], self.server.data_dir)
         with suppress(RedisError):
             self.presence.stop()
 
