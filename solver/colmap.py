@@ -36,6 +36,7 @@ __all__ = [
     "read_model",
     "read_model_zip",
     "read_problem",
+    "read_problem_zip",
     "solution_model",
     "write_model",
     "write_model_zip",
@@ -52,6 +53,18 @@ def read_problem(folder: str | os.PathLike) -> tuple[BALProblem, ColmapMapping]:
         return colmap_to_bal(model)
     except ColmapFormatError as err:
         raise err.within(folder) from None
+
+
+def read_problem_zip(source: bytes | str | os.PathLike, *,
+                     max_bytes: int = MAX_ZIP_BYTES) -> tuple[BALProblem, ColmapMapping]:
+    """The BAL problem of the COLMAP model in a .zip (see read_model_zip), and the mapping
+    to write its solution back."""
+    model = read_model_zip(source, max_bytes=max_bytes)
+    name = "the archive" if isinstance(source, bytes | bytearray) else str(source)
+    try:
+        return colmap_to_bal(model)
+    except ColmapFormatError as err:
+        raise ColmapFormatError(f"{name}:{err.file}", err.line, err.reason) from None
 
 
 def solution_model(problem: BALProblem, cameras: np.ndarray, points: np.ndarray,

@@ -1,11 +1,17 @@
-"""Solution export formats shared by the CLI and the service: PLY point clouds and NPZ."""
+"""Solution export formats shared by the CLI and the service: PLY point clouds, NPZ, and
+COLMAP models as a .zip."""
 
 from __future__ import annotations
 
 import io
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+
+if TYPE_CHECKING:
+    from .bal import BALProblem
+    from .colmap_convert import ColmapMapping
 
 
 def camera_centers(cameras: np.ndarray) -> np.ndarray:
@@ -38,3 +44,16 @@ def npz_bytes(cameras: np.ndarray, points: np.ndarray) -> bytes:
     buffer = io.BytesIO()
     np.savez_compressed(buffer, cameras=np.asarray(cameras), points=np.asarray(points))
     return buffer.getvalue()
+
+
+def colmap_zip_bytes(problem: BALProblem, cameras: np.ndarray, points: np.ndarray,
+                     fmt: str = "colmap-text", mapping: ColmapMapping | None = None) -> bytes:
+    """A .zip holding the solution as a COLMAP model (`fmt` colmap-text or colmap-bin):
+    written back into the model it came from when there is a `mapping`, else a new model
+    of the BAL problem (docs/colmap.md)."""
+    from .colmap import solution_model, write_model_zip
+
+    if fmt not in ("colmap-text", "colmap-bin"):
+        raise ValueError(f"unknown COLMAP format {fmt!r}: colmap-text or colmap-bin")
+    model_format = "text" if fmt == "colmap-text" else "binary"
+    return write_model_zip(solution_model(problem, cameras, points, mapping, model_format))

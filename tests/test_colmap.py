@@ -15,7 +15,13 @@ import pytest
 
 import solver
 from solver.camera import project
-from solver.colmap import read_model_zip, read_problem, solution_model, write_model_zip
+from solver.colmap import (
+    read_model_zip,
+    read_problem,
+    read_problem_zip,
+    solution_model,
+    write_model_zip,
+)
 from solver.colmap_convert import (
     angle_axis_to_quaternion,
     apply_solution,
@@ -458,6 +464,33 @@ def test_zip_round_trip_in_a_folder():
         again = read_model_zip(data)
         assert again.format == fmt
         assert_same_model(model, again)
+
+
+def test_zip_of_a_solution_maps_back_to_its_problem(tmp_path):
+    from solver.export import colmap_zip_bytes
+
+    model = small_model()
+    problem, mapping = colmap_to_bal(model)
+    cameras = problem.cameras.copy()
+    cameras[:, 3] += 0.01
+    data = colmap_zip_bytes(problem, cameras, problem.points, "colmap-bin", mapping)
+    (tmp_path / "m.zip").write_bytes(data)
+    again, again_mapping = read_problem_zip(tmp_path / "m.zip")
+    assert again_mapping.model.format == "binary"
+    assert np.allclose(again.cameras, cameras, rtol=1e-15, atol=1e-15)
+    assert list(again_mapping.image_ids) == [11, 5, 42]
+    assert bal_cost(again) == pytest.approx(bal_cost(problem.with_solution(
+        cameras, problem.points)), rel=1e-13)
+    dubrovnik = solver.read_bal(DUBROVNIK)
+    fresh, _ = read_problem_zip(colmap_zip_bytes(dubrovnik, dubrovnik.cameras,
+                                                 dubrovnik.points))
+    assert np.array_equal(fresh.observations, dubrovnik.observations)
+    with pytest.raises(ValueError, match="unknown COLMAP format 'ply'"):
+        colmap_zip_bytes(problem, cameras, problem.points, "ply")
+    with pytest.raises(ColmapFormatError, match="the archive:cameras.txt line 4: camera 7 "
+                       "has camera model OPENCV"):
+        read_problem_zip(write_model_zip(_one_camera_model(
+            "OPENCV", [500.0, 500.0, 320.0, 240.0, 0.1, 0.0, 0.0, 0.0])))
 
 
 def test_zip_errors(tmp_path):
