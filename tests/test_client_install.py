@@ -13,6 +13,7 @@ import os
 import re
 import shutil
 import subprocess
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -25,9 +26,32 @@ pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
 # What the distribution is built from (pyproject.toml's packages and readme).
 SOURCES = ("pyproject.toml", "README.md", "solver", "worker", "service", "client")
-SERVER_ONLY = ("scipy", "sksparse", "numba", "fastapi", "starlette", "uvicorn", "rq",
-               "redis", "pyopencl", "pydantic_settings", "fakeredis")
+# Modules of the solver's and the server's dependencies (the distributions themselves are
+# read from pyproject.toml's server and opencl extras).
+SERVER_MODULES = ("scipy", "sksparse", "sparseqr", "numba", "fastapi", "starlette", "uvicorn",
+                  "rq", "redis", "pyopencl", "pydantic_settings", "fakeredis")
 OPTIONS = {"max_iterations": 6, "linear_solver": "dense_schur"}
+
+# Run in the client venv: which server modules and distributions are there, and which
+# server packages importing the client loads.
+PROBE = """
+import importlib.metadata, importlib.util, json, sys
+
+wanted = json.loads(sys.argv[1])
+
+def installed(name):
+    try:
+        return bool(importlib.metadata.distribution(name))
+    except importlib.metadata.PackageNotFoundError:
+        return False
+
+missing = [m for m in wanted["modules"] if importlib.util.find_spec(m) is None]
+present = [d for d in wanted["distributions"] if installed(d)]
+import client, client.cli
+loaded = sorted({m.split(".")[0] for m in sys.modules} & {"solver", "service", "worker"})
+print(json.dumps({"missing": missing, "present": present, "loaded": loaded,
+                  "prefix": sys.prefix, "base": sys.base_prefix, "path": sys.path}))
+"""
 
 README_EXAMPLE = """
 import json, sys
@@ -43,6 +67,14 @@ with Client(sys.argv[1]) as faisceau:
     print(json.dumps({"id": job.id, "iterations": iterations,
                       "cameras": result.cameras.tolist(), "points": result.points.tolist()}))
 """
+
+
+def server_distributions() -> list[str]:
+    """Names of the distributions in pyproject.toml's server and opencl extras."""
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"][
+        "optional-dependencies"]
+    return sorted({re.match(r"[A-Za-z0-9_.-]+", requirement).group(0)
+                   for extra in ("server", "opencl") for requirement in extras[extra]})
 
 
 def clean_env() -> dict[str, str]:
@@ -86,17 +118,15 @@ def run(bin_dir: Path, *args: str, cwd: Path) -> subprocess.CompletedProcess[str
 
 def test_client_install_has_no_server_dependency(client_venv, tmp_path):
     venv_python = client_venv / "python"
-    probe = run(client_venv, "python", "-c", (
-        "import importlib.util, json, sys\n"
-        f"missing = [m for m in {SERVER_ONLY!r} if importlib.util.find_spec(m) is None]\n"
-        "import client, client.cli\n"
-        "server = {'solver', 'service', 'worker'}\n"
-        "loaded = sorted({m.split('.')[0] for m in sys.modules} & server)\n"
-        "print(json.dumps({'missing': missing, 'loaded': loaded, 'prefix': sys.prefix,"
-        " 'base': sys.base_prefix, 'path': sys.path}))"), cwd=tmp_path)
+    distributions = server_distributions()
+    assert {"fastapi", "rq", "scipy", "scikit-sparse", "numba"} <= set(distributions)
+    probe = run(client_venv, "python", "-c", PROBE,
+                json.dumps({"modules": SERVER_MODULES, "distributions": distributions}),
+                cwd=tmp_path)
     assert probe.returncode == 0, probe.stderr
     found = json.loads(probe.stdout)
-    assert found["missing"] == list(SERVER_ONLY), "a server dependency is installed"
+    assert found["present"] == [], "a server distribution is installed"
+    assert found["missing"] == list(SERVER_MODULES), "a server dependency is importable"
     assert found["loaded"] == [], "the client imported a server package"
     assert found["prefix"] != found["base"] and str(venv_python.parent.parent) == found["prefix"]
     assert not any("dist-packages" in entry for entry in found["path"]), found["path"]
