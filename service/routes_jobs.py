@@ -202,13 +202,13 @@ async def restart(job_id: str, request: Request, backend: BackendDep,
     """A new job on the same input. New options, if any, as a JSON object body (the
     multipart `options` field's rules) or as query parameters; they replace the old
     job's values of the options they name. `?name=` renames it."""
+    record = await require_job_async(backend, job_id, caller)
     query = dict(request.query_params)
     name = job_name(query.pop("name", None))
     given = parse_options(query).model_dump(mode="json", exclude_unset=True) if query else {}
     text = await _small_body(request)
     if text.strip():
         given.update(parse_options_json(text).model_dump(mode="json", exclude_unset=True))
-    record = await require_job_async(backend, job_id, caller)
     view = await run_in_threadpool(restart_job, backend, record, caller, given, name)
     return JSONResponse(view, status_code=202, headers={"Location": view["links"]["self"]})
 
