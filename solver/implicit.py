@@ -77,6 +77,12 @@ class _Projection:
     iterations: int
 
 
+def _fd_step(v: np.ndarray) -> np.ndarray:
+    """Central-difference steps relative to |v| (absolute where v is 0)."""
+    a = np.abs(v)
+    return _FD_STEP * np.where(a > 0, a, 1.0)
+
+
 def _shape_error(what: str, got: tuple[int, ...], expected: str) -> ValueError:
     return ValueError(f"{what} has shape {got}, expected {expected}")
 
@@ -189,7 +195,7 @@ class ImplicitEvaluator:
             return self._block("jac_z(x, z)", self.jac_z_fun(x, z_hat), q)
         cols = []
         for k in range(q):
-            h = _FD_STEP * np.maximum(1.0, np.abs(z_hat[:, k]))
+            h = _fd_step(z_hat[:, k])
             up, down = z_hat.copy(), z_hat.copy()
             up[:, k] += h
             down[:, k] -= h
@@ -209,7 +215,7 @@ class ImplicitEvaluator:
             return self._block("jac_x(x, z)", a, n)
         cols = []
         for j in range(n):
-            h = _FD_STEP * max(1.0, abs(float(x[j])))
+            h = float(_fd_step(np.asarray(x[j])))
             up, down = x.copy(), x.copy()
             up[j] += h
             down[j] -= h
