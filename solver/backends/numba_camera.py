@@ -1,5 +1,6 @@
 """Compiled (numba) camera model: cost, and residual + Jacobian + whitening + robust
-correction fused in one pass per observation.
+correction fused in one pass per observation. The whitening is 1/sigma per observation
+or the lower-triangular inverse Cholesky factor of a 2x2 covariance (`solver.bal.whitening`).
 
 The numpy reference is `solver.camera` (model and operation order), `solver.loss` (losses
 and Ceres' Corrector) and `solver.evaluator` (whitening, cost). Every formula here is
