@@ -9,16 +9,25 @@ observation-major (u0, v0, u1, v1, ...).
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
-import scipy.sparse as sp
 
 from .parallel import balanced_ranges, run_parts
 
 if TYPE_CHECKING:
+    import scipy.sparse as sp
+
     from .backends.numba_jacobian import JacobianKernels
+
+
+def _is_sparse(matrix: object) -> bool:
+    """Whether `matrix` is a scipy sparse matrix, without importing scipy.sparse (~0.1 s):
+    where it is not imported, nothing is one."""
+    sp = sys.modules.get("scipy.sparse")
+    return sp is not None and sp.issparse(matrix)
 
 CAMERA_SIZE = 9
 POINT_SIZE = 3
@@ -48,7 +57,7 @@ class MatrixJacobian:
     """A general Jacobian held as a dense array or a scipy sparse matrix."""
 
     def __init__(self, matrix: np.ndarray | sp.spmatrix | sp.sparray) -> None:
-        self.matrix = matrix.tocsr() if sp.issparse(matrix) else np.asarray(matrix)
+        self.matrix = matrix.tocsr() if _is_sparse(matrix) else np.asarray(matrix)
         self.shape = self.matrix.shape
         self.dtype = self.matrix.dtype
 
@@ -59,18 +68,20 @@ class MatrixJacobian:
         return self.matrix.T @ r
 
     def column_norms_sq(self) -> np.ndarray:
-        if sp.issparse(self.matrix):
+        if _is_sparse(self.matrix):
             return np.asarray(self.matrix.multiply(self.matrix).sum(axis=0)).ravel()
         return np.einsum("ij,ij->j", self.matrix, self.matrix)
 
     def scale_columns(self, s: np.ndarray) -> None:
-        if sp.issparse(self.matrix):
+        if _is_sparse(self.matrix):
+            import scipy.sparse as sp
+
             self.matrix = (self.matrix @ sp.diags(s.astype(self.dtype))).tocsr()
         else:
             self.matrix = self.matrix * s.astype(self.dtype)[None, :]
 
     def toarray(self) -> np.ndarray:
-        return self.matrix.toarray() if sp.issparse(self.matrix) else self.matrix
+        return self.matrix.toarray() if _is_sparse(self.matrix) else self.matrix
 
 
 # Observations per pass of BAJacobian's products and reductions: their per-observation
@@ -99,6 +110,8 @@ class _ChunkSum:
         dtype = rows.dtype
         if dtype not in self._by_dtype:
             order, indptr, shape = self._pattern
+            import scipy.sparse as sp
+
             self._by_dtype[dtype] = sp.csr_matrix((np.ones(len(order), dtype), order, indptr),
                                                   shape=shape)
         out[self.groups] += self._by_dtype[dtype] @ rows
@@ -305,5 +318,7 @@ class BAJacobian:
             np.broadcast_to(pt_cols[:, None, :], (nobs, 2, POINT_SIZE)).ravel(),
         ])
         v = np.concatenate([self.camera_blocks.ravel(), self.point_blocks.ravel()])
+        import scipy.sparse as sp
+
         return sp.csr_matrix((v, (r, c)), shape=self.shape)
 

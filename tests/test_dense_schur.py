@@ -110,3 +110,45 @@ def test_small_factorizations_run_on_one_blas_thread() -> None:
     large = blas.factorization_blas(blas.SINGLE_THREAD_BLAS_MAX_CAMERAS + 1)()
     with large:
         assert [lib.num_threads for lib in controller.lib_controllers] == before
+
+
+def _spd_with_garbage_above(n: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    a = rng.standard_normal((n, n))
+    spd = a @ a.T + n * np.eye(n)
+    dense = np.tril(spd)
+    dense[np.triu_indices(n, 1)] = rng.standard_normal(n * (n - 1) // 2) * 1e6
+    return dense, spd
+
+
+def test_both_factorizations_read_the_lower_triangle_and_agree() -> None:
+    dense, spd = _spd_with_garbage_above(60, seed=3)
+    rhs = np.random.default_rng(4).standard_normal(60)
+    expected = np.linalg.solve(spd, rhs)
+    factor, why = dense_schur.numpy_factor(dense.copy())
+    kernel = dense_schur.kernel_solve(factor, rhs)
+    factor, why = dense_schur.lapack_factor(dense.copy())
+    lapack = dense_schur.lapack_solve(factor, rhs)
+    assert why == ""
+    assert relative_error(kernel, expected) < 1e-12
+    assert relative_error(kernel, lapack) < 1e-13
+
+
+@pytest.mark.parametrize("factor", [dense_schur.numpy_factor, dense_schur.lapack_factor])
+def test_a_matrix_that_is_not_positive_definite_is_named(factor) -> None:
+    dense, _ = _spd_with_garbage_above(20, seed=5)
+    dense[7, 7] = -1e3
+    result, why = factor(dense)
+    assert result is None and "not positive definite" in why
+
+
+def test_compiled_steps_use_numpys_factor_for_few_cameras_and_match_the_numpy_path(
+        problem) -> None:
+    jac, residual, diagonal = problem
+    steps = {}
+    for kernels in ("compiled", "numpy"):
+        solver = DenseSchurSolver(jac.camera_index, jac.point_index, jac.num_cameras,
+                                  jac.num_points, SolverOptions(cpu_kernels=kernels))
+        assert (solver._factor is dense_schur.numpy_factor) == (kernels == "compiled")
+        steps[kernels] = solver.solve(jac, residual, PerSolveOptions(diagonal, 0.1)).step
+    assert relative_error(steps["compiled"], steps["numpy"]) < 1e-12

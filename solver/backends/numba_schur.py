@@ -464,6 +464,23 @@ def _cholesky_inverse(m, out):
     return ok
 
 
+@kernel
+def cholesky_solve(factor, b, x):
+    """x = (L L^T)^-1 b for L the lower triangle of `factor` (n x n, float64), as LAPACK's
+    potrs: forward substitution, then back substitution by rows of L (contiguous)."""
+    n = b.shape[0]
+    for i in range(n):
+        total = b[i]
+        for j in range(i):
+            total -= factor[i, j] * x[j]
+        x[i] = total / factor[i, i]
+    for i in range(n - 1, -1, -1):
+        value = x[i] / factor[i, i]
+        x[i] = value
+        for j in range(i):
+            x[j] -= factor[i, j] * value
+
+
 def warm_up(dtypes: tuple[type, ...] = (np.float64, np.float32),
             solvers: tuple[str, ...] | None = None) -> None:
     """Call the kernels of `solvers` (Schur `linear_solver` names; None: all) once on a

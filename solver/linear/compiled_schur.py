@@ -301,6 +301,7 @@ def warm_up_problem(dtypes: tuple[type, ...] = (np.float64, np.float32),
         step = CompiledSchurStep(layout, jac, residual, diagonal, step_dtype)
         if "dense_schur" in solvers:
             step.write_dense(np.zeros((18, 18)))
+            kernels.cholesky_solve(np.eye(18), np.ones(18), np.empty(18))
         if "cholmod" in solvers:
             step.write_values(np.zeros(layout.num_blocks * CAMERA_SIZE * CAMERA_SIZE))
         x = step.rhs

@@ -6,6 +6,12 @@ mostly full, and one dense `potrf` (a few blocked BLAS calls) costs less than CH
 supernodal machinery around the same arithmetic. Memory grows as (9n)^2, so it is for
 small camera counts (`MAX_DENSE_CAMERAS`). The factorization runs in float64 whatever the
 precision, like cholmod's, and the camera step is cast back.
+
+With the compiled kernels and up to `NUMPY_FACTOR_MAX_CAMERAS` cameras, numpy's LAPACK
+factors S (`numpy.linalg.cholesky`, which reads the lower triangle) and a kernel does the
+two triangular solves: a solve then loads no scipy (0.1 s and 30 MiB of a process that
+only solves). Above that, and on the numpy path, scipy's `potrf` factors S in place
+(numpy's copies would triple the memory of a large S).
 """
 
 from __future__ import annotations
@@ -13,7 +19,6 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from scipy.linalg.lapack import dpotrf, dpotrs
 
 from ..backends.compiled import use_compiled
 from ..errors import LinearSolverError
@@ -26,6 +31,46 @@ from .schur import BLOCK, CAMERA_SIZE, SchurStep, SchurStructure
 
 # 1500 cameras: a 13500 x 13500 float64 S, 1.4 GiB; past that use cholmod or pcg.
 MAX_DENSE_CAMERAS = 1500
+# Up to this many cameras (S of order 900, 6.5 MB) numpy's out-of-place Cholesky is used.
+NUMPY_FACTOR_MAX_CAMERAS = 100
+
+
+def lapack_factor(dense: np.ndarray) -> tuple[np.ndarray | None, str]:
+    """(L, "") by scipy's LAPACK potrf in place, S being the C-order lower triangle of
+    `dense`; (None, why) where S is not positive definite."""
+    from scipy.linalg.lapack import dpotrf
+
+    # C-order lower triangle = Fortran-order upper triangle of the same symmetric S.
+    factor, info = dpotrf(dense.T, lower=0, clean=0, overwrite_a=1)
+    if info == 0:
+        return factor, ""
+    return None, (f"S is not positive definite (LAPACK potrf: leading minor {info} of "
+                  f"{dense.shape[0]})" if info > 0 else f"LAPACK potrf failed (info {info})")
+
+
+def lapack_solve(factor: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
+    """S^-1 rhs from `lapack_factor`'s factor (potrs); None where LAPACK fails."""
+    from scipy.linalg.lapack import dpotrs
+
+    solution, info = dpotrs(factor, rhs, lower=0)
+    return solution if info == 0 else None
+
+
+def numpy_factor(dense: np.ndarray) -> tuple[np.ndarray | None, str]:
+    """The same by numpy's LAPACK Cholesky of the lower triangle of `dense`."""
+    try:
+        return np.linalg.cholesky(dense), ""
+    except np.linalg.LinAlgError:
+        return None, "S is not positive definite (LAPACK potrf)"
+
+
+def kernel_solve(factor: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """S^-1 rhs from `numpy_factor`'s L by the compiled triangular solves."""
+    from ..backends.numba_schur import cholesky_solve
+
+    solution = np.empty_like(rhs)
+    cholesky_solve(factor, rhs, solution)
+    return solution
 
 
 def dense_positions(structure: SchurStructure) -> np.ndarray:
@@ -66,6 +111,9 @@ class DenseSchurSolver:
         n = CAMERA_SIZE * self.structure.num_cameras
         self._dense = np.zeros((n, n))
         self._blas = factorization_blas(num_cameras)
+        small = compiled and num_cameras <= NUMPY_FACTOR_MAX_CAMERAS
+        self._factor, self._solve = ((numpy_factor, kernel_solve) if small
+                                     else (lapack_factor, lapack_solve))
 
     def _failure(self, jacobian: BAJacobian, message: str) -> StepSummary:
         return failed(np.zeros(jacobian.shape[1], jacobian.dtype), message)
@@ -91,17 +139,14 @@ class DenseSchurSolver:
             dense.fill(0.0)
             dense.ravel()[self._positions] = blocks.ravel()
         t1 = time.perf_counter()
-        # C-order lower triangle = Fortran-order upper triangle of the same symmetric S.
         with self._blas():
-            factor, info = dpotrf(dense.T, lower=0, clean=0, overwrite_a=1)
+            factor, why = self._factor(dense)
         t2 = time.perf_counter()
-        if info != 0:
-            return self._failure(jacobian, "S is not positive definite (LAPACK potrf: "
-                                 f"leading minor {info} of {dense.shape[0]})" if info > 0
-                                 else f"LAPACK potrf failed (info {info})")
-        camera_step, info = dpotrs(factor, step.rhs.astype(np.float64), lower=0)
+        if factor is None:
+            return self._failure(jacobian, why)
+        camera_step = self._solve(factor, step.rhs.astype(np.float64))
         t3 = time.perf_counter()
-        if info != 0 or not np.all(np.isfinite(camera_step)):
+        if camera_step is None or not np.all(np.isfinite(camera_step)):
             return self._failure(jacobian, "dense Cholesky solve gave a non-finite step")
         full = step.back_substitute(camera_step.astype(step.dtype))
         t4 = time.perf_counter()

@@ -18,9 +18,9 @@ S is stored as its lower block triangle (block (i, j) with i >= j), the half CHO
 from __future__ import annotations
 
 from functools import cached_property
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
 
 from ..jacobian import CAMERA_SIZE, POINT_SIZE, BAJacobian
 from ..parallel import balanced_ranges, run_parts
@@ -32,6 +32,9 @@ from .block_products import (
     times_vector,
     transposed_times_vector,
 )
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 BLOCK = CAMERA_SIZE * CAMERA_SIZE
 DEFAULT_CHUNK = 1 << 13
@@ -55,6 +58,8 @@ def summation_matrix(index: np.ndarray, n: int, dtype: np.dtype,
 
     With `columns` (and `width`), item k is row columns[k] of a `width`-row values array.
     """
+    import scipy.sparse as sp
+
     order = np.argsort(index, kind="stable")
     cols = order if columns is None else np.asarray(columns)[order]
     indptr = np.zeros(n + 1, dtype=np.int32)
@@ -131,6 +136,8 @@ class PairReducer:
         x_left, x_right: items x q x 9 (contiguous); out: num_targets x 81, whose dtype the
         products are formed in.
         """
+        import scipy.sparse as sp
+
         q = x_left.shape[1]
         a_buf, b_buf, p_buf, ones, cols = self._buffers_for(out.dtype, q)
         same = self.symmetric and x_left is x_right
@@ -432,6 +439,8 @@ class SchurStep:
         self.points_ok = self.num_bad_points == 0
         self.exact_camera_hessian: np.ndarray | None = None   # set by camera_hessian
         self.rhs = rhs.ravel().astype(dtype, copy=False)
+        import scipy.sparse as sp
+
         self.zp = sp.bsr_matrix((self.zt, st.zp_columns, st.point_indptr),
                                 shape=(POINT_SIZE * st.num_points, nc))
 
@@ -611,6 +620,8 @@ class ImplicitSchurOperator:
         self._step, self._camera_hessian = step, camera_hessian
         nc = CAMERA_SIZE * st.num_cameras
         diag = np.arange(st.num_cameras + 1, dtype=np.int32)
+        import scipy.sparse as sp
+
         self.hessian = sp.bsr_matrix(
             (camera_hessian.reshape(-1, CAMERA_SIZE, CAMERA_SIZE), diag[:-1], diag),
             shape=(nc, nc))
@@ -656,6 +667,8 @@ class BlockSparseZ:
         st = self.structure
         self.by_point = step.zp
         np.take(step.zt.transpose(0, 2, 1), st.camera_major, axis=0, out=self._zc, mode="wrap")
+        import scipy.sparse as sp
+
         self.by_camera = sp.bsr_matrix((self._zc, st.zc_columns, st.camera_indptr),
                                        shape=(CAMERA_SIZE * st.num_cameras,
                                               POINT_SIZE * st.num_points))
