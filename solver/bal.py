@@ -178,7 +178,8 @@ class BALProblem:
         return 5 if self.observation_sigma is not None else 4
 
     def info(self) -> dict[str, Any]:
-        """Counts and observations-per-camera / per-point statistics (JSON-ready)."""
+        """Counts, observations-per-camera / per-point statistics and the form of the
+        observations' uncertainty (none, sigma or covariance), JSON-ready."""
         per_camera = np.bincount(self.camera_index, minlength=self.num_cameras)
         per_point = np.bincount(self.point_index, minlength=self.num_points)
         return {
@@ -188,6 +189,8 @@ class BALProblem:
             "num_parameters": 9 * self.num_cameras + 3 * self.num_points,
             "observations_per_camera": _count_stats(per_camera),
             "observations_per_point": _count_stats(per_point),
+            "observation_uncertainty": {4: "none", 5: "sigma",
+                                        7: "covariance"}[self.observation_width],
         }
 
 

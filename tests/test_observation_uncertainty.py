@@ -75,6 +75,8 @@ def test_five_and_seven_field_lines_are_read() -> None:
         assert np.array_equal(p.cameras, plain.cameras)
         assert np.array_equal(p.points, plain.points)
     assert (plain.observation_width, sigma.observation_width, cov.observation_width) == (4, 5, 7)
+    assert [p.info()["observation_uncertainty"] for p in (plain, sigma, cov)] == [
+        "none", "sigma", "covariance"]
 
 
 @pytest.mark.parametrize("extra", [SIGMAS, COVS])
