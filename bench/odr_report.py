@@ -160,13 +160,12 @@ def circle_jac_z(p: np.ndarray, z: np.ndarray) -> np.ndarray:
 CIRCLE_START = np.array([0.0, 0.0, 1.0])
 
 
-def compare_circle(seed: int = 5, odrpack_scale: float = 10.0) -> Comparison:
+def compare_circle(seed: int = 5, odrpack_scale: float = 1.0) -> Comparison:
     """The circle by `implicit` and by scipy.odr (implicit=True, weights inv(cov)).
 
-    ODRPACK solves implicit models by a quadratic penalty: with F as written its last
-    corrected points miss the circle by ~1e-6 in F, which lowers its sum of squares by
-    ~1e-6 relative; F scaled by `odrpack_scale` (the same constraint set, a stiffer
-    penalty) makes it satisfy F = 0 to rounding.
+    ODRPACK solves implicit models by a quadratic penalty, so on some samples its
+    corrected points miss the circle and its sum of squares is off; F scaled by
+    `odrpack_scale` (the same constraint set, a stiffer penalty) changes that.
     """
     z, cov = circle_data(seed)
     t = time.perf_counter()
@@ -207,8 +206,11 @@ def main() -> None:
             continue
         print(_row(compare_nist(problem)), flush=True)
     print(_row(compare_line()))
-    print(_row(compare_circle(odrpack_scale=1.0)))
-    print(_row(compare_circle()))
+    for seed in (5, 1, 2, 3):
+        for scale in (1.0, 10.0):
+            row = compare_circle(seed, scale)
+            row.name = f"circle seed {seed} (F x {scale:g} for ODRPACK)"
+            print(_row(row))
 
 
 if __name__ == "__main__":

@@ -150,3 +150,25 @@ def test_bad_inputs_are_named(kwargs, message):
 def test_odr_checks_x_and_y_shapes():
     with pytest.raises(ValueError, match=r"x has shape \(5,\) and y \(4,\)"):
         odr(lambda b, x: b[0] * x, [1.0], np.arange(5.0), np.arange(4.0), np.eye(2))
+
+
+def test_sparse_jac_x_with_lsmr_steps_matches_dense():
+    import scipy.sparse as sparse
+
+    from bench.odr_report import line_data
+    x, y, cov = line_data()
+    z = np.column_stack([x, y])
+
+    def jac_z(b, z):
+        return np.column_stack([np.full(len(z), -b[1]), np.ones(len(z))])
+
+    def jac_dense(b, z):
+        return np.column_stack([-np.ones(len(z)), -z[:, 0]])
+
+    dense = implicit(line_fun, [0.0, 0.0], z, cov, jac_dense, jac_z, options=ODR_OPTIONS)
+    options = ODR_OPTIONS.model_copy(update={"eta": 1e-12, "max_linear_iterations": 100})
+    sparse_fit = implicit(line_fun, [0.0, 0.0], z, cov,
+                          lambda b, z: sparse.csr_array(jac_dense(b, z)), jac_z,
+                          options=options, linear_solver="lsmr")
+    np.testing.assert_allclose(sparse_fit.x, dense.x, rtol=1e-9)
+    assert sparse_fit.chi2 == pytest.approx(dense.chi2, rel=1e-12)
