@@ -5,6 +5,7 @@ Imports are lazy so `faisceau submit` works on a client-only install.
 
 from __future__ import annotations
 
+import os
 import sys
 
 USAGE = """usage: faisceau COMMAND [ARGS]
@@ -29,6 +30,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if argv else 2
     command, rest = argv[0], argv[1:]
     if command in ("solve", "info", "devices", "kernels"):
+        os.environ.setdefault("PYDANTIC_DISABLE_PLUGINS", "__all__")   # as solver/__main__
         from solver.cli import main as solver_main
         return solver_main([command, *rest])
     if command == "serve":

@@ -10,19 +10,14 @@ runs there. Ceres' `LinearSolver::Create` plays the same part.
 from __future__ import annotations
 
 import importlib
+import sys
 from typing import Any
 
 from ..backends.registry import COMPILED, NUMPY, OPENCL, backend_for
 from ..errors import SolverError
 from ..options import SolverOptions
-
-# The Schur solvers' libraries (CHOLMOD, scipy's LAPACK: ~150 ms to import) load with this
-# module, not inside the first `solve`: like Ceres' shared library, they are not solving.
-from . import cholmod, dense_schur, pcg  # noqa: F401
 from .base import StepSolver, StepSolverOptions
 from .blas import blas_controller
-
-blas_controller()
 
 # `auto` on a BA problem: dense_schur up to AUTO_DENSE_SCHUR_MAX_CAMERAS cameras, cholmod
 # up to AUTO_CHOLMOD_MAX_CAMERAS, pcg above; measured in docs/benchmarks.md ("Choosing the
@@ -91,7 +86,27 @@ def step_solver_class(name: str, backend: str, precision: str) -> type:
         raise SolverError(f"{where} runs only linear_solver={', '.join(map(repr, runs))}, "
                           f"not {name!r}")
     module, cls = path.split(":")
-    return getattr(importlib.import_module(f"{__package__}.{module}"), cls)
+    name = f"{__package__}.{module}"
+    loaded = name in sys.modules
+    found = getattr(importlib.import_module(name), cls)
+    if not loaded:
+        # The module may have loaded a BLAS (CHOLMOD's, scipy's LAPACK): look again.
+        blas_controller.cache_clear()
+    return found
+
+
+def preload(options: SolverOptions | StepSolverOptions, num_cameras: int | None) -> None:
+    """Import the step solver `options` resolve to, and the libraries it factors with
+    (CHOLMOD, scipy's LAPACK: ~150 ms), so a solve can start its clock after them: like
+    Ceres' shared library, loading them is not solving. Only the one solver's libraries
+    load, so a process that runs dense_schur never loads CHOLMOD."""
+    options = StepSolverOptions.of(options)
+    backend = backend_for(options.device, options.cpu_kernels).name
+    precision = options.precision if options.precision in PRECISIONS else "float64"
+    try:
+        step_solver_class(resolve_name(options, num_cameras), backend, precision)
+    except SolverError:
+        return      # make_step_solver reports it, in the solve
 
 
 def make_step_solver(options: SolverOptions | StepSolverOptions, structure: Any | None = None,
