@@ -218,17 +218,22 @@ class MinresSolver:
 
 
 class SplitJacobian:
-    """J as its camera and point columns (CSR each) for a BAJacobian, else J itself:
-    the products MINRES and the Schur preconditioner use."""
+    """J as CSR matrices for a BAJacobian: J and J^T for the products, and its camera and
+    point columns for the Schur preconditioner's W products; any other Jacobian's own
+    products otherwise. J^T is stored as CSR too, so that both products are row-wise."""
 
     def __init__(self, jacobian: Jacobian) -> None:
         self.jacobian = jacobian
         self.camera: sp.csr_matrix | None = None
         self.point: sp.csr_matrix | None = None
         self.num_camera_params = 0
+        self._full: sp.csr_matrix | None = None
+        self._full_t: sp.csr_matrix | None = None
         if isinstance(jacobian, BAJacobian):
             self.camera, self.point = camera_csr(jacobian), point_csr(jacobian)
             self.num_camera_params = jacobian.num_camera_params
+            self._full = sp.hstack([self.camera, self.point], format="csr")
+            self._full_t = self._full.T.tocsr()
 
     @classmethod
     def of(cls, jacobian: Jacobian) -> SplitJacobian:
@@ -236,18 +241,11 @@ class SplitJacobian:
 
     def matvec(self, x: np.ndarray) -> np.ndarray:
         """J x."""
-        if self.camera is None:
-            return self.jacobian.matvec(x)
-        c = self.num_camera_params
-        out = self.camera @ x[:c]
-        out += self.point @ x[c:]
-        return out
+        return self.jacobian.matvec(x) if self._full is None else self._full @ x
 
     def rmatvec(self, y: np.ndarray) -> np.ndarray:
         """J^T y."""
-        if self.camera is None:
-            return self.jacobian.rmatvec(y)
-        return np.concatenate([self.camera.T @ y, self.point.T @ y])
+        return self.jacobian.rmatvec(y) if self._full_t is None else self._full_t @ y
 
 
 def camera_csr(jacobian: BAJacobian) -> sp.csr_matrix:
