@@ -17,6 +17,7 @@ from .client import Client
 from .errors import FaisceauError
 from .job import Job
 from .models import RESULT_FORMATS, format_from_suffix
+from .progress import ProgressLine
 from .table import iteration_header, iteration_row, job_rows, summary_lines
 
 EXIT_OK, EXIT_JOB_FAILED, EXIT_USAGE = 0, 1, 2
@@ -55,10 +56,16 @@ def build_parser() -> argparse.ArgumentParser:
     submit.add_argument("--follow", action="store_true",
                         help="stream the iterations as a table, then print the summary")
     submit.add_argument("--name", help="label of the job in listings (default: the file name)")
+    submit.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                        help="a live line on stderr while uploading and queued (default: "
+                        "when stderr is a terminal)")
     _add_option_flags(submit)
 
     follow = command("follow", "stream an existing job's iterations")
     follow.add_argument("id")
+    follow.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                        help="a live line on stderr while the job is queued (default: when "
+                        "stderr is a terminal)")
     status = command("status", "print a job's record as JSON")
     status.add_argument("id")
     result = command("result", "download a finished job's solution")
@@ -130,20 +137,31 @@ def _parse_value(raw: str) -> Any:
         return raw
 
 
-def follow_job(job: Job, out: TextIO, err: TextIO) -> int:
-    """Print the live iteration table and the summary; exit code from the end status."""
-    print(iteration_header(), file=out, flush=True)
+def follow_job(job: Job, out: TextIO, err: TextIO, line: ProgressLine | None = None) -> int:
+    """Print the live iteration table and the summary; exit code from the end status.
+    While the job waits, `line` (if any) shows its queue position; the table starts
+    with the first iteration."""
     end: dict[str, Any] = {}
+    header = False
     for message in job.stream():
         kind = message.get("type")
+        if kind == "queued" and line is not None:
+            line.update(message)
         if kind == "iteration":
+            if not header:
+                if line is not None:
+                    line.close()
+                print(iteration_header(), file=out, flush=True)
+                header = True
             print(iteration_row(message), file=out, flush=True)
         elif kind == "summary":
             print("", file=out)
-            for line in summary_lines(message):
-                print(line, file=out)
+            for text in summary_lines(message):
+                print(text, file=out)
         elif kind == "end":
             end = message
+    if line is not None:
+        line.close()
     status = end.get("status")
     if status == "succeeded":
         return EXIT_OK
@@ -152,13 +170,29 @@ def follow_job(job: Job, out: TextIO, err: TextIO) -> int:
     return EXIT_JOB_FAILED
 
 
+def _show_progress(args: argparse.Namespace, err: TextIO) -> bool:
+    """`--progress`/`--no-progress`, else whether stderr is a terminal."""
+    if args.progress is not None:
+        return bool(args.progress)
+    isatty = getattr(err, "isatty", None)
+    return bool(isatty and isatty())
+
+
 def _run(args: argparse.Namespace, client: Client, out: TextIO, err: TextIO) -> int:
     if args.command == "submit":
-        job = client.submit(args.file, name=args.name, **parse_options(args))
+        line = ProgressLine(None, err) if _show_progress(args, err) else None
+        job = client.submit(args.file, name=args.name, **parse_options(args),
+                            progress=line.uploading if line is not None else None)
+        if line is not None:
+            line.job_id = job.id
+            line.close()
         print(job.id, file=out, flush=True)
-        return follow_job(job, out, err) if args.follow else EXIT_OK
+        if not args.follow:
+            return EXIT_OK
+        return follow_job(job, out, err, ProgressLine(job.id, err) if line else None)
     if args.command == "follow":
-        return follow_job(client.job(args.id), out, err)
+        line = ProgressLine(args.id, err) if _show_progress(args, err) else None
+        return follow_job(client.job(args.id), out, err, line)
     if args.command == "status":
         print(json.dumps(client.job(args.id).status(), indent=2), file=out)
         return EXIT_OK

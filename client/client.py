@@ -8,6 +8,7 @@ as the typed exceptions of `client.errors`, carrying the server's problem+json.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 from collections.abc import Callable
@@ -25,6 +26,7 @@ from .job import Job
 DEFAULT_URL = "http://127.0.0.1:8000"
 CHUNK_BYTES = 1 << 20
 _MAGIC_SUFFIXES = ((b"BZh", ".txt.bz2"), (b"\x1f\x8b", ".txt.gz"))
+UploadProgress = Callable[[int, "int | None"], None]
 
 
 class Client:
@@ -90,26 +92,28 @@ class Client:
             raise self._unreachable(exc) from exc
 
     def submit(self, source: str | os.PathLike[str] | bytes | BinaryIO | Any,
-               name: str | None = None, **options: Any) -> Job:
+               name: str | None = None, *, progress: UploadProgress | None = None,
+               **options: Any) -> Job:
         """Upload a BAL problem — a path (plain, .bz2, .gz; streamed), bytes, a binary
         file object, or a problem-like object — with SolverOptions keys as keyword
         arguments (validated by the server). `name` labels the job in listings (default:
-        the file's name). Returns the queued `Job`."""
+        the file's name); `progress(sent, total)` is called as the file's bytes are read
+        for sending (`total` None when unknown). Returns the queued `Job`."""
         data = {"options": json.dumps(options, default=json_default)} if options else {}
         if name:
             data["name"] = name
         if isinstance(source, str | os.PathLike):
             path = Path(source)
             with open(path, "rb") as handle:
-                return self._post_job(data, (path.name, handle))
+                return self._post_job(data, (path.name, handle), progress)
         if isinstance(source, bytes | bytearray | memoryview):
             payload = bytes(source)
-            return self._post_job(data, (_upload_name(payload), payload))
+            return self._post_job(data, (_upload_name(payload), payload), progress)
         if hasattr(source, "read"):
-            name = Path(getattr(source, "name", "") or "problem.txt").name
-            return self._post_job(data, (name, source))
+            label = Path(getattr(source, "name", "") or "problem.txt").name
+            return self._post_job(data, (label, source), progress)
         if is_problem_like(source):
-            return self._post_job(data, ("problem.txt", to_bal_bytes(source)))
+            return self._post_job(data, ("problem.txt", to_bal_bytes(source)), progress)
         raise TypeError(
             "submit() takes a path, bytes, a binary file or a problem-like object "
             f"(cameras, points, camera_index, point_index, observations), not "
@@ -131,8 +135,12 @@ class Client:
         """Version, embedded mode, workers and queue lengths."""
         return self.request("GET", "/v1/info").json()
 
-    def _post_job(self, data: dict[str, str], file: tuple[str, Any]) -> Job:
+    def _post_job(self, data: dict[str, str], file: tuple[str, Any],
+                  progress: UploadProgress | None = None) -> Job:
         name, content = file
+        if progress is not None:
+            content = _CountingReader(io.BytesIO(content) if isinstance(content, bytes)
+                                      else content, progress)
         files = {"file": (name, content, "application/octet-stream")}
         body = self.request("POST", "/v1/jobs", data=data or None, files=files).json()
         return Job(self, str(body["id"]), submitted=body)
@@ -142,6 +150,39 @@ class Client:
         return ServerUnavailable(
             f"the request to {self.base_url} {what}: {exc or type(exc).__name__}",
             title="Server Unreachable")
+
+
+class _CountingReader:
+    """A binary file that reports how many of its bytes were read (for a progress line);
+    httpx learns its length from `fileno` or `seek`/`tell`, and rewinds it to send."""
+
+    def __init__(self, handle: Any, progress: UploadProgress) -> None:
+        self.handle, self.progress = handle, progress
+        self.sent = 0
+        try:
+            self.total: int | None = os.fstat(handle.fileno()).st_size
+        except (AttributeError, OSError, io.UnsupportedOperation):
+            self.total = None
+
+    def read(self, size: int = -1) -> bytes:
+        chunk = self.handle.read(size)
+        self.sent += len(chunk)
+        self.progress(self.sent, self.total)
+        return chunk
+
+    def fileno(self) -> int:
+        return self.handle.fileno()
+
+    def tell(self) -> int:
+        return self.handle.tell()
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        position = self.handle.seek(offset, whence)
+        if whence == 0 and offset == 0:
+            self.sent = 0
+        if self.total is None and whence == 2:
+            self.total = position
+        return position
 
 
 def _upload_name(payload: bytes) -> str:

@@ -19,7 +19,8 @@ import numpy as np
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
 
-from worker.store import TERMINAL, decode_event
+from worker.queue import queue_position_async
+from worker.store import TERMINAL, decode_event, decode_record
 
 from .auth import Caller, caller_of
 from .backend import Backend
@@ -103,6 +104,7 @@ class _Streamer:
         self.last_points = -(10**9)
         self.cursor = "0-0"
         self.wanted_at = -POINTS_WANTED_REFRESH_S
+        self.position: int | None = None
 
     async def run(self) -> None:
         aredis = self.backend.aredis
@@ -116,6 +118,8 @@ class _Streamer:
         while True:
             await self._want_points()
             status = await self._status()
+            if status == "queued":
+                await self._send_position()
             entries = await aredis.xread({events_key: self.cursor}, count=1000)
             for _, batch in entries:
                 for entry_id, fields in batch:
@@ -153,6 +157,18 @@ class _Streamer:
     async def _status(self) -> str:
         raw = await self.backend.aredis.hget(self.keys.job(self.job_id), "status")
         return raw.decode() if raw else "failed"
+
+    async def _send_position(self) -> None:
+        """While the job waits: `{"type": "queued", "position": n}` when n changed (0 is
+        the next job to run), checked at each wake-up (at most RECHECK_S apart)."""
+        aredis = self.backend.aredis
+        raw = await aredis.hgetall(self.keys.job(self.job_id))
+        if not raw:
+            return
+        position = await queue_position_async(aredis, self.backend.queue, decode_record(raw))
+        if position is not None and position != self.position:
+            self.position = position
+            await self._send({"type": "queued", "position": position})
 
     async def _send_event(self, event: dict[str, Any]) -> None:
         if event.get("type") == "restart":

@@ -157,7 +157,7 @@ def test_ladybug_problem_object_stream_survives_a_dropped_connection(api):
     dropped = []
 
     def flaky_connect(url, **kwargs):
-        """Close the first connection after three messages, as a network drop would."""
+        """Close the first connection after three iterations, as a network drop would."""
         ws = websocket_connect(url, **kwargs)
         dropped.append(url)
         if len(dropped) > 1:
@@ -165,10 +165,11 @@ def test_ladybug_problem_object_stream_survives_a_dropped_connection(api):
         real_recv, count = ws.recv, [0]
 
         def recv(timeout=None):
-            count[0] += 1
-            if count[0] > 3:
+            if count[0] >= 3:
                 ws.close()
-            return real_recv(timeout=timeout)
+            message = real_recv(timeout=timeout)
+            count[0] += json.loads(message).get("type") == "iteration"
+            return message
 
         ws.recv = recv
         return ws

@@ -5,9 +5,10 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import time
 
 import pytest
-from conftest import DUBROVNIK, LADYBUG, ROOT, fixed_iterations
+from conftest import DUBROVNIK, LADYBUG, ROOT, fixed_iterations, wait_until
 
 import client as faisceau
 
@@ -89,3 +90,30 @@ def test_cli_cancel_delete_restart_and_list(service_url, workers):
         assert deleted.returncode == 0 and deleted.stdout.split() == [gone, "deleted"]
         missing = run_cli(service_url, "status", gone)
         assert missing.returncode == 2 and "no job" in missing.stderr
+
+
+def test_cli_shows_upload_and_queue_position_before_the_table(service_url, workers):
+    with faisceau.Client(service_url) as api:
+        blockers = [api.submit(LADYBUG, **fixed_iterations(100_000)) for _ in range(2)]
+        for blocker in blockers:
+            assert blocker.events(after=0, wait=30), "the blockers should run"
+        follower = subprocess.Popen(
+            [sys.executable, "-m", "client", "--url", service_url, "submit", str(DUBROVNIK),
+             "--follow", "--progress", "--max-iterations", "3"], cwd=ROOT,
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            queued = wait_until(lambda: (lambda page: [
+                j for j in page["jobs"] if j["status"] == "queued"])(api.jobs(limit=5)),
+                30, 0.1, "the CLI's job to be queued")
+            assert queued[0]["queue_position"] == 0
+            time.sleep(2.5)  # the stream sends the position at once, then every 2 s
+        finally:
+            for blocker in blockers:
+                blocker.delete()
+        out, err = follower.communicate(timeout=120)
+    assert follower.returncode == 0, err
+    lines = out.splitlines()
+    assert lines[0] == queued[0]["id"] and lines[1].split()[:2] == ["iter", "cost"]
+    assert "uploading" in err and "(100 %)" in err
+    assert f"job {queued[0]['id']}, queued (next to run)" in err
+    assert err.index("queued (next to run)") > err.index("(100 %)")

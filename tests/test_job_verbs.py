@@ -21,7 +21,9 @@ from conftest import (
     wait_terminal,
     wait_until,
     ws_messages,
+    ws_url,
 )
+from websockets.sync.client import connect
 
 from solver import read_bal
 
@@ -123,11 +125,15 @@ def test_time_limited_job_keeps_its_last_iterate(api, workers, ladybug):
     assert cost <= job["summary"]["initial_cost"]
 
 
-def test_cancel_queued_then_delete_running_and_finished(api, workers):
+def test_cancel_queued_then_delete_running_and_finished(api, workers, service_url):
     blockers = [accepted_id(submit_raw(api, LADYBUG.read_bytes(), **LONG_OPTIONS))
                 for _ in range(2)]
     queued = accepted_id(submit_raw(api, DUBROVNIK.read_bytes(), max_iterations=5))
-    assert api.get(f"/v1/jobs/{queued}").json()["queue_position"] is not None
+    for blocker in blockers:
+        running_with_iterations(api, blocker, 1)
+    assert api.get(f"/v1/jobs/{queued}").json()["queue_position"] == 0
+    with connect(ws_url(service_url, queued), open_timeout=10) as ws:
+        assert json.loads(ws.recv(timeout=10)) == {"type": "queued", "position": 0}
     response = api.post(f"/v1/jobs/{queued}/cancel")
     assert response.status_code == 202 and response.json()["status"] == "cancelled"
     job = api.get(f"/v1/jobs/{queued}").json()
