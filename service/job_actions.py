@@ -28,15 +28,15 @@ MAX_NAME_CHARS = 200
 _BLANKS = re.compile(r"\s+")
 
 
-def job_name(*candidates: str | None) -> str | None:
-    """The first non-empty candidate, cleaned: a file name's directories dropped,
+def job_name(*given: str | None, filename: str | None = None) -> str | None:
+    """The first non-empty name given, else `filename` without its directories, cleaned:
     control characters and runs of blanks made single spaces, at most 200 characters;
-    None when every candidate is empty."""
-    for candidate in candidates:
+    None when all are empty."""
+    base = filename.replace("\\", "/").rsplit("/", 1)[-1] if filename else None
+    for candidate in (*given, base):
         if not candidate:
             continue
-        text = candidate.replace("\\", "/").rsplit("/", 1)[-1]
-        text = "".join(" " if unicodedata.category(c)[0] == "C" else c for c in text)
+        text = "".join(" " if unicodedata.category(c)[0] == "C" else c for c in candidate)
         text = _BLANKS.sub(" ", text).strip()[:MAX_NAME_CHARS].strip()
         if text:
             return text

@@ -53,11 +53,11 @@ async def submit(request: Request, backend: BackendDep, caller: CallerDep) -> JS
             parts: dict[str, str] = {}
             options = parse_options_json(
                 await receive_multipart(request.stream(), content_type, sink, parts))
-            name = job_name(parts.get("name"), query_name, parts.get("filename"))
+            name = job_name(parts.get("name"), query_name, filename=parts.get("filename"))
         elif media in RAW_TYPES:
             options = parse_options(query)
             await receive_raw(request.stream(), sink)
-            name = job_name(query_name, _disposition_filename(request))
+            name = job_name(query_name, filename=_disposition_filename(request))
         else:
             raise Problem(415, f"Content-Type {media or '(none)'!r} is not supported: send "
                           "multipart/form-data with a `file` part, or the file itself as "
