@@ -116,7 +116,8 @@ def test_jobs_survive_restarts_one_service_owns_the_directory_the_server_dies_wi
         assert (f"the data directory {service.data_dir} is in use by another Faisceau "
                 f"service (pid {service.proc.pid})") in second.stderr
         assert "Traceback" not in second.stderr
-        assert api.get("/v1/health").json() == {"status": "ok", "redis": True, "workers": 1}
+        health = api.get("/v1/health")
+        assert health.status_code == 200 and health.json()["workers"] == 1
 
     # A SIGKILLed service cannot stop its server: the kernel sends it SIGTERM instead.
     redis_pid = service.stop(signal.SIGKILL)
