@@ -44,6 +44,7 @@ import scipy.sparse as sp
 from .errors import SolverError
 from .fixed import FixedParameters
 from .jacobian import CAMERA_SIZE, POINT_SIZE, BAJacobian
+from .linear.blas import factorization_blas
 from .linear.schur import BLOCK, SchurStep, SchurStructure
 
 MIN_RECIPROCAL_CONDITION_NUMBER = 1e-14
@@ -181,12 +182,14 @@ def _schur_inverse(jacobian: BAJacobian, free: np.ndarray, n: int, m: int, threa
                       float(np.nan_to_num(v_rcond[bad[0]])))
     blocks = step.schur_blocks()
     free_c = free[:CAMERA_SIZE * n]
-    if n <= MAX_DENSE_CAMERAS:
-        inverse, s_rcond = _dense_inverse_blocks(structure, blocks, free_c)
-        method = "schur-dense"
-    else:
-        inverse, s_rcond = _cholmod_inverse_blocks(structure, blocks, free_c)
-        method = "schur-cholmod"
+    # BLAS threads as the step solvers' factorizations use them (one for small S).
+    with factorization_blas(n)():
+        if n <= MAX_DENSE_CAMERAS:
+            inverse, s_rcond = _dense_inverse_blocks(structure, blocks, free_c)
+            method = "schur-dense"
+        else:
+            inverse, s_rcond = _cholmod_inverse_blocks(structure, blocks, free_c)
+            method = "schur-cholmod"
     if s_rcond < MIN_RECIPROCAL_CONDITION_NUMBER:
         raise _refuse("the reduced camera system S", s_rcond)
     cameras = inverse[structure.diagonal_block].reshape(n, CAMERA_SIZE, CAMERA_SIZE)
@@ -345,7 +348,8 @@ def _pseudo_inverse(jacobian: BAJacobian, free: np.ndarray, n: int, m: int
     rank, rcond = 0, 1.0
     pinv = np.zeros_like(h)
     if len(index):
-        w, q = np.linalg.eigh(h)
+        with factorization_blas(n)():
+            w, q = np.linalg.eigh(h)
         top = w[-1]
         keep = w > MIN_RECIPROCAL_CONDITION_NUMBER * top if top > 0 else np.zeros_like(w, bool)
         rank = int(keep.sum())
