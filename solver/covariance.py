@@ -48,8 +48,9 @@ from .linear.blas import factorization_blas
 from .linear.schur import BLOCK, SchurStep, SchurStructure
 
 MIN_RECIPROCAL_CONDITION_NUMBER = 1e-14
-# S (9n x 9n) is inverted densely up to this many cameras (a 1800 x 1800 eigh).
-MAX_DENSE_CAMERAS = 200
+# S (9n x 9n) is inverted densely up to this many cameras; above, CHOLMOD is faster (200
+# cameras: 3.2 s against 10.8 s for the dense eigh on the 2-core VM).
+MAX_DENSE_CAMERAS = 50
 # The pseudo-inverse forms and decomposes the dense J^T J of the free parameters
 # (5000^2 doubles: 200 MB).
 MAX_PSEUDO_INVERSE_PARAMETERS = 5000
