@@ -101,11 +101,7 @@ def solve(
     """
     start = time.perf_counter()
     options = options or SolverOptions()
-    fixed = FixedParameters.from_options(options, problem.num_cameras, problem.num_points)
-    if fixed is not None and backend_for(options.device, options.cpu_kernels).name == OPENCL:
-        raise SolverError(f"device={options.device!r} cannot hold parameters fixed "
-                          "(fixed_cameras, fixed_points, refine_focal_length=false, "
-                          "refine_extra_params=false): solve with device='cpu'")
+    fixed = fixed_parameters(problem, options)
     if resume_from is not None and [np.size(a) for a in resume_from] != [
             problem.cameras.size, problem.points.size]:
         raise ValueError("resume_from does not match the problem's cameras and points")
@@ -127,17 +123,34 @@ def solve(
         run.run_phase(phase)
     summary = run.summary()
     if options.covariance:
-        summary = _with_covariance(summary, file_problem, file_fixed, options)
+        summary = with_covariance(summary, file_problem, options, file_fixed)
     return summary
 
 
-def _with_covariance(summary: SolveSummary, problem: BALProblem,
-                     fixed: FixedParameters | None, options: SolverOptions) -> SolveSummary:
-    """The summary with the covariance of its solution (`solver.covariance`), computed in
-    float64 on the CPU in the problem's own numbering, and its variance factor."""
+def fixed_parameters(problem: BALProblem, options: SolverOptions) -> FixedParameters | None:
+    """The parameters `options` hold fixed in `problem`, or None; a SolverError for an
+    index out of range or for fixed parameters on an OpenCL device (its Jacobian stays
+    on the device). Callers may run it ahead of `solve`, which runs it too."""
+    fixed = FixedParameters.from_options(options, problem.num_cameras, problem.num_points)
+    if fixed is not None and backend_for(options.device, options.cpu_kernels).name == OPENCL:
+        raise SolverError(f"device={options.device!r} cannot hold parameters fixed "
+                          "(fixed_cameras, fixed_points, refine_focal_length=false, "
+                          "refine_extra_params=false): solve with device='cpu'")
+    return fixed
+
+
+def with_covariance(summary: SolveSummary, problem: BALProblem, options: SolverOptions,
+                    fixed: FixedParameters | None = None) -> SolveSummary:
+    """The summary of a solve of `problem` with the covariance of its solution
+    (`solver.covariance`: float64, on the CPU, in the problem's own numbering; the gauge
+    as `options.covariance_gauge` says) and its variance factor. `solve` calls it when
+    `options.covariance` is true; a caller that wants the solution even when the
+    covariance is refused solves without and calls this after. Raises SolverError."""
     from .covariance import compute_covariance
     from .parallel import resolve_threads
 
+    if fixed is None:
+        fixed = fixed_parameters(problem, options)
     cpu = options.model_copy(update={"precision": "float64", "device": "cpu"})
     evaluator = BundleAdjustmentEvaluator(problem, cpu)
     x = np.concatenate([summary.cameras.ravel(), summary.points.ravel()])
