@@ -140,15 +140,11 @@ def run_row(row: str, problem: dict[str, Any], builds: dict[str, bundle_adjuster
     return run_python_row(row, problem["plain"], args)
 
 
-def warm_jit() -> str:
-    """Fill numba's cache before any timed run (the timed runs are warm starts)."""
-    code = ("from solver.backends.kernel_load import load_kernels\n"
-            "print(load_kernels().seconds)")
-    proc = run_measured([sys.executable, "-c", code], cwd=ROOT, timeout_s=900)
-    try:
-        return f"{float(proc.stdout):.3g} s"
-    except ValueError:
-        return proc.stdout.strip() or proc.stderr.strip()[-200:]
+def build_kernels() -> str:
+    """Build the ahead-of-time kernels before any timed run, as an install does
+    (`python -m solver kernels`; where that fails, it fills numba's cache): what it said."""
+    proc = run_measured([sys.executable, "-m", "solver", "kernels"], cwd=ROOT, timeout_s=900)
+    return (proc.stdout.strip() or proc.stderr.strip()[-200:]).replace("\n", "; ")
 
 
 def rows_for(problem: dict[str, Any], args: argparse.Namespace,
@@ -168,7 +164,7 @@ def run_all(args: argparse.Namespace, builds: list[bundle_adjuster.Build]) -> di
     results: dict[str, Any] = {"argv": args.argv, "when": time.strftime("%Y-%m-%d %H:%M %Z"),
                                "machine": markdown.machine_info(), "rounds": args.rounds,
                                "threads": args.threads, "cpus": len(os.sched_getaffinity(0)),
-                               "jit_warm_up": warm_jit(), "problems": [], "cli": None}
+                               "jit_warm_up": build_kernels(), "problems": [], "cli": None}
     for problem in problem_list(args, folder):
         rows = rows_for(problem, args, builds)
         problem["row_order"] = rows
@@ -229,7 +225,7 @@ def render(results: dict[str, Any], doc: Path, img_dir: Path) -> tuple[str, str 
     cli_rows = whole_process.summarize(results["cli"]["records"]) if results["cli"] else []
     parts = [f"Command: `{command}` (run {results['when']})", "", results["machine"],
              report.builds_text(results["builds"]),
-             f"- numba warm-up before the timed runs (`solver.backends.kernel_load.load_kernels`): "
+             f"- kernels built before the timed runs (`python -m solver kernels`): "
              f"{results['jit_warm_up']}; Faisceau's rows ran with cpu_kernels "
              f"{_kernels_used(results)}",
              f"- threads: Ceres {results.get('threads', '?')} (`--num_threads`), Faisceau "

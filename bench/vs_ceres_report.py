@@ -143,7 +143,7 @@ def targets(problems: list[dict[str, Any]], cli_rows: list[dict[str, Any]]) -> l
                    f"{_verdict(warm['process_wall_s_ratio'], 1.0)}; peak RSS × that build = "
                    f"{_verdict(warm['peak_rss_mb_ratio'], 1.0)}")
     if cold:
-        out.append(f"- CLI cold start (empty JIT cache), whole process: "
+        out.append(f"- CLI cold start (no ahead-of-time build, empty JIT cache), whole process: "
                    f"{_verdict(cold['process_wall_s'], 10, ' s')}")
     return out
 
@@ -162,8 +162,10 @@ def cli_block(command: str, when: str, plain_name: str, iterations: int, rounds:
         "(`bench/whole_process.py`)", "",
         f"Command: `{command}` (run {when}). {plain_name} as plain text, {iterations} "
         f"iterations (`--max-iterations {iterations}` / `--num_iterations={iterations}`), "
-        f"medians of {rounds} interleaved rounds. Warm: numba's cache filled by an untimed "
-        "run; cold: NUMBA_CACHE_DIR an empty folder, every kernel compiles in that process. "
+        f"medians of {rounds} interleaved rounds. Ahead-of-time: the kernel module "
+        "`python -m solver kernels` built (no numba imported); JIT: numba's cache filled by "
+        "an untimed run; cold: no ahead-of-time build and NUMBA_CACHE_DIR an empty folder, "
+        "every kernel compiles in that process. "
         "`bundle_adjuster` stops only on its iteration cap or parameter tolerance "
         "(its function and gradient tolerances are 1e-16); Faisceau stops on "
         "function_tolerance 1e-6, so compare the iteration columns.", "",

@@ -1,10 +1,12 @@
 """What a user feels: the whole process of `python -m solver solve FILE.txt --max-iterations N`
 against `bundle_adjuster --num_iterations=N` on the same plain-text BAL file.
 
-Faisceau runs warm (its numba cache filled by one untimed run beforehand, in a folder of its
-own given as NUMBA_CACHE_DIR) with `--cpu-kernels compiled` and `numpy` as separate rows,
-and cold (compiled, NUMBA_CACHE_DIR a fresh empty folder every round: every kernel compiles
-inside that process). Rounds are interleaved (every command once per round); the tables
+Faisceau runs as installed (`python -m solver kernels` built the ahead-of-time kernel
+module: the process imports it, no numba), warm under numba's JIT (`FAISCEAU_KERNELS=jit`,
+its cache filled by one untimed run beforehand, in a folder of its own given as
+NUMBA_CACHE_DIR), with the numpy kernels, and cold (the JIT on a fresh empty
+NUMBA_CACHE_DIR every round: every kernel compiles inside that process, as where no
+ahead-of-time build exists). Rounds are interleaved (every command once per round); the tables
 show medians (`median_low`: one real run) of wall time, peak RSS and CPU time of the child,
 from `os.wait4`. "solve s" is what each reports as its solve time (ours: the summary's wall
 time; Ceres: `Total` of its summary); the rest of the process is start-up, reading the
@@ -76,25 +78,31 @@ def run_section(plain: Path, builds: list[bundle_adjuster.Build], rounds: int,
                 timeout_s: float = 600.0) -> list[dict[str, Any]]:
     """Every command once per round, `rounds` times; the raw records (with `round`)."""
     kernels = ("compiled", "numpy") if has_cpu_kernels_flag() else (None,)
-    base_env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    base_env = {k: v for k, v in os.environ.items()
+                if k not in ("NUMBA_CACHE_DIR", "FAISCEAU_KERNELS")}
     records: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="faisceau-jit-") as tmp:
-        warm_env = base_env | {"NUMBA_CACHE_DIR": str(Path(tmp) / "warm")}
-        for k in kernels:  # fill the warm cache, untimed
-            run_measured(ours_command(plain, iterations, k), env=warm_env, cwd=ROOT,
-                         timeout_s=timeout_s)
-        commands = [(f"faisceau warm ({k or 'default'} kernels)",
-                     ours_command(plain, iterations, k), "warm") for k in kernels]
+        jit_env = base_env | {"NUMBA_CACHE_DIR": str(Path(tmp) / "warm"),
+                              "FAISCEAU_KERNELS": "jit"}
+        run_measured(ours_command(plain, iterations, kernels[0]), env=jit_env, cwd=ROOT,
+                     timeout_s=timeout_s)   # fill the warm JIT cache, untimed
+        commands = [
+            (f"faisceau ({'ahead-of-time' if kernels[0] else 'default'} kernels)",
+             ours_command(plain, iterations, kernels[0]), "warm", base_env),
+            ("faisceau (JIT kernels, warm numba cache)",
+             ours_command(plain, iterations, kernels[0]), "jit", jit_env)]
+        if kernels[0]:
+            commands.append(("faisceau (numpy kernels)",
+                             ours_command(plain, iterations, "numpy"), "numpy", base_env))
         commands += [(f"bundle_adjuster {b.name}",
-                      bundle_adjuster.command(b, plain, iterations, threads), "ceres")
+                      bundle_adjuster.command(b, plain, iterations, threads), "ceres", base_env)
                      for b in builds]
         cold_kernels = "compiled" if kernels[0] else None
         for r in range(rounds):
-            for name, cmd, kind in commands:
-                env = warm_env if kind == "warm" else base_env
+            for name, cmd, kind, env in commands:
                 records.append(_measure(name, cmd, env, kind, timeout_s) | {"round": r})
             cold_dir = Path(tmp) / f"cold-{r}"
-            cold_env = base_env | {"NUMBA_CACHE_DIR": str(cold_dir)}
+            cold_env = base_env | {"NUMBA_CACHE_DIR": str(cold_dir), "FAISCEAU_KERNELS": "jit"}
             records.append(_measure("faisceau cold (compiled kernels, empty JIT cache)",
                                     ours_command(plain, iterations, cold_kernels), cold_env,
                                     "cold", timeout_s) | {"round": r})
