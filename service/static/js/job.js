@@ -200,6 +200,7 @@ class JobPage {
         this.status = message.status;
         setStatus(message.status);
         if (message.status === "failed") showError(message.error || "The job failed.");
+        if (message.status === "succeeded") this.resultKind = this.resultKind || "final";
         if (message.status === "succeeded" || message.status === "cancelled") this.loadAfter();
         this.enableActions();
         this.poll();
