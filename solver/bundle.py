@@ -14,7 +14,7 @@ from .bal import BALProblem
 from .errors import SolverError
 from .evaluator import BundleAdjustmentEvaluator
 from .fixed import FixedParameters, ObservationMask
-from .linear.factory import make_step_solver
+from .linear.factory import make_step_solver, preload
 from .lm import jacobi_scaling_at, minimize
 from .options import SolverOptions
 from .ordering import PointOrder, locality_order
@@ -77,7 +77,8 @@ def solve(
 
     `callback` receives every IterationReport (returning False cancels the solve);
     `snapshot_callback(iteration, cameras, points)` receives the current solution every
-    `snapshot_every` iterations. Timing starts here, setup (symbolic analysis) included.
+    `snapshot_every` iterations. Timing starts here, setup (symbolic analysis) included,
+    after the step solver's libraries are loaded (`factory.preload`).
     A solve is one LM run per precision phase (`solver.precision.phases`: two for
     float32-then-float64); iterations are numbered consecutively across phases and the
     summary's `phases` records each one. The Jacobi scaling is fixed once, at the
@@ -99,8 +100,9 @@ def solve(
     `options.covariance` the summary carries the covariance of the solution
     (`solver.covariance`).
     """
-    start = time.perf_counter()
     options = options or SolverOptions()
+    preload(options, problem.num_cameras)
+    start = time.perf_counter()
     fixed = fixed_parameters(problem, options)
     if resume_from is not None and [np.size(a) for a in resume_from] != [
             problem.cameras.size, problem.points.size]:
