@@ -18,11 +18,12 @@ blocks of H) or `preconditioners.AugmentedSchurPreconditioner` (H~ = the block L
 with the reduced camera system S replaced by its 9x9 diagonal blocks). With H~ = H the
 preconditioned A has its eigenvalues in [-1, (1-sqrt 5)/2] and [1, (1+sqrt 5)/2].
 
-Stopping: |A z - rhs|_{P^-1} <= eta |J^T r|_{H~^-1} (MINRES' own recurrence estimate
-phibar, monotone), after at least `min_linear_iterations`, within `max_linear_iterations`
-or until the deadline (the iterate reached is returned). With e = [e1; e2] that residual,
-the normal-equations residual is e2 - J^T e1, so in the H~^-1 norm it is at most
-(1 + |H~^-1/2 J^T|) times MINRES' residual: a constant near 2 for these preconditioners.
+Stopping: |A z - rhs|_{P^-1} <= eta FORCING_FACTOR |J^T r|_{H~^-1} (MINRES' own
+recurrence estimate phibar, monotone), after at least `min_linear_iterations`, within
+`max_linear_iterations` or until the deadline (the iterate reached is returned). With
+e = [e1; e2] that residual, the normal-equations residual is e2 - J^T e1, so in the
+H~^-1 norm it is at most (1 + |H~^-1/2 J^T|) times MINRES' residual: a constant near 2
+for these preconditioners.
 
 Vectors live in the Jacobian's dtype (float32 or float64); dot products accumulate in
 float64 (`base.dot64`) and the scalar recurrences are Python floats. A BAJacobian is
@@ -62,6 +63,11 @@ from .preconditioners import AugmentedBlockJacobiPreconditioner, AugmentedSchurP
 # measured in docs/architecture.md ("Step solvers").
 DEFAULT_PRECONDITIONER = "schur"
 PRECONDITIONERS = ("schur", "block_jacobi")
+# MINRES stops at eta * FORCING_FACTOR: its iterates minimize the residual, not the LM
+# model, so at the pcg/lsmr forcing term (eta = 0.1) its steps decrease the model less
+# and the LM stalled early (docs/precision.md, "Conditioning": 6.9e-4 above C* on the
+# far-points problem, against 2.8e-6 with a tenth of eta).
+FORCING_FACTOR = 0.1
 
 Apply = Callable[[np.ndarray], np.ndarray]
 
@@ -202,7 +208,7 @@ class MinresSolver:
         rhs[m:] = split.rmatvec(np.asarray(residual, dtype=dtype))
         t1 = time.perf_counter()
         with single_threaded_blas():
-            result = minres(operator, precondition, rhs, per_solve.eta,
+            result = minres(operator, precondition, rhs, per_solve.eta * FORCING_FACTOR,
                             self.options.min_linear_iterations, self.max_iterations,
                             per_solve.deadline)
         timings = {"build_s": t1 - t0, "minres": time.perf_counter() - t1}
