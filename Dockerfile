@@ -40,9 +40,15 @@ RUN apt-get update \
     && rm -rf /var/lib/apt/lists/*
 RUN --mount=type=bind,from=builder,source=/wheels,target=/wheels \
     pip install --no-index --find-links=/wheels "faisceau[server${EXTRAS:+,$EXTRAS}]"
-# The CPU kernels compiled into the image: containers start without compiling (numba
-# recompiles by itself where the host's CPU differs from the build's).
-RUN python -m solver kernels && chmod -R a+rwX /opt/faisceau/numba-cache
+# The CPU kernels compiled into the image, ahead of time for this CPU (with a C compiler
+# removed again) and into numba's cache for others: containers start without compiling
+# (where the host's CPU differs from the build's, numba recompiles by itself).
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends gcc libc6-dev \
+    && FAISCEAU_KERNELS=jit python -m solver kernels \
+    && apt-get purge -y gcc libc6-dev && apt-get autoremove -y \
+    && rm -rf /var/lib/apt/lists/* \
+    && chmod -R a+rwX /opt/faisceau/numba-cache
 RUN groupadd --gid 10001 faisceau \
     && useradd --create-home --uid 10001 --gid 10001 --shell /usr/sbin/nologin faisceau
 USER 10001:10001

@@ -188,7 +188,8 @@ def _info(args: argparse.Namespace) -> int:
 
 
 def _kernels(args: argparse.Namespace) -> int:
-    """Build the ahead-of-time kernel module; where that fails, fill numba's disk cache."""
+    """Build the ahead-of-time kernel module; where that fails, or with FAISCEAU_KERNELS=jit,
+    also fill numba's disk cache."""
     if not numba_available():
         print("numba is not installed: the CPU runs the numpy kernels (pip install numba)")
         return 0
@@ -197,7 +198,7 @@ def _kernels(args: argparse.Namespace) -> int:
     built = build()
     print(built.describe())
     aot_manifest.cache_clear()
-    if built.error:
+    if aot_manifest() is None:    # not built, or FAISCEAU_KERNELS=jit: fill numba's cache
         load = load_kernels()
         print(load.describe() if load else "no compiled kernels can run here")
     return 0
