@@ -68,6 +68,11 @@ class MinimizerResult:
     final_gradient_max_norm: float
     # The Jacobi column scaling the run used (None without jacobi_scaling).
     scale: np.ndarray | None = None
+    # Calls into the evaluator (cost only; cost, residual and Jacobian) and step solves,
+    # counted where their times are measured.
+    num_residual_evaluations: int = 0
+    num_jacobian_evaluations: int = 0
+    num_linear_solves: int = 0
 
 
 @dataclass
@@ -187,6 +192,7 @@ class _Minimizer:
         self.successful = 0
         self.invalid_streak = 0
         self.totals = {"residual": 0.0, "jacobian": 0.0, "linear": 0.0}
+        self.counts = {"residual": 0, "jacobian": 0, "linear": 0}
         self.initial_gradient_max_norm = math.nan
         self.steps: _StepEvaluator | None = None  # made at the first linearization
         # The lowest-cost accepted point: the result (as Ceres' parameters), which only
@@ -198,6 +204,7 @@ class _Minimizer:
     def linearize(self, x: np.ndarray) -> _Linearization:
         """Evaluate, compute the unscaled gradient, scale the Jacobian (scale fixed once)."""
         t = time.perf_counter()
+        self.counts["jacobian"] += 1
         cost, residual, jacobian = self.evaluator.linearize(x)
         gradient = jacobian.rmatvec(residual)
         col_sq = jacobian.column_norms_sq()
@@ -215,6 +222,7 @@ class _Minimizer:
     def cost(self, x: np.ndarray) -> float:
         """Candidate cost; a failed or non-finite evaluation counts as +inf."""
         t = time.perf_counter()
+        self.counts["residual"] += 1
         try:
             with np.errstate(all="ignore"):
                 value = float(self.evaluator.cost(x))
@@ -230,6 +238,7 @@ class _Minimizer:
         """
         t = time.perf_counter()
         diagonal = np.sqrt(lin.lm_diagonal_sq / self.strategy.radius)
+        self.counts["linear"] += 1
         try:
             result = self.step_solver.solve(lin.jacobian, lin.residual, PerSolveOptions(
                 diagonal, self.options.eta, self.deadline))
@@ -432,7 +441,10 @@ class _Minimizer:
             residual_time_s=self.totals["residual"], jacobian_time_s=self.totals["jacobian"],
             linear_solver_time_s=self.totals["linear"],
             initial_gradient_max_norm=self.initial_gradient_max_norm,
-            final_gradient_max_norm=gmax, scale=self.scale)
+            final_gradient_max_norm=gmax, scale=self.scale,
+            num_residual_evaluations=self.counts["residual"],
+            num_jacobian_evaluations=self.counts["jacobian"],
+            num_linear_solves=self.counts["linear"])
 
 
 def jacobi_scaling_at(evaluator: Evaluator, x: np.ndarray) -> np.ndarray:
