@@ -19,7 +19,7 @@ from .lm import jacobi_scaling_at, minimize
 from .options import SolverOptions
 from .ordering import PointOrder, locality_order
 from .precision import Phase, jacobian_block_dtype, phases
-from .report import CONVERGED_STATUSES, IterationReport, SolveSummary
+from .report import CONVERGED_STATUSES, IterationReport, SolveSummary, setup_items
 
 IterationCallback = Callable[[IterationReport], bool | None]
 SnapshotCallback = Callable[[int, np.ndarray, np.ndarray], None]
@@ -161,6 +161,7 @@ def with_covariance(summary: SolveSummary, problem: BALProblem, options: SolverO
     return summary.model_copy(update={
         "covariance": covariance, "variance_factor": covariance.variance_factor,
         "covariance_info": covariance.record(),
+        "postprocessor_time_s": (summary.postprocessor_time_s or 0.0) + covariance.wall_time_s,
         "wall_time_s": summary.wall_time_s + covariance.wall_time_s})
 
 
@@ -200,6 +201,9 @@ class _PhasedRun:
         self.snapshot_callback = snapshot_callback
         self.start = start
         self.preprocessing = 0.0
+        # Seconds in `minimize` over the phases, and when the last one returned.
+        self.minimizer_time = 0.0
+        self.minimized_at = start
         self.x: np.ndarray | None = None
         self.results: list = []
         self.records: list[dict[str, Any]] = []
@@ -251,8 +255,8 @@ class _PhasedRun:
             if self.scale is None and options.jacobi_scaling:
                 self.scale = self.start_scaling(phase, evaluator)
             x0 = np.concatenate([np.ravel(a) for a in self.resume_from]).astype(evaluator.dtype)
-        if not self.results:
-            self.preprocessing = time.perf_counter() - self.start
+        minimize_start = time.perf_counter()
+        self.preprocessing += minimize_start - (t0 if self.results else self.start)
 
         def on_iteration(report: IterationReport) -> bool | None:
             if offset and report.iteration == 0:
@@ -268,6 +272,8 @@ class _PhasedRun:
 
         result = minimize(tracked, x0, step_solver, options, on_iteration,
                           start_time=self.start, scale=self.scale)
+        self.minimized_at = time.perf_counter()
+        self.minimizer_time += self.minimized_at - minimize_start
         self.x, self.evaluator, self.step_solver = result.x, evaluator, step_solver
         self.scale = result.scale
         self.results.append(result)
@@ -304,15 +310,19 @@ class _PhasedRun:
         cameras, points = self.unpack(evaluator, last.x)
         stats = evaluator.statistics(last.x)
         problem = self.problem
+        iterations, successful = self.iterations, sum(
+            r.successful_iterations for r in self.results)
+        now = time.perf_counter()
         return SolveSummary(
             status=last.status,
             message=last.message,
             converged=last.status in CONVERGED_STATUSES,
             initial_cost=initial_cost,
             final_cost=last.final_cost,
-            iterations=self.iterations,
-            successful_iterations=sum(r.successful_iterations for r in self.results),
-            wall_time_s=time.perf_counter() - self.start,
+            iterations=iterations,
+            successful_iterations=successful,
+            unsuccessful_iterations=iterations - successful,
+            wall_time_s=now - self.start,
             rms_reprojection_error_px=stats["rms_reprojection_error_px"],
             chi2=stats["chi2"],
             degrees_of_freedom=stats["degrees_of_freedom"] + (
@@ -328,6 +338,14 @@ class _PhasedRun:
             num_points=problem.num_points,
             num_observations=problem.num_observations,
             phases=self.records,
+            num_residual_evaluations=sum(r.num_residual_evaluations for r in self.results),
+            num_jacobian_evaluations=sum(r.num_jacobian_evaluations for r in self.results),
+            num_linear_solves=sum(r.num_linear_solves for r in self.results),
+            minimizer_time_s=self.minimizer_time,
+            postprocessor_time_s=now - self.minimized_at,
+            **setup_items(self.options, problem.num_cameras, problem.num_points,
+                          problem.num_observations, self.step_solver.name,
+                          0 if self.fixed is None else self.fixed.num_fixed),
             cameras=cameras,
             points=points,
         )
