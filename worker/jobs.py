@@ -25,6 +25,7 @@ from redis import Redis
 from redis.exceptions import ConnectionError as RedisConnectionError
 from redis.exceptions import TimeoutError as RedisTimeoutError
 
+from .job_io import covariance_after_solve, read_job_problem, save_covariance
 from .settings import Settings, get_settings
 from .store import Checkpoint, JobStore, StaleAttempt
 
@@ -107,12 +108,12 @@ class JobRun:
         return status
 
     def _solve(self) -> tuple[str, dict[str, Any]]:
-        from solver import SolverOptions, read_bal, solve
+        from solver import SolverOptions, solve
 
         record = self.store.get_job(self.job_id) or {}
         options = SolverOptions(**(record.get("options") or {}))
-        problem = read_bal(self.store.iter_input(self.job_id),
-                           max_decompressed_bytes=self.settings.max_decompressed_bytes)
+        problem = read_job_problem(self.store, self.job_id,
+                                   self.settings.max_decompressed_bytes)[0]
         options, resume_from, resume_precision = self._resume(problem, options)
         options = within_budget(options, self.settings.job_timeout_s - self._elapsed())
         options = within_thread_cap(options, self.settings.max_threads_per_job)
@@ -121,10 +122,21 @@ class JobRun:
         # Every iteration's solution reaches `_on_snapshot`, which applies snapshot_every
         # on the job's iteration numbers (a resumed run's do not start at 0).
         wanted = self.settings.snapshot_every > 0 or self.settings.checkpoint_s > 0
-        summary = solve(problem, options, self._on_iteration, snapshot_every=int(wanted),
+        # The covariance comes after the solve, so that a refused one keeps the solution.
+        summary = solve(problem, options.model_copy(update={"covariance": False}),
+                        self._on_iteration, snapshot_every=int(wanted),
                         snapshot_callback=self._on_snapshot, resume_from=resume_from,
                         resume_precision=resume_precision)
+        covariance_error = None
+        if options.covariance and summary.status != "failure":
+            summary, npz, covariance_error = covariance_after_solve(
+                summary, problem, options, result_kind(summary.status) == "partial")
+            if npz is not None:
+                self.store.owned_write(self.job_id, self.attempt, lambda pipe: save_covariance(
+                    self.store, self.job_id, npz, pipe))
         fields: dict[str, Any] = {"summary": summary.record()}
+        if covariance_error:
+            fields["summary"]["covariance_error"] = covariance_error
         if self.offset:
             fields["summary"].update(resumed_from_iteration=self.offset,
                                      iterations=self.offset + summary.iterations,
@@ -258,9 +270,12 @@ def within_thread_cap(options: Any, cap: int) -> Any:
 def _describe(exc: BaseException) -> str:
     """A sentence for the job's `error` field."""
     from solver import BALFormatError, SolverError
+    from solver.colmap import ColmapFormatError
 
     if isinstance(exc, BALFormatError):
         return f"invalid BAL file: {exc}"
+    if isinstance(exc, ColmapFormatError):
+        return f"invalid COLMAP model: {exc}"
     if isinstance(exc, SolverError):
         return f"the solver failed: {exc}"
     if exc.__class__.__name__ == "JobTimeoutException":
