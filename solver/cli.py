@@ -169,6 +169,8 @@ def _solve(args: argparse.Namespace) -> int:
     if args.report == "jsonl":
         print(json.dumps(summary.record()), flush=True)
     else:
+        if args.report == "table":
+            print(f"\n{summary.full_report()}\n")
         print(summary_text(summary))
     if args.out:
         write_solution(problem, summary, Path(args.out), args.out_format, mapping)
@@ -235,7 +237,11 @@ def build_parser() -> argparse.ArgumentParser:
     p_solve.add_argument("--out-format", choices=OUT_FORMATS, default=None,
                          help="format of --out (default: from its suffix; a COLMAP input "
                          "without one is written back as a model in its own format)")
-    p_solve.add_argument("--report", choices=["table", "jsonl"], default="table")
+    p_solve.add_argument(
+        "--report", choices=["table", "brief", "jsonl"], default="table",
+        help="table: the iteration table, the full report (the items of Ceres' "
+        "FullReport) and a short summary; brief: the table and the short summary; jsonl: "
+        "the iteration and summary records, one per line")
     p_solve.add_argument(
         "--covariance", dest="covariance_file", metavar="FILE.npz",
         help="compute the covariance of the solution (options.covariance) and write it: "
