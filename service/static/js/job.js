@@ -6,6 +6,7 @@
 import { apiFetch, apiJson, askForKey, streamUrl } from "./api.js";
 import { formatNumber } from "./format.js";
 import { ConvergencePlot } from "./plot.js";
+import { renderReport } from "./report.js";
 import { PointView } from "./viewer.js";
 
 const TERMINAL = new Set(["succeeded", "failed", "cancelled"]);
@@ -57,12 +58,14 @@ class JobPage {
     this.ended = false;
     this.stopped = false;
     this.socket = null;
+    this.options = null;
   }
 
   async start() {
     $("job-id").textContent = this.id;
     $("iterations-body").replaceChildren();
     $("job-summary").textContent = "";
+    this.showReport(null);
     $("job-progress").textContent = "";
     $("job-problem").textContent = "";
     showError("");
@@ -102,9 +105,15 @@ class JobPage {
     }
     this.resultKind = job.result_kind || null;
     if (job.summary) $("job-summary").textContent = summaryText(job.summary) + partialText(job);
+    this.options = job.options || this.options;
+    if (job.summary) this.showReport(job.summary);
     if (job.status === "failed") showError(job.error || "The job failed.");
     if (TERMINAL.has(job.status)) clearInterval(this.timer);
     this.enableActions();
+  }
+
+  showReport(summary) {
+    $("job-report-card").hidden = !renderReport($("job-report"), summary, this.options);
   }
 
   enableActions() {
@@ -194,6 +203,7 @@ class JobPage {
         break;
       case "summary":
         $("job-summary").textContent = summaryText(message);
+        this.showReport(message);
         break;
       case "end":
         this.ended = true;
