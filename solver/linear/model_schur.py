@@ -1,0 +1,109 @@
+"""`ModelSchurSolver`: LM steps for problems whose cameras share intrinsics (`ModelJacobian`).
+
+The parameters are [camera side | points]: the camera side is every image's pose (6) and
+every camera's intrinsics (k each), and an intrinsics block couples all the images of its
+camera. The points are eliminated with batched 3x3 inverses; the reduced system over the
+camera side,
+
+    S = U + Dc^2 - W V^-1 W^T,   U = A^T A,  W = A^T B,  V = B^T B + Dp^2 (3x3 blocks),
+
+(A, B the Jacobian's camera-side and point columns) is formed with scipy.sparse products
+and factored by dense Cholesky (LAPACK) when it is small, by CHOLMOD (supernodal, lower
+half) otherwise. The points follow by back-substitution, dp = -V^-1 (B^T r + W^T dc).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse as sp
+
+from ..errors import SolverError
+from ..options import SolverOptions
+from .base import PerSolveOptions, StepSolverOptions, StepSummary, failed
+
+# linear_solver="auto": dense Cholesky of S up to this many camera-side parameters.
+AUTO_DENSE_MAX_PARAMETERS = 1500
+NAMES = ("auto", "dense_schur", "cholmod")
+
+
+class ModelSchurSolver:
+    """Exact LM steps through the reduced [poses | shared intrinsics] system."""
+
+    def __init__(self, num_camera_parameters: int, point_index: np.ndarray, num_points: int,
+                 options: StepSolverOptions | SolverOptions | None = None) -> None:
+        options = StepSolverOptions.of(options)
+        if options.linear_solver not in NAMES:
+            raise SolverError(
+                f"linear_solver={options.linear_solver!r} does not run camera models with "
+                f"shared intrinsics: use {', '.join(map(repr, NAMES))}")
+        self.dense = (options.linear_solver == "dense_schur" or (
+            options.linear_solver == "auto"
+            and num_camera_parameters <= AUTO_DENSE_MAX_PARAMETERS))
+        self.name = "dense_schur" if self.dense else "cholmod"
+        self.ordering = options.ordering
+        self.nc = int(num_camera_parameters)
+        self.num_points = int(num_points)
+        nobs = len(point_index)
+        # Sums per-observation rows by point (m x nobs).
+        self._by_point = sp.csr_matrix(
+            (np.ones(nobs), (np.asarray(point_index), np.arange(nobs))),
+            shape=(self.num_points, nobs))
+        if not self.dense:
+            import sksparse.cholmod  # noqa: F401 - fail here, not in the first step
+
+    def solve(self, jacobian, residual: np.ndarray,
+              per_solve: PerSolveOptions) -> StepSummary:
+        """Solve (J^T J + D^2) d = -J^T residual (exact: eta and the deadline unused)."""
+        t0 = time.perf_counter()
+        a, b = jacobian.camera_side, jacobian.points
+        nc, m = self.nc, self.num_points
+        n = nc + 3 * m
+        d2 = np.asarray(per_solve.D, dtype=np.float64) ** 2
+        blocks = jacobian.point_blocks                       # nobs x 2 x 3
+        v = (self._by_point @ np.einsum("kri,krj->kij", blocks, blocks).reshape(-1, 9)
+             ).reshape(m, 3, 3)
+        v[:, [0, 1, 2], [0, 1, 2]] += d2[nc:].reshape(m, 3)
+        try:
+            v_inv = np.linalg.inv(v)
+            np.linalg.cholesky(v)
+        except np.linalg.LinAlgError:
+            return failed(np.zeros(n), "a point block of J^T J + D^2 is not positive definite")
+        v_inv_sp = sp.bsr_matrix((v_inv, np.arange(m), np.arange(m + 1)), shape=(3 * m, 3 * m))
+        w = (a.T @ b).tocsr()
+        g_c, g_p = a.T @ residual, b.T @ residual
+        wv = (w @ v_inv_sp).tocsr()
+        s = (a.T @ a).tocsr() - wv @ w.T + sp.diags(d2[:nc])
+        rhs = -(g_c - wv @ g_p)
+        t1 = time.perf_counter()
+        dc = self._solve_reduced(s, rhs)
+        if isinstance(dc, str):
+            return failed(np.zeros(n), dc)
+        t2 = time.perf_counter()
+        y = (g_p + w.T @ dc).reshape(m, 3)
+        dp = -np.einsum("kij,kj->ki", v_inv, y).ravel()
+        step = np.concatenate([dc, dp])
+        if not np.all(np.isfinite(step)):
+            return failed(np.zeros(n), "the reduced system gave a non-finite step")
+        return StepSummary(step, iterations=1, timings={
+            "eliminate": t1 - t0, "factorize_solve": t2 - t1,
+            "back_substitute": time.perf_counter() - t2})
+
+    def _solve_reduced(self, s: sp.csr_matrix, rhs: np.ndarray) -> np.ndarray | str:
+        """S dc = rhs, or a message saying why S could not be factored."""
+        if self.dense:
+            try:
+                factor = scipy.linalg.cho_factor(s.toarray(), lower=True, check_finite=False)
+            except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
+                return "the reduced camera system is not positive definite"
+            return scipy.linalg.cho_solve(factor, rhs, check_finite=False)
+        from sksparse.cholmod import CholmodError, cholesky
+
+        try:
+            factor = cholesky(sp.tril(s).tocsc(), mode="supernodal",
+                              ordering_method=self.ordering)
+        except CholmodError as exc:
+            return f"CHOLMOD factorization of the reduced camera system failed: {exc}"
+        return factor(rhs)
