@@ -10,10 +10,11 @@ import os
 from pathlib import Path
 from typing import Annotated, Any
 
-from pydantic import Field, field_validator
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from .apikeys import parse_keys
+from .webhooks import parse_host_patterns
 
 MIB = 1024 * 1024
 
@@ -75,6 +76,15 @@ class Settings(BaseSettings):
         0, ge=0, description="Cap on each job's `num_threads` on this worker (0: the job's "
         "own value, whose default uses every CPU the worker may run on): set it when several "
         "workers share a host's cores.")
+    webhook_hosts: Annotated[tuple[str, ...], NoDecode] = Field(
+        (), description="Comma-separated `host[:port]` patterns a job's `webhook` URL may "
+        "name (`hooks.example.com`, `*.example.com`, `127.0.0.1:9000`, `*` for any public "
+        "host; without a port, any port). Empty: webhooks are refused. A host that resolves "
+        "to a private or loopback address is allowed only when listed by its own name or "
+        "address, never by a wildcard.")
+    webhook_secret: SecretStr | None = Field(
+        None, description="Key of the HMAC-SHA256 signature of every webhook delivery "
+        "(`X-Faisceau-Signature`, docs/api.md); webhooks are refused while it is unset.")
     worker_name: str | None = Field(None, description="Name the worker advertises.")
     log_level: str = Field("info", description="Log level of the service and workers.")
 
@@ -82,6 +92,16 @@ class Settings(BaseSettings):
     @classmethod
     def _hash_api_keys(cls, value: Any) -> tuple[str, ...]:
         return parse_keys(value)
+
+    @field_validator("webhook_hosts", mode="before")
+    @classmethod
+    def _parse_webhook_hosts(cls, value: Any) -> tuple[str, ...]:
+        return parse_host_patterns(value)
+
+    @field_validator("webhook_secret", mode="before")
+    @classmethod
+    def _blank_secret_is_unset(cls, value: Any) -> Any:
+        return None if isinstance(value, str) and not value.strip() else value
 
     @field_validator("data_dir", mode="before")
     @classmethod
