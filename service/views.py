@@ -1,4 +1,6 @@
-"""The API's JSON for a job, built from the stored record (see docs/api.md)."""
+"""The API's JSON for a job, built from the stored record (see docs/api.md). Its shape is
+the wire contract's `client.wire.JobView`: the routes name it as their response model,
+and its fields are the keys written here (a test holds the two equal)."""
 
 from __future__ import annotations
 
@@ -6,6 +8,7 @@ import time
 from typing import Any
 
 from worker.store import parse_time
+from worker.webhooks import webhook_view
 
 from .encoding import json_safe
 
@@ -49,6 +52,8 @@ def job_view(record: dict[str, Any], queue_position: int | None, *,
         "error": json_safe(record.get("error")),
         "attempts": record.get("attempts", 0),
         "restarted_from": record.get("restarted_from"),
+        "webhook": webhook_view(record),
+        "resumed_from_iteration": summary.get("resumed_from_iteration"),
         "links": links(record["id"]),
     }
 
