@@ -123,7 +123,8 @@ async def receive_raw(chunks: AsyncIterator[bytes], sink: UploadSink) -> None:
 async def receive_multipart(chunks: AsyncIterator[bytes], content_type: str,
                             sink: UploadSink, fields: dict[str, str] | None = None) -> str:
     """Store the `file` part of a multipart body; returns the `options` part's text.
-    `fields`, when given, receives the `file` part's `filename` and the `name` part."""
+    `fields`, when given, receives the `file` part's `filename` and the `name` and
+    `webhook` parts."""
     _, params = parse_options_header(content_type)
     boundary = params.get(b"boundary")
     if not boundary:
@@ -155,6 +156,7 @@ async def receive_multipart(chunks: AsyncIterator[bytes], content_type: str,
     if fields is not None:
         fields["filename"] = parts.filename
         fields["name"] = parts.label.decode("utf-8", errors="replace")
+        fields["webhook"] = parts.webhook.decode("utf-8", errors="replace")
     return parts.options.decode("utf-8", errors="replace")
 
 
@@ -197,6 +199,7 @@ class _Parts:
         self.file_parts = 0
         self.filename = ""
         self.label = bytearray()
+        self.webhook = bytearray()
 
     def callbacks(self) -> dict[str, Any]:
         return {"on_part_begin": self._begin, "on_header_field": self._field,
@@ -238,6 +241,8 @@ class _Parts:
             self.options += data[start:end]
         elif self.name == "name" and len(self.label) < MAX_OPTIONS_BYTES:
             self.label += data[start:end]
+        elif self.name == "webhook" and len(self.webhook) < MAX_OPTIONS_BYTES:
+            self.webhook += data[start:end]
 
 
 @contextmanager
