@@ -5,7 +5,10 @@ which stores no values: the header and the problem size at once, then the whole 
 layout (fields per line, integer indices, nothing past the declared end, text no longer
 than the header allows) and, for the first `validate_max_bytes` of text, its numbers. A
 bad body is refused at the chunk that shows it: nothing more is decompressed, parsed or
-stored, and the rest of the request is drained (bounded) so the client reads the answer."""
+stored, and the rest of the request is drained (bounded) so the client reads the answer.
+
+An upload that starts with the zip magic bytes is a COLMAP model: `zip_ingest` spools it
+to a temporary file (under the same upload cap) and checks it once it is complete."""
 
 from __future__ import annotations
 
@@ -19,10 +22,12 @@ from starlette.concurrency import run_in_threadpool
 
 from solver import BALFormatError
 from solver.bal import BALReader, Decompressor
+from worker.job_io import ZIP_MAGIC, is_zip
 from worker.settings import Settings
 
 from .problems import Problem
 from .quotas import check_problem_size
+from .zip_ingest import ZipUploadCheck
 
 MAX_OPTIONS_BYTES = 64 * 1024
 DRAIN_LIMIT_BYTES = 64 * 1024 * 1024
@@ -30,21 +35,44 @@ DRAIN_LIMIT_BYTES = 64 * 1024 * 1024
 
 class UploadCheck:
     """The BAL check of an upload as it arrives, one stored chunk at a time (CPU work: call
-    it from a worker thread). Raises the 400/413 problem of the first defect."""
+    it from a worker thread), or, for a .zip, the COLMAP check of `zip_ingest` once it is
+    complete. Raises the 400/413 problem of the first defect."""
 
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
         self.decompressor = Decompressor(settings.max_decompressed_bytes)
         self.reader = BALReader(keep=False)
         self.sized = False
+        # The first bytes, until there are enough to tell a .zip; then the zip's check.
+        self.head: bytes | None = b""
+        self.zip: ZipUploadCheck | None = None
 
     def feed(self, data: bytes) -> None:
+        if self.head is not None:
+            self.head += data
+            if len(self.head) < len(ZIP_MAGIC):
+                return
+            data = self._told()
+        if self.zip is not None:
+            self.zip.feed(data)
+            return
         with _as_problem(self.settings.max_decompressed_bytes):
             for piece in self.decompressor.feed(data):
                 self._read(piece)
 
-    def finish(self) -> dict[str, int]:
+    def _told(self) -> bytes:
+        """The first bytes, once they tell a .zip from a BAL file (or the upload ended)."""
+        data, self.head = self.head or b"", None
+        if is_zip(data):
+            self.zip = ZipUploadCheck(self.settings)
+        return data
+
+    def finish(self) -> dict[str, Any]:
         """The end of the upload: the last checks; returns the problem's size."""
+        if self.head is not None:
+            self.feed(self._told())
+        if self.zip is not None:
+            return self.zip.finish()
         with _as_problem(self.settings.max_decompressed_bytes):
             for piece in self.decompressor.close():
                 self._read(piece)

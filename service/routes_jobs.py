@@ -28,7 +28,8 @@ from .views import job_view, links
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
 RAW_TYPES = {"application/octet-stream", "application/x-bzip2", "application/x-bzip",
-             "application/gzip", "application/x-gzip", "text/plain"}
+             "application/gzip", "application/x-gzip", "text/plain", "application/zip",
+             "application/x-zip-compressed"}
 MAX_WAIT_S = 30.0
 
 
@@ -156,7 +157,9 @@ async def _events_after(request: Request, backend: Backend, record: dict[str, An
 
 @router.get("/{job_id}/result", summary="The solution of a finished job",
             responses={200: {"content": {"application/json": {}, "text/plain": {},
-                                         "application/x-ply": {}, "application/x-npz": {}}}})
+                                         "application/x-ply": {}, "application/x-npz": {},
+                                         "application/zip": {},
+                                         "application/octet-stream": {}}}})
 def get_result(job_id: str, store: StoreDep, caller: CallerDep,
                format: ResultFormat = "json") -> Response:
     """A succeeded job's solution, or the last accepted iterate of a solve that was

@@ -42,15 +42,16 @@ def scene(job_id: str, backend: BackendDep, caller: CallerDep,
     """`initial`: the uploaded problem; `result`: the solution of a succeeded job, or the
     partial one of a cancelled solve. Points
     are decimated to every `stride`-th one so at most `max_points` are sent."""
-    from solver import BALFormatError, read_bal
+    from solver import BALFormatError
+    from solver.colmap import ColmapFormatError
+    from worker.job_io import read_job_problem
 
     store = backend.store
     record = require_job(store, job_id, caller)
     try:
-        problem = read_bal(store.input_bytes(job_id),
-                           max_decompressed_bytes=backend.settings.max_decompressed_bytes)
-    except BALFormatError as exc:
-        raise Problem(409, f"Job {job_id}'s input cannot be shown: invalid BAL file: {exc}",
+        problem = read_job_problem(store, job_id, backend.settings.max_decompressed_bytes)[0]
+    except (BALFormatError, ColmapFormatError) as exc:
+        raise Problem(409, f"Job {job_id}'s input cannot be shown: invalid input: {exc}",
                       slug="no-scene", title="No scene") from None
     if source == "result":
         solution = store.load_result(job_id) if record.get("result_kind") else None
