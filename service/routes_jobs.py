@@ -13,7 +13,7 @@ from fastapi.responses import JSONResponse
 from worker.queue import enqueue, queue_position, queue_position_async
 from worker.store import TERMINAL, current_attempt_events, decode_event
 
-from . import quotas
+from . import quotas, webhooks
 from .auth import CallerDep
 from .backend import Backend
 from .deps import BackendDep, StoreDep, require_job, require_job_async
@@ -44,6 +44,7 @@ async def submit(request: Request, backend: BackendDep, caller: CallerDep) -> JS
     store, settings = backend.store, backend.settings
     query = dict(request.query_params)
     query_name = query.pop("name", None)
+    query_webhook = query.pop("webhook", None)
     job_id = store.new_id()
     await run_in_threadpool(quotas.admit, store, settings, caller.owner, job_id)
     sink = UploadSink(backend.aredis, store.keys.input(job_id), settings, UploadCheck(settings))
@@ -55,15 +56,18 @@ async def submit(request: Request, backend: BackendDep, caller: CallerDep) -> JS
             options = parse_options_json(
                 await receive_multipart(request.stream(), content_type, sink, parts))
             name = job_name(parts.get("name"), query_name, filename=parts.get("filename"))
+            webhook = parts.get("webhook") or query_webhook
         elif media in RAW_TYPES:
             options = parse_options(query)
             await receive_raw(request.stream(), sink)
             name = job_name(query_name, filename=_disposition_filename(request))
+            webhook = query_webhook
         else:
             raise Problem(415, f"Content-Type {media or '(none)'!r} is not supported: send "
                           "multipart/form-data with a `file` part, or the file itself as "
                           "application/octet-stream.", slug="unsupported-media-type")
         await run_in_threadpool(require_device, store, options.device)
+        webhook = await run_in_threadpool(webhooks.require_webhook, settings, webhook)
         if sink.total == 0:
             raise Problem(400, "The uploaded file is empty.", slug="empty-file",
                           title="Empty file")
@@ -78,6 +82,8 @@ async def submit(request: Request, backend: BackendDep, caller: CallerDep) -> JS
     def accept() -> dict[str, Any]:
         store.create_job(job_id, problem, options_record, sink.total, owner=caller.owner,
                          name=name)
+        if webhook:
+            webhooks.register(store, job_id, webhook)
         enqueue(backend.queue, store, job_id, settings)
         body = {"id": job_id, "name": name, "status": "queued", "links": links(job_id)}
         return {**body, "notices": notices} if notices else body
@@ -204,15 +210,22 @@ async def restart(job_id: str, request: Request, backend: BackendDep,
                   caller: CallerDep) -> JSONResponse:
     """A new job on the same input. New options, if any, as a JSON object body (the
     multipart `options` field's rules) or as query parameters; they replace the old
-    job's values of the options they name. `?name=` renames it."""
+    job's values of the options they name. `?name=` renames it; `?webhook=` gives it a
+    webhook (the old job's is not carried over)."""
     record = await require_job_async(backend, job_id, caller)
     query = dict(request.query_params)
     name = job_name(query.pop("name", None))
+    webhook = await run_in_threadpool(webhooks.require_webhook, backend.settings,
+                                      query.pop("webhook", None))
     given = parse_options(query).model_dump(mode="json", exclude_unset=True) if query else {}
     text = await _small_body(request)
     if text.strip():
         given.update(parse_options_json(text).model_dump(mode="json", exclude_unset=True))
     view = await run_in_threadpool(restart_job, backend, record, caller, given, name)
+    if webhook:
+        # Registered once the job exists: should it end first, the sweep delivers it.
+        await run_in_threadpool(webhooks.register, backend.store, view["id"], webhook)
+        view["webhook"] = webhooks.webhook_view({"webhook_url": webhook})
     return JSONResponse(view, status_code=202, headers={"Location": view["links"]["self"]})
 
 
