@@ -22,9 +22,11 @@ from worker.queue import rq_queue
 from worker.settings import Settings, configure
 from worker.store import JobStore
 from worker.watchdog import Watchdog
+from worker.webhooks import Deliverer
 
 from .quotas import StreamSlots
 from .tail import EventTail
+from .webhooks import start_deliverer
 
 ASYNC_POOL_CONNECTIONS = 100
 ASYNC_POOL_TIMEOUT_S = 10.0
@@ -41,9 +43,12 @@ class Backend:
     streams: StreamSlots
     embedded: EmbeddedBackend | None = None
     watchdog: Watchdog | None = field(default=None, repr=False)
+    deliverer: Deliverer | None = field(default=None, repr=False)
 
     def start(self) -> None:
-        """Start the embedded worker, or the API's own watchdog on a real Redis."""
+        """Start the embedded worker, or the API's own watchdog on a real Redis, and the
+        webhook deliverer."""
+        self.deliverer = start_deliverer(self.store, self.settings)
         if self.embedded is not None:
             self.embedded.start()
         else:
@@ -55,6 +60,8 @@ class Backend:
             self.embedded.stop()
         if self.watchdog is not None:
             self.watchdog.stop()
+        if self.deliverer is not None:
+            self.deliverer.stop()
         await self.tail.aclose()
         await self.aredis.aclose()
         self.close()
