@@ -28,6 +28,7 @@ from redis.exceptions import TimeoutError as RedisTimeoutError
 from .job_io import covariance_after_solve, read_job_problem, save_covariance
 from .settings import Settings, get_settings
 from .store import Checkpoint, JobStore, StaleAttempt
+from .webhooks import mark_due
 
 log = logging.getLogger(__name__)
 
@@ -104,6 +105,10 @@ class JobRun:
                 log.warning("job %s: attempt %d no longer owns the job; its %s outcome is "
                             "dropped", self.job_id, self.attempt, status)
                 return "superseded"
+        try:
+            mark_due(self.store, self.job_id)
+        except Exception:  # the deliverers' sweep finds the ended job all the same
+            log.warning("job %s: its webhook was not marked due", self.job_id, exc_info=True)
         self.store.record_run(self.iterations, time.monotonic() - self.started)
         return status
 
