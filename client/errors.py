@@ -3,6 +3,9 @@
 Each carries the server's `application/problem+json` body (`type`, `title`, `status`,
 `detail`, `instance`) and its extra members (`line` of a BAL format error, `errors` of
 invalid options, ...), so callers can branch on the class and show the server's sentence.
+The class comes from the problem's `type` slug (the catalogue `client.wire.PROBLEM_TYPES`):
+a 422 `device-unavailable` is a `DeviceUnavailable`, not an `InvalidOptions`. A slug the
+catalogue does not know (a newer server's) falls back to the class of its HTTP status.
 """
 
 from __future__ import annotations
@@ -10,6 +13,8 @@ from __future__ import annotations
 from typing import Any
 
 import httpx
+
+from .wire import PROBLEM_TYPES, problem_slug
 
 _PROBLEM_KEYS = ("type", "title", "status", "detail", "instance")
 
@@ -71,6 +76,15 @@ class InvalidOptions(InvalidRequest):
     """422: unknown or invalid solver options; `errors` names the fields."""
 
 
+class InvalidBAL(InvalidRequest):
+    """400 `bal-format`: the upload is not a valid BAL file; `line` names where."""
+
+
+class DeviceUnavailable(InvalidRequest):
+    """422 `device-unavailable`: no live worker has the OpenCL device the options ask for;
+    `extras["device"]` is the device asked for."""
+
+
 class Unauthorized(FaisceauError):
     """401/403: missing or wrong API key."""
 
@@ -79,12 +93,37 @@ class NotFound(FaisceauError):
     """404: no such job (or it was deleted)."""
 
 
+class JobNotFound(NotFound):
+    """404 `job-not-found`: no such job, or not one this API key may see."""
+
+
 class Conflict(FaisceauError):
     """409: the job is not in a state that allows this (e.g. result while running)."""
 
 
+class AlreadyFinished(Conflict):
+    """409 `already-finished`: a cancel of a job that has ended; its result is kept."""
+
+
+class JobActive(Conflict):
+    """409 `job-active`: a restart of a job still queued or running."""
+
+
+class NoResult(Conflict):
+    """409 `no-result`/`no-scene`: the job has no result (yet, or any more) to show."""
+
+
+class InputGone(Conflict):
+    """409 `no-input`: a restart of a job whose input is no longer stored."""
+
+
 class PayloadTooLarge(FaisceauError):
     """413: the upload or its decompressed size is over the server's cap."""
+
+
+class ProblemTooLarge(PayloadTooLarge):
+    """413 `problem-too-large`: more cameras, points or observations than the service
+    takes; `extras` name the limit (`limit_name`, `limit`) and the problem's `value`."""
 
 
 class RateLimited(FaisceauError):
@@ -99,12 +138,24 @@ class RateLimited(FaisceauError):
             return None
 
 
+class TooManyActiveJobs(RateLimited):
+    """429 `too-many-active-jobs`: the API key has its most queued or running jobs."""
+
+
+class TooManyStreams(RateLimited):
+    """429 `too-many-streams`: the API key has its most websockets and long-polls open."""
+
+
 class ServerError(FaisceauError):
     """5xx: the server failed."""
 
 
 class ServerUnavailable(ServerError):
     """503 (or unreachable): Redis down, no worker alive, or no server listening."""
+
+
+class NoWorkers(ServerUnavailable):
+    """503 `no-workers`: the service is up, but no worker is alive to run jobs."""
 
 
 class WaitTimeout(FaisceauError, TimeoutError):
@@ -127,8 +178,11 @@ _BY_STATUS: dict[int, type[FaisceauError]] = {
 }
 
 
-def error_class(status: int) -> type[FaisceauError]:
-    """The exception class for an HTTP error status."""
+def error_class(status: int, slug: str | None = None) -> type[FaisceauError]:
+    """The exception class for a problem's slug (`client.wire.PROBLEM_TYPES`), else for
+    its HTTP status."""
+    if slug is not None and slug in _BY_SLUG:
+        return _BY_SLUG[slug]
     if status in _BY_STATUS:
         return _BY_STATUS[status]
     if status >= 500:
@@ -142,7 +196,11 @@ def error_from_problem(body: dict[str, Any], status: int | None = None) -> Faisc
     """Build the typed exception for a problem+json body."""
     status = status if status is not None else body.get("status")
     extras = {k: v for k, v in body.items() if k not in _PROBLEM_KEYS}
-    cls = error_class(int(status)) if isinstance(status, int) else FaisceauError
+    slug = problem_slug(body.get("type")) if isinstance(body.get("type"), str) else None
+    if isinstance(status, int):
+        cls = error_class(status, slug)
+    else:
+        cls = _BY_SLUG.get(slug, FaisceauError) if slug is not None else FaisceauError
     detail = body.get("detail") or body.get("title") or "the server rejected the request"
     return cls(
         str(detail),
@@ -186,3 +244,8 @@ def _has_request(response: httpx.Response) -> bool:
 def _short(value: Any, limit: int = 500) -> str:
     text = value if isinstance(value, str) else str(value)
     return text if len(text) <= limit else text[:limit] + "..."
+
+
+# The catalogue's exception names resolved to the classes above (its test checks each).
+_BY_SLUG: dict[str, type[FaisceauError]] = {
+    slug: globals()[problem.exception] for slug, problem in PROBLEM_TYPES.items()}

@@ -1,4 +1,5 @@
-"""Client-side mirrors of the service's JSON: job statuses, result formats, `Result`."""
+"""The client's view of results: result formats and `Result`. Job statuses and the other
+shapes of the API's JSON are the wire contract's (`client.wire`), re-exported here."""
 
 from __future__ import annotations
 
@@ -9,10 +10,11 @@ from typing import Any, Literal
 
 import numpy as np
 
-JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
-TERMINAL_STATUSES = frozenset({"succeeded", "failed", "cancelled"})
+from .wire import TERMINAL_STATUSES, JobStatus, ResultKind
 
-ResultKind = Literal["final", "partial"]
+__all__ = ["PARTIAL_TERMINATIONS", "RESULT_FORMATS", "TERMINAL_STATUSES", "JobStatus",
+           "Result", "ResultFormat", "ResultKind", "format_from_suffix"]
+
 # Solver terminations whose solution is the last accepted iterate of an interrupted solve.
 PARTIAL_TERMINATIONS = frozenset({"cancelled", "max_wall_time"})
 

@@ -2,7 +2,9 @@
 
 On reconnect the stream is reopened with `?after=<last iteration seen>`, and messages the
 server replays again (summary, solution parts, points) are dropped, so the caller sees
-every message exactly once, in order, ending with the `end` message.
+every message exactly once, in order, ending with the `end` message. Each message is
+parsed with the wire contract's `StreamMessage` union (`client.wire`): `follow` yields the
+JSON objects as sent, `follow_messages` the parsed models.
 """
 
 from __future__ import annotations
@@ -14,9 +16,20 @@ from dataclasses import dataclass, field
 from typing import Any
 from urllib.parse import urlencode
 
+from pydantic import BaseModel, ValidationError
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus
 
-from .errors import FaisceauError, ServerUnavailable, WaitTimeout, error_class
+from .errors import FaisceauError, ServerError, ServerUnavailable, WaitTimeout, error_class
+from .wire import (
+    PROBLEM_BASE,
+    EndMessage,
+    ErrorMessage,
+    IterationMessage,
+    PointsMessage,
+    SolutionMessage,
+    SummaryMessage,
+    parse_message,
+)
 
 Connect = Callable[..., Any]
 
@@ -32,28 +45,24 @@ class _Seen:
     summary: bool = False
     parts: set[int] = field(default_factory=set)
 
-    def admit(self, message: dict[str, Any]) -> bool:
+    def admit(self, message: BaseModel) -> bool:
         """True (and remember it) when `message` has not been yielded before."""
-        kind = message.get("type")
-        if kind == "iteration":
-            iteration = int(message["iteration"])
-            if iteration <= self.last_iteration:
+        if isinstance(message, IterationMessage):
+            if message.iteration <= self.last_iteration:
                 return False
-            self.last_iteration = iteration
-        elif kind == "points":
-            iteration = int(message.get("iteration", -1))
-            if iteration <= self.last_points:
+            self.last_iteration = message.iteration
+        elif isinstance(message, PointsMessage):
+            if message.iteration <= self.last_points:
                 return False
-            self.last_points = iteration
-        elif kind == "summary":
+            self.last_points = message.iteration
+        elif isinstance(message, SummaryMessage):
             if self.summary:
                 return False
             self.summary = True
-        elif kind == "solution":
-            part = int(message.get("part", 0))
-            if part in self.parts:
+        elif isinstance(message, SolutionMessage):
+            if message.part in self.parts:
                 return False
-            self.parts.add(part)
+            self.parts.add(message.part)
         return True
 
 
@@ -78,8 +87,38 @@ def follow(
     max_reconnects: int = 5,
     reconnect_delay: float = 0.5,
 ) -> Iterator[dict[str, Any]]:
-    """Yield the job's stream messages once each, reconnecting up to `max_reconnects`
-    times in a row (a received message resets the count). Ends after the `end` message."""
+    """Yield the job's stream messages (JSON objects as sent) once each, reconnecting up to
+    `max_reconnects` times in a row (a received message resets the count). Ends after the
+    `end` message."""
+    for raw, _ in _follow(connect, base_url, job_id, headers=headers, after=after,
+                          points_every=points_every, deadline=deadline,
+                          open_timeout=open_timeout, max_reconnects=max_reconnects,
+                          reconnect_delay=reconnect_delay):
+        yield raw
+
+
+def follow_messages(connect: Connect, base_url: str, job_id: str, *,
+                    headers: dict[str, str], **options: Any) -> Iterator[BaseModel]:
+    """`follow`, yielding each message as its `client.wire` model (`IterationMessage`,
+    `SummaryMessage`, ..., `OtherMessage` for a type this client does not know)."""
+    for _, message in _follow(connect, base_url, job_id, headers=headers, **options):
+        yield message
+
+
+def _follow(
+    connect: Connect,
+    base_url: str,
+    job_id: str,
+    *,
+    headers: dict[str, str],
+    after: int = -1,
+    points_every: int = 0,
+    deadline: float | None = None,
+    open_timeout: float = 10.0,
+    max_reconnects: int = 5,
+    reconnect_delay: float = 0.5,
+) -> Iterator[tuple[dict[str, Any], BaseModel]]:
+    """The stream's messages once each, as (JSON object, parsed model)."""
     seen = _Seen(last_iteration=after)
     failures = 0
     while True:
@@ -101,18 +140,18 @@ def follow(
             failures = _count_failure(failures, max_reconnects, job_id, exc)
             _pause(reconnect_delay, failures, deadline)
             continue
-        refusal: str | None = None
+        refusal: ErrorMessage | None = None
         with ws:
             try:
                 while True:
-                    message = json.loads(ws.recv(timeout=_remaining(deadline, job_id)))
+                    raw = json.loads(ws.recv(timeout=_remaining(deadline, job_id)))
+                    message = _parse(raw, job_id)
                     failures = 0
-                    if message.get("type") == "error":
-                        refusal = str(message.get("detail") or f"the stream of job {job_id} "
-                                      "was refused")
+                    if isinstance(message, ErrorMessage):
+                        refusal = message
                     elif seen.admit(message):
-                        yield message
-                    if message.get("type") == "end":
+                        yield raw, message
+                    if isinstance(message, EndMessage):
                         return
             except ConnectionClosed as exc:
                 code = exc.rcvd.code if exc.rcvd is not None else None
@@ -124,12 +163,33 @@ def follow(
         _pause(reconnect_delay, failures, deadline)
 
 
-def _refused(job_id: str, code: int | None, detail: str | None) -> FaisceauError:
-    """The typed error for an application close code 4xxx (4000 + HTTP status, e.g. 4404)."""
+def _parse(raw: Any, job_id: str) -> BaseModel:
+    """One message as its wire model; a malformed one is the server's error."""
+    if not isinstance(raw, dict):
+        raise ServerError(f"the stream of job {job_id} sent a message that is not a JSON "
+                          f"object: {str(raw)[:200]}")
+    try:
+        return parse_message(raw)
+    except ValidationError as exc:
+        raise ServerError(f"the stream of job {job_id} sent a malformed "
+                          f"{raw.get('type')!r} message: {exc}") from None
+
+
+def _refused(job_id: str, code: int | None, refusal: ErrorMessage | None) -> FaisceauError:
+    """The typed error for a refused stream: from the `error` message's slug and status,
+    else from the application close code 4xxx (4000 + HTTP status, e.g. 4404)."""
     status = code - 4000 if code is not None and 4000 <= code < 5000 else None
-    cls = error_class(status) if status is not None else FaisceauError
-    text = detail or f"the server closed the stream of job {job_id} (code {code})"
-    return cls(text, status=status)
+    if refusal is not None and refusal.status is not None:
+        status = refusal.status
+    slug = refusal.slug if refusal is not None else None
+    cls = error_class(status, slug) if status is not None else FaisceauError
+    text = (refusal.detail if refusal is not None and refusal.detail
+            else f"the server closed the stream of job {job_id} (code {code})")
+    return cls(text, status=status, type=_type_of(slug))
+
+
+def _type_of(slug: str | None) -> str | None:
+    return PROBLEM_BASE + slug if slug else None
 
 
 def _count_failure(failures: int, limit: int, job_id: str, exc: BaseException) -> int:

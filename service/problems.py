@@ -1,4 +1,6 @@
-"""RFC 9457 problem+json for every error the API returns, FastAPI's own included."""
+"""RFC 9457 problem+json for every error the API returns, FastAPI's own included. Every
+`type` is a slug of the wire contract's catalogue (`client.wire.PROBLEM_TYPES`), whose
+entry gives the status and the default title, and the client's exception for it."""
 
 from __future__ import annotations
 
@@ -13,16 +15,13 @@ from redis.exceptions import ConnectionError as RedisConnectionError
 from redis.exceptions import TimeoutError as RedisTimeoutError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from client.wire import DEFAULT_SLUGS, PROBLEM_BASE, PROBLEM_TYPES
+
 from .encoding import SafeJSONResponse
 
 log = logging.getLogger(__name__)
 
-PROBLEM_BASE = "https://faisceau.dev/problems/"
 MEDIA_TYPE = "application/problem+json"
-DEFAULT_SLUGS = {400: "bad-request", 401: "unauthorized", 403: "forbidden", 404: "not-found",
-                 405: "method-not-allowed", 409: "conflict", 413: "payload-too-large",
-                 415: "unsupported-media-type", 422: "invalid-request", 500: "internal-error",
-                 503: "service-unavailable"}
 REDIS_RETRY_AFTER_S = 2
 
 
@@ -36,7 +35,8 @@ class Problem(Exception):
         self.status = status
         self.detail = detail
         self.slug = slug or DEFAULT_SLUGS.get(status, "error")
-        self.title = title or HTTPStatus(status).phrase
+        known = PROBLEM_TYPES.get(self.slug)
+        self.title = title or (known.title if known else HTTPStatus(status).phrase)
         self.headers = headers
         self.extra = extra
 

@@ -4,7 +4,11 @@ iterations, then the summary and the solution in parts, then close normally.
 
 Each stream takes one of its key's stream slots (close 4429 when none is free) until the
 job ends or the client goes away; a listener notices the client leaving even while the job
-sends nothing, so a slot is never held by a closed connection."""
+sends nothing, so a slot is never held by a closed connection.
+
+Every message is one of the wire contract's `client.wire.StreamMessage` models; the
+worker's iteration and restart records pass through as the worker stored them (the
+solver's IterationReport JSON, which `IterationMessage` mirrors)."""
 
 from __future__ import annotations
 
@@ -18,7 +22,18 @@ from typing import Any
 import numpy as np
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
+from pydantic import BaseModel
 
+from client.wire import (
+    EndMessage,
+    ErrorMessage,
+    JobStatus,
+    PointsMessage,
+    QueuedMessage,
+    SolutionMessage,
+    SummaryMessage,
+    dump_message,
+)
 from worker.queue import queue_position_async
 from worker.store import TERMINAL, decode_event, decode_record
 
@@ -56,8 +71,8 @@ async def stream(websocket: WebSocket, job_id: str, after: int = -1,
             streamer = _Streamer(backend, websocket, job_id, after, points_every, caller)
             await _until_disconnect(websocket, streamer.run())
     except Problem as refused:
-        await websocket.send_json({"type": "error", "status": refused.status,
-                                   "detail": refused.detail})
+        await websocket.send_text(dumps_safe(dump_message(ErrorMessage(
+            status=refused.status, detail=refused.detail, slug=refused.slug))))
         await websocket.close(code=CLOSE_TOO_MANY_STREAMS, reason=f"too many streams: "
                               f"{backend.streams.limit} streams open already")
     except WebSocketDisconnect:
@@ -89,7 +104,8 @@ async def _disconnected(websocket: WebSocket) -> None:
 
 
 async def _not_found(websocket: WebSocket, job_id: str) -> None:
-    await websocket.send_json({"type": "error", "detail": f"There is no job {job_id!r}."})
+    await websocket.send_text(dumps_safe(dump_message(ErrorMessage(
+        detail=f"There is no job {job_id!r}.", status=404, slug="job-not-found"))))
     await websocket.close(code=CLOSE_NOT_FOUND)
 
 
@@ -150,9 +166,11 @@ class _Streamer:
         if entries:
             self.cursor = entries[-1][0]
 
-    async def _send(self, message: dict[str, Any]) -> None:
-        """One message as strict JSON (no NaN/Infinity, which browsers' JSON.parse refuse)."""
-        await self.ws.send_text(dumps_safe(message))
+    async def _send(self, message: BaseModel | dict[str, Any]) -> None:
+        """One message (a wire model, or a stored record passed through) as strict JSON
+        (no NaN/Infinity, which browsers' JSON.parse refuse)."""
+        body = dump_message(message) if isinstance(message, BaseModel) else message
+        await self.ws.send_text(dumps_safe(body))
 
     async def _status(self) -> str:
         raw = await self.backend.aredis.hget(self.keys.job(self.job_id), "status")
@@ -168,7 +186,7 @@ class _Streamer:
         position = await queue_position_async(aredis, self.backend.queue, decode_record(raw))
         if position is not None and position != self.position:
             self.position = position
-            await self._send({"type": "queued", "position": position})
+            await self._send(QueuedMessage(position=position))
 
     async def _send_event(self, event: dict[str, Any]) -> None:
         if event.get("type") == "restart":
@@ -188,32 +206,38 @@ class _Streamer:
             return
         iteration, points = snapshot
         self.last_points = iteration
-        await self._send({"type": "points", "iteration": iteration,
-                                 "points": points.tolist()})
+        # Built unvalidated: the arrays are the worker's own float64 snapshot.
+        await self._send(PointsMessage.model_construct(iteration=iteration,
+                                                       points=points.tolist()))
 
     async def _finish(self, status: str) -> None:
         store = self.backend.store
         record = await run_in_threadpool(store.get_job, self.job_id) or {}
         if status == "succeeded" or record.get("result_kind"):
             # A cancelled solve's last accepted iterate comes as a succeeded one's does.
-            await self._send({**(record.get("summary") or {}), "type": "summary"})
+            summary = {**(record.get("summary") or {}), "type": "summary"}
+            summary.setdefault("status", status)
+            await self._send(SummaryMessage.model_validate(summary))
             solution = await run_in_threadpool(store.load_result, self.job_id)
             if solution is not None:
                 for message in solution_parts(*solution):
                     await self._send(message)
-            await self._send({"type": "end", "status": status})
+            await self._send(EndMessage(status=JobStatus(status)))
         elif status == "failed":
-            await self._send({"type": "end", "status": "failed",
-                                     "error": record.get("error") or "the job failed"})
+            await self._send(EndMessage(status=JobStatus.FAILED,
+                                        error=record.get("error") or "the job failed"))
         else:
-            await self._send({"type": "end", "status": status})
+            await self._send(EndMessage(status=JobStatus(status)))
         await self.ws.close(code=1000)
 
 
 def solution_parts(cameras: np.ndarray, points: np.ndarray,
                    part_points: int = SOLUTION_PART_POINTS) -> list[dict[str, Any]]:
-    """The `solution` messages: points in parts of at most `part_points`, cameras in part 0."""
+    """The `solution` messages (JSON objects of `SolutionMessage`): points in parts of at
+    most `part_points`, cameras in part 0. Built unvalidated: the arrays are the stored
+    float64 result."""
     parts = max(1, -(-len(points) // part_points))
-    return [{"type": "solution", "part": p, "parts": parts, "point_offset": p * part_points,
-             "points": points[p * part_points:(p + 1) * part_points].tolist(),
-             "cameras": cameras.tolist() if p == 0 else []} for p in range(parts)]
+    return [dump_message(SolutionMessage.model_construct(
+        part=p, parts=parts, point_offset=p * part_points,
+        points=points[p * part_points:(p + 1) * part_points].tolist(),
+        cameras=cameras.tolist() if p == 0 else [])) for p in range(parts)]

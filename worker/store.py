@@ -24,10 +24,12 @@ from redis import Redis
 from redis.client import Pipeline
 from redis.exceptions import WatchError
 
+from client.wire import TERMINAL_STATUSES, JobStatus
+
 from .keys import Keys
 
-TERMINAL = frozenset({"succeeded", "failed", "cancelled"})
-STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
+TERMINAL = frozenset(s.value for s in TERMINAL_STATUSES)
+STATUSES = tuple(s.value for s in JobStatus)
 JSON_FIELDS = ("problem", "options", "progress", "summary")
 INT_FIELDS = ("attempts", "input_bytes")
 DURATION_BUCKETS = (0.1, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 300.0, 1800.0)
