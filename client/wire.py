@@ -71,9 +71,9 @@ class JobLinks(_Open):
 class ProblemSize(_Open):
     """The size of the uploaded problem, from its BAL header."""
 
-    num_cameras: int
-    num_points: int
-    num_observations: int
+    num_cameras: int | None = None
+    num_points: int | None = None
+    num_observations: int | None = None
 
 
 class JobView(_Open):

@@ -10,6 +10,7 @@ from fastapi import APIRouter, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
+from client.wire import CancelReply, EventList, JobAccepted, JobList, JobView
 from worker.queue import enqueue, queue_position, queue_position_async
 from worker.store import TERMINAL, current_attempt_events, decode_event
 
@@ -33,7 +34,7 @@ RAW_TYPES = {"application/octet-stream", "application/x-bzip2", "application/x-b
 MAX_WAIT_S = 30.0
 
 
-@router.post("", status_code=202, summary="Submit a BAL problem",
+@router.post("", status_code=202, summary="Submit a BAL problem", response_model=JobAccepted,
              responses={202: {"description": "Accepted; poll the `self` link."}})
 async def submit(request: Request, backend: BackendDep, caller: CallerDep) -> JSONResponse:
     """Multipart (`file`, optional `options` JSON) or a raw body with options as query
@@ -104,7 +105,7 @@ def _disposition_filename(request: Request) -> str | None:
     return value.decode("utf-8", errors="replace") if value else None
 
 
-@router.get("", summary="Recent jobs, newest first")
+@router.get("", summary="Recent jobs, newest first", response_model=JobList)
 def list_jobs(backend: BackendDep, caller: CallerDep,
               limit: Annotated[int, Query(ge=1, le=200)] = 20,
               offset: Annotated[int, Query(ge=0)] = 0) -> dict[str, Any]:
@@ -116,7 +117,7 @@ def list_jobs(backend: BackendDep, caller: CallerDep,
     return {"jobs": jobs, "total": total, "limit": limit, "offset": offset}
 
 
-@router.get("/{job_id}", summary="Poll one job",
+@router.get("/{job_id}", summary="Poll one job", response_model=JobView,
             responses={200: {"description": "The job object (docs/api.md)."}})
 async def get_job(job_id: str, backend: BackendDep, caller: CallerDep) -> JSONResponse:
     """The most frequent request: served on the event loop with the async Redis client
@@ -127,7 +128,8 @@ async def get_job(job_id: str, backend: BackendDep, caller: CallerDep) -> JSONRe
     return JSONResponse(job_view(record, position))
 
 
-@router.get("/{job_id}/events", summary="Iteration reports after iteration N")
+@router.get("/{job_id}/events", summary="Iteration reports after iteration N",
+            response_model=EventList)
 async def get_events(job_id: str, request: Request, backend: BackendDep, caller: CallerDep,
                      after: Annotated[int, Query(ge=-1)] = -1,
                      wait: Annotated[float, Query(ge=0)] = 0.0) -> dict[str, Any]:
@@ -186,6 +188,7 @@ def get_result(job_id: str, store: StoreDep, caller: CallerDep,
 
 
 @router.post("/{job_id}/cancel", status_code=202, summary="Cancel a queued or running job",
+             response_model=CancelReply,
              responses={202: {"description": "Cancelled (queued) or cancelling (running)."},
                         409: {"description": "The job already finished; nothing changed."}})
 def cancel(job_id: str, backend: BackendDep, caller: CallerDep) -> JSONResponse:
@@ -204,6 +207,7 @@ def delete(job_id: str, backend: BackendDep, caller: CallerDep) -> Response:
 
 
 @router.post("/{job_id}/restart", status_code=202, summary="Run a finished job again",
+             response_model=JobView,
              responses={202: {"description": "The new job (queued)."},
                         409: {"description": "The job is still queued or running."}})
 async def restart(job_id: str, request: Request, backend: BackendDep,
