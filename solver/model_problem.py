@@ -350,7 +350,7 @@ class ModelEvaluator:
     def _params(self, x: np.ndarray, cols: np.ndarray) -> np.ndarray:
         return x[POSE_SIZE * self.problem.num_images + cols]
 
-    def _residuals(self, x: np.ndarray) -> np.ndarray:
+    def residuals(self, x: np.ndarray) -> np.ndarray:
         """Raw pixel residuals (nobs x 2)."""
         x = np.asarray(x, dtype=np.float64)
         pc, *_ = self._camera_points(x, False)
@@ -366,7 +366,7 @@ class ModelEvaluator:
         return 0.5 * float(np.sum(values))
 
     def cost(self, x: np.ndarray) -> float:
-        r = self._residuals(x)
+        r = self.residuals(x)
         if self.inv_sigma is not None:
             r *= self.inv_sigma[:, None]
         return self._cost_from(r)
@@ -415,7 +415,7 @@ class ModelEvaluator:
     def statistics(self, x: np.ndarray) -> dict[str, float | int]:
         """rms_reprojection_error_px (raw pixels), chi2 (whitened) and degrees of freedom
         (2 nobs minus the free parameters)."""
-        r = self._residuals(x)
+        r = self.residuals(x)
         raw = np.einsum("ki,ki->k", r, r)
         s = raw if self.inv_sigma is None else raw * self.inv_sigma ** 2
         free = self.num_parameters - (0 if self.fixed is None else int(self.fixed.sum()))

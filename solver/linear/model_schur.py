@@ -15,6 +15,7 @@ half) otherwise. The points follow by back-substitution, dp = -V^-1 (B^T r + W^T
 from __future__ import annotations
 
 import time
+import warnings
 
 import numpy as np
 import scipy.linalg
@@ -23,6 +24,7 @@ import scipy.sparse as sp
 from ..errors import SolverError
 from ..options import SolverOptions
 from .base import PerSolveOptions, StepSolverOptions, StepSummary, failed
+from .blas import blas_controller, factorization_blas
 
 # linear_solver="auto": dense Cholesky of S up to this many camera-side parameters.
 AUTO_DENSE_MAX_PARAMETERS = 1500
@@ -47,16 +49,24 @@ class ModelSchurSolver:
         self.nc = int(num_camera_parameters)
         self.num_points = int(num_points)
         nobs = len(point_index)
+        self._point_index = np.asarray(point_index)
         # Sums per-observation rows by point (m x nobs).
         self._by_point = sp.csr_matrix(
             (np.ones(nobs), (np.asarray(point_index), np.arange(nobs))),
             shape=(self.num_points, nobs))
         if not self.dense:
             import sksparse.cholmod  # noqa: F401 - fail here, not in the first step
+        # The libraries just loaded may bring their own BLAS: look again (as factory does).
+        blas_controller.cache_clear()
+        self._blas = factorization_blas(self.nc // 9)
 
     def solve(self, jacobian, residual: np.ndarray,
               per_solve: PerSolveOptions) -> StepSummary:
-        """Solve (J^T J + D^2) d = -J^T residual (exact: eta and the deadline unused)."""
+        """Solve (J^T J + D^2) d = -J^T residual (exact: eta and the deadline unused).
+
+        With V = C C^T per point and B~ = B C^-T (row by row, B's pattern), G = A^T B~
+        gives W V^-1 W^T = G G^T, so S takes three sparse products (A^T A, A^T B~, G G^T)
+        and W itself is never formed."""
         t0 = time.perf_counter()
         a, b = jacobian.camera_side, jacobian.points
         nc, m = self.nc, self.num_points
@@ -67,23 +77,25 @@ class ModelSchurSolver:
              ).reshape(m, 3, 3)
         v[:, [0, 1, 2], [0, 1, 2]] += d2[nc:].reshape(m, 3)
         try:
-            v_inv = np.linalg.inv(v)
-            np.linalg.cholesky(v)
+            c_inv = np.linalg.inv(np.linalg.cholesky(v))     # C^-1, lower triangular
         except np.linalg.LinAlgError:
             return failed(np.zeros(n), "a point block of J^T J + D^2 is not positive definite")
-        v_inv_sp = sp.bsr_matrix((v_inv, np.arange(m), np.arange(m + 1)), shape=(3 * m, 3 * m))
-        w = (a.T @ b).tocsr()
-        g_c, g_p = a.T @ residual, b.T @ residual
-        wv = (w @ v_inv_sp).tocsr()
-        s = (a.T @ a).tocsr() - wv @ w.T + sp.diags(d2[:nc])
-        rhs = -(g_c - wv @ g_p)
+        rows = np.einsum("kri,kji->krj", blocks, c_inv[self._point_index])
+        b_tilde = sp.csr_matrix((rows.ravel(), b.indices, b.indptr), shape=b.shape)
+        a_t = a.T.tocsr()
+        g = (a_t @ b_tilde).tocsr()
+        g_c, g_p = a_t @ residual, (b.T @ residual).reshape(m, 3)
+        z = np.einsum("kij,kj->ki", c_inv, g_p).ravel()      # C^-1 B^T r
+        s = (a_t @ a) - g @ g.T + sp.diags(d2[:nc])
+        rhs = g @ z - g_c
         t1 = time.perf_counter()
-        dc = self._solve_reduced(s, rhs)
+        with self._blas():
+            dc = self._solve_reduced(s, rhs)
         if isinstance(dc, str):
             return failed(np.zeros(n), dc)
         t2 = time.perf_counter()
-        y = (g_p + w.T @ dc).reshape(m, 3)
-        dp = -np.einsum("kij,kj->ki", v_inv, y).ravel()
+        y = g_p + (b.T @ (a @ dc)).reshape(m, 3)
+        dp = -np.einsum("kji,kj->ki", c_inv, np.einsum("kij,kj->ki", c_inv, y)).ravel()
         step = np.concatenate([dc, dp])
         if not np.all(np.isfinite(step)):
             return failed(np.zeros(n), "the reduced system gave a non-finite step")
@@ -99,11 +111,13 @@ class ModelSchurSolver:
             except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
                 return "the reduced camera system is not positive definite"
             return scipy.linalg.cho_solve(factor, rhs, check_finite=False)
-        from sksparse.cholmod import CholmodError, cholesky
+        from sksparse.cholmod import CholmodError, CholmodWarning, cholesky
 
         try:
-            factor = cholesky(sp.tril(s).tocsc(), mode="supernodal",
-                              ordering_method=self.ordering)
-        except CholmodError as exc:
+            with warnings.catch_warnings():
+                warnings.simplefilter("error", CholmodWarning)
+                factor = cholesky(sp.tril(s).tocsc(), mode="supernodal",
+                                  ordering_method=self.ordering)
+        except (CholmodError, CholmodWarning) as exc:
             return f"CHOLMOD factorization of the reduced camera system failed: {exc}"
         return factor(rhs)

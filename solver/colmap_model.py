@@ -1,0 +1,122 @@
+"""COLMAP model <-> ModelProblem: shared cameras stay shared, in COLMAP's own frame.
+
+Unlike `solver.colmap_convert` (one BAL camera per image), every COLMAP camera is one
+camera of the problem with its model and parameters (`solver.camera_models`), and every
+image refers to it; poses are COLMAP's world-to-camera ones (the quaternion as angle-axis),
+observations its keypoints in pixels. Writing back keeps every camera, image and point
+id, and every value the solve left bit-identical as it was read.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera_models import CAMERA_MODELS
+from .colmap_convert import angle_axis_to_quaternion, quaternion_to_angle_axis
+from .colmap_format import (
+    ColmapCamera,
+    ColmapFormatError,
+    ColmapImage,
+    ColmapModel,
+    ColmapPoint,
+)
+from .model_problem import ModelEvaluator, ModelProblem
+
+__all__ = ["ModelMapping", "colmap_to_model", "model_to_colmap"]
+
+
+@dataclass(eq=False)
+class ModelMapping:
+    """How a ModelProblem made by `colmap_to_model` relates to its model: camera c is
+    ``camera_ids[c]``, image i ``image_ids[i]``, point j ``point_ids[j]``; `initial` is
+    the problem as read (to tell what a solve left unchanged)."""
+
+    model: ColmapModel
+    camera_ids: np.ndarray
+    image_ids: np.ndarray
+    point_ids: np.ndarray
+    initial: ModelProblem
+
+
+def colmap_to_model(model: ColmapModel) -> tuple[ModelProblem, ModelMapping]:
+    """The ModelProblem of a COLMAP model (cameras, images and points in file order,
+    observations in points3D order, each track in its order) and the mapping back; a
+    camera model Faisceau lacks is a ColmapFormatError naming the camera."""
+    cams = list(model.cameras.values())
+    for cam in cams:
+        if cam.model not in CAMERA_MODELS:
+            raise ColmapFormatError(
+                model.file_name("cameras"), cam.line, f"camera {cam.camera_id} has camera "
+                f"model {cam.model}, which Faisceau cannot refine: it takes "
+                f"{', '.join(CAMERA_MODELS)}")
+    camera_index = {cam.camera_id: c for c, cam in enumerate(cams)}
+    images = list(model.images.values())
+    image_index = {im.image_id: i for i, im in enumerate(images)}
+    poses = np.zeros((len(images), 6))
+    if images:
+        poses[:, :3] = quaternion_to_angle_axis(np.array([im.qvec for im in images]))
+        poses[:, 3:] = np.array([im.tvec for im in images])
+    points = list(model.points.values())
+    lengths = np.array([len(p.image_ids) for p in points], dtype=np.int64)
+    point_index = np.repeat(np.arange(len(points), dtype=np.int64), lengths)
+    track_images = (np.concatenate([p.image_ids for p in points]) if points
+                    else np.zeros(0, dtype=np.int64))
+    track_idxs = (np.concatenate([p.point2D_idxs for p in points]) if points
+                  else np.zeros(0, dtype=np.int64))
+    obs_image = np.array([image_index[i] for i in track_images.tolist()], dtype=np.int64)
+    uv = np.array([images[i].xys[k] for i, k in zip(obs_image.tolist(), track_idxs.tolist(),
+                                                    strict=True)]).reshape(-1, 2)
+    problem = ModelProblem(
+        [(cam.model, cam.params) for cam in cams], poses,
+        [camera_index[im.camera_id] for im in images],
+        np.array([p.xyz for p in points]).reshape(-1, 3), obs_image, point_index, uv)
+    mapping = ModelMapping(model, np.array([c.camera_id for c in cams], dtype=np.int64),
+                           np.array([im.image_id for im in images], dtype=np.int64),
+                           np.array([p.point3D_id for p in points], dtype=np.uint64),
+                           problem)
+    return problem, mapping
+
+
+def model_to_colmap(mapping: ModelMapping, solution: ModelProblem) -> ColmapModel:
+    """The model of `mapping` with `solution` (a ModelProblem of the same structure)
+    written in: each camera keeps its id and model (shared cameras stay shared), values the
+    solve left bit-identical keep their original form (quaternion included), and each
+    point's ERROR becomes the mean reprojection error (pixels) of its track."""
+    model, initial = mapping.model, mapping.initial
+    if (solution.poses.shape != initial.poses.shape
+            or solution.points.shape != initial.points.shape
+            or len(solution.cameras) != len(initial.cameras)):
+        raise ValueError("the solution does not have the model's cameras, images and points")
+    new_cameras: dict[int, ColmapCamera] = {}
+    for c, cam in enumerate(model.cameras.values()):
+        params = solution.cameras[c][1]
+        same = np.array_equal(params, initial.cameras[c][1])
+        new_cameras[cam.camera_id] = cam if same else ColmapCamera(
+            cam.camera_id, cam.model, cam.width, cam.height, params.copy(), cam.line)
+    q = angle_axis_to_quaternion(solution.poses[:, :3])
+    new_images: dict[int, ColmapImage] = {}
+    for i, im in enumerate(model.images.values()):
+        same = np.array_equal(solution.poses[i], initial.poses[i])
+        qvec, tvec = (im.qvec, im.tvec) if same else (q[i].copy(), solution.poses[i, 3:].copy())
+        new_images[im.image_id] = ColmapImage(im.image_id, qvec, tvec, im.camera_id, im.name,
+                                              im.xys, im.point3D_ids, im.line)
+    errors = _track_errors(solution)
+    new_points: dict[int, ColmapPoint] = {}
+    for j, p in enumerate(model.points.values()):
+        xyz = p.xyz if np.array_equal(solution.points[j], p.xyz) else solution.points[j].copy()
+        new_points[p.point3D_id] = ColmapPoint(p.point3D_id, xyz, p.rgb, float(errors[j]),
+                                               p.image_ids, p.point2D_idxs, p.line)
+    return ColmapModel(new_cameras, new_images, new_points, model.format, list(model.comments))
+
+
+def _track_errors(problem: ModelProblem) -> np.ndarray:
+    """Mean reprojection error (pixels) of every point's track; 0 for an empty track."""
+    m = problem.num_points
+    if not problem.num_observations:
+        return np.zeros(m)
+    r = ModelEvaluator(problem).residuals(problem.x0())
+    norms = np.hypot(r[:, 0], r[:, 1])
+    sums = np.bincount(problem.point_index, weights=norms, minlength=m)
+    return sums / np.maximum(np.bincount(problem.point_index, minlength=m), 1)
