@@ -12,6 +12,7 @@ import os
 import posixpath
 import zipfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -29,6 +30,10 @@ from .colmap_format import (
     write_model,
 )
 
+if TYPE_CHECKING:
+    from .colmap_model import ModelMapping
+    from .model_problem import ModelProblem
+
 __all__ = [
     "ColmapFormatError",
     "ColmapMapping",
@@ -37,6 +42,7 @@ __all__ = [
     "read_model_zip",
     "read_problem",
     "read_problem_zip",
+    "read_shared_problem",
     "solution_model",
     "write_model",
     "write_model_zip",
@@ -51,6 +57,19 @@ def read_problem(folder: str | os.PathLike) -> tuple[BALProblem, ColmapMapping]:
     model = read_model(folder)
     try:
         return colmap_to_bal(model)
+    except ColmapFormatError as err:
+        raise err.within(folder) from None
+
+
+def read_shared_problem(folder: str | os.PathLike) -> tuple[ModelProblem, ModelMapping]:
+    """The COLMAP model in `folder` as a ModelProblem whose shared cameras stay shared
+    (`solver.colmap_model`; solve it with `solver.model_problem.solve_model`, write it back
+    with `model_to_colmap` and `write_model`)."""
+    from .colmap_model import colmap_to_model  # scipy.sparse: only where it is needed
+
+    model = read_model(folder)
+    try:
+        return colmap_to_model(model)
     except ColmapFormatError as err:
         raise err.within(folder) from None
 
