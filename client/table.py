@@ -4,11 +4,9 @@ from __future__ import annotations
 
 from typing import Any
 
-_COLUMNS = (
-    ("iter", 5), ("cost", 13), ("cost_change", 12), ("|gradient|", 11), ("|step|", 11),
-    ("tr_radius", 11), ("accepted", 9), ("lin_iter", 9), ("iter_time", 10),
-    ("total_time", 11),
-)
+from .wire import ITERATION_COLUMNS, JOB_COLUMNS
+
+_COLUMNS = tuple((c.label, c.width) for c in ITERATION_COLUMNS)
 
 
 def iteration_header() -> str:
@@ -60,10 +58,7 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
     return lines
 
 
-_JOB_COLUMNS = (
-    ("id", 32), ("name", 24), ("status", 17), ("cameras/points/obs", 22),
-    ("final_cost", 13), ("iterations", 10), ("duration", 10),
-)
+_JOB_COLUMNS = tuple((c.label, c.width) for c in JOB_COLUMNS)
 
 
 def job_rows(jobs: list[dict[str, Any]]) -> list[str]:

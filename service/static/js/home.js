@@ -4,6 +4,7 @@
 import { apiJson, ApiError } from "./api.js";
 import { buildOptionsForm } from "./options-form.js";
 import { formatDuration, formatNumber, formatTime } from "./format.js";
+import { JOB_COLUMNS } from "./wire.js";
 
 const REFRESH_MS = 2000;
 let chosenFile = null;
@@ -53,6 +54,20 @@ function statusText(job) {
   return job.partial ? `${job.status} (partial)` : job.status;
 }
 
+// The list's columns are the wire contract's, then the time of submission.
+const CELLS = {
+  id: (job) => job.id.slice(0, 12), name: (job) => job.name || "", status: statusText,
+  problem: (job) => problemText(job.problem), final_cost: (job) => formatNumber(job.final_cost),
+  iterations: (job) => job.iterations ?? "", duration_s: (job) => formatDuration(job.duration_s),
+  created_at: (job) => formatTime(job.created_at),
+};
+const COLUMNS = [...JOB_COLUMNS, { key: "created_at", label: "created" }];
+const NUMERIC = new Set(["final_cost", "iterations", "duration_s"]);
+
+function cellText(job, key) {
+  return key in CELLS ? CELLS[key](job) : String(job[key] ?? "");
+}
+
 async function refreshJobs() {
   try {
     const listing = await apiJson("/v1/jobs?limit=20");
@@ -61,14 +76,12 @@ async function refreshJobs() {
     $("jobs-body").replaceChildren(...listing.jobs.map((job) => {
       const row = document.createElement("tr");
       row.dataset.id = job.id;
-      const cells = [job.id.slice(0, 12), job.name || "", statusText(job),
-        problemText(job.problem), formatNumber(job.final_cost), job.iterations ?? "",
-        formatDuration(job.duration_s), formatTime(job.created_at)];
-      for (const [i, text] of cells.entries()) {
+      for (const { key } of COLUMNS) {
+        const text = cellText(job, key);
         const cell = row.insertCell();
-        if (i >= 4 && i <= 6) cell.className = "num";
-        if (i === 1) cell.title = job.name || "";
-        if (i === 2) {
+        if (NUMERIC.has(key)) cell.className = "num";
+        if (key === "name") cell.title = job.name || "";
+        if (key === "status") {
           const badge = document.createElement("span");
           badge.className = `status ${job.status}`;
           badge.textContent = text;
@@ -87,6 +100,8 @@ async function refreshJobs() {
 }
 
 function wireUpload() {
+  $("jobs-head").replaceChildren(...COLUMNS.map((c) => Object.assign(
+    document.createElement("th"), { textContent: c.label })));
   const zone = $("drop-zone");
   $("file-input").addEventListener("change", (e) => choose(e.target.files[0]));
   zone.addEventListener("dragover", (e) => { e.preventDefault(); zone.classList.add("over"); });

@@ -8,18 +8,18 @@ import { formatNumber } from "./format.js";
 import { ConvergencePlot } from "./plot.js";
 import { renderReport } from "./report.js";
 import { PointView } from "./viewer.js";
+import { CANCELLING, ITERATION_COLUMNS, TERMINAL_STATUSES } from "./wire.js";
 
-const TERMINAL = new Set(["succeeded", "failed", "cancelled"]);
+const TERMINAL = new Set(TERMINAL_STATUSES);
 const POLL_MS = 1500;
 const MAX_POINTS = 200000;
 const AUTH_CLOSE_CODES = new Set([1008, 4401, 4403]);
-const COLUMNS = [
-  ["iteration", (v) => String(v)], ["cost", formatNumber], ["cost_change", formatNumber],
-  ["gradient_max_norm", formatNumber], ["step_norm", formatNumber],
-  ["trust_region_radius", formatNumber], ["step_accepted", (v) => (v ? "✓" : "✗")],
-  ["linear_solver_iterations", (v) => String(v ?? "")], ["iteration_time_s", formatNumber],
-  ["wall_time_s", formatNumber],
-];
+// The iteration table's columns are the wire contract's; numbers unless named here.
+const FORMATS = {
+  iteration: (v) => String(v), step_accepted: (v) => (v ? "✓" : "✗"),
+  linear_solver_iterations: (v) => String(v ?? ""),
+};
+const COLUMNS = ITERATION_COLUMNS.map((c) => [c.key, FORMATS[c.key] || formatNumber]);
 
 const $ = (id) => document.getElementById(id);
 let plot = null;
@@ -98,7 +98,7 @@ class JobPage {
   applyJob(job) {
     const p = job.problem;
     if (p) $("job-problem").textContent = `${p.num_cameras} cameras · ${p.num_points} points · ${p.num_observations} observations`;
-    if (this.status !== "cancelling" || TERMINAL.has(job.status)) this.status = job.status;
+    if (this.status !== CANCELLING || TERMINAL.has(job.status)) this.status = job.status;
     setStatus(this.status);
     if (job.status === "queued" && job.queue_position !== null) {
       $("job-progress").textContent = `position ${job.queue_position} in the queue`;
@@ -118,7 +118,7 @@ class JobPage {
 
   enableActions() {
     const done = TERMINAL.has(this.status);
-    $("cancel-button").disabled = done || this.status === "cancelling" || !this.status || this.status === "loading";
+    $("cancel-button").disabled = done || this.status === CANCELLING || !this.status || this.status === "loading";
     $("delete-button").disabled = !this.status || this.status === "loading" || this.status === "deleted";
     for (const button of document.querySelectorAll("button.download")) {
       button.disabled = !this.resultKind;
@@ -185,7 +185,7 @@ class JobPage {
         this.last = message.iteration;
         this.addRow(message);
         plot.add(message);
-        if (!TERMINAL.has(this.status) && this.status !== "cancelling") setStatus(this.status = "running");
+        if (!TERMINAL.has(this.status) && this.status !== CANCELLING) setStatus(this.status = "running");
         $("job-progress").textContent = `iteration ${message.iteration}, cost ${formatNumber(message.cost)}`;
         this.enableActions();
         break;
@@ -284,6 +284,8 @@ class JobPage {
 let wired = false;
 
 function wire() {
+  $("iterations-head").replaceChildren(...ITERATION_COLUMNS.map((c) => Object.assign(
+    document.createElement("th"), { textContent: c.label, title: c.key })));
   plot = new ConvergencePlot($("plot"));
   viewer = new PointView($("viewer"));
   $("cancel-button").addEventListener("click", () => page && page.cancel());
