@@ -313,6 +313,8 @@ PROBLEM_TYPES: dict[str, ProblemType] = {p.slug: p for p in (
     ProblemType("bad-multipart", 400, "Malformed multipart body", "InvalidRequest"),
     ProblemType("missing-file", 400, "No file", "InvalidRequest"),
     ProblemType("bal-format", 400, "Invalid BAL file", "InvalidBAL"),
+    ProblemType("colmap-format", 400, "Invalid COLMAP model", "InvalidRequest"),
+    ProblemType("zip-bomb", 400, "Zip bomb refused", "InvalidRequest"),
     ProblemType("upload-too-large", 413, "Upload too large", "PayloadTooLarge"),
     ProblemType("decompressed-too-large", 413, "Decompressed file too large",
                 "PayloadTooLarge"),
@@ -332,6 +334,7 @@ PROBLEM_TYPES: dict[str, ProblemType] = {p.slug: p for p in (
     ProblemType("no-result", 409, "No result", "NoResult"),
     ProblemType("no-input", 409, "Input gone", "InputGone"),
     ProblemType("no-scene", 409, "No scene", "NoResult"),
+    ProblemType("no-covariance", 404, "No covariance", "NotFound"),
     # The service.
     ProblemType("redis-unavailable", 503, "Redis unavailable", "ServerUnavailable"),
     ProblemType("no-workers", 503, "No workers", "NoWorkers"),
