@@ -237,3 +237,17 @@ def test_a_refused_url_is_given_up_at_once_and_a_deleted_job_forgotten(store):
     store.delete_job("j3")
     assert deliverer.deliver("j3") == "skipped"
     assert store.redis.zcard(webhooks.pending_key(store)) == 0
+
+
+def test_a_host_that_does_not_resolve_is_tried_again(store):
+    store.create_job("j4", {}, {}, 10)
+    webhooks.register(store, "j4", "http://hooks.example.com/x")
+    store.finish("j4", "succeeded")
+    deliverer = webhooks.Deliverer(store, settings("hooks.example.com"), lambda r: r,
+                                   resolver=resolver({}))
+    assert deliverer.deliver("j4") == "pending"
+    view = webhooks.webhook_view(store.get_job("j4"))
+    assert view["attempts"] == 1 and view["last_error"].startswith(
+        "The webhook host hooks.example.com cannot be resolved")
+    due = store.redis.zscore(webhooks.pending_key(store), "j4")
+    assert 0 < due - webhooks.time.time() <= webhooks.RETRY_DELAYS_S[0]

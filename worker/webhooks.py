@@ -83,6 +83,11 @@ class WebhookRefused(ValueError):
     submitter, saying how an administrator can allow it where that is the reason."""
 
 
+class WebhookUnresolved(WebhookRefused):
+    """A webhook host that has no address now: refused at submit, tried again later
+    during delivery (a DNS failure may pass)."""
+
+
 # -- host patterns ---------------------------------------------------------------------------
 
 
@@ -221,9 +226,9 @@ def check_url(url: str, settings: Settings, resolver: Resolver = resolve) -> Tar
     try:
         addresses = resolver(host, port)
     except (OSError, UnicodeError) as exc:
-        raise WebhookRefused(f"The webhook host {host} cannot be resolved: {exc}.") from None
+        raise WebhookUnresolved(f"The webhook host {host} cannot be resolved: {exc}.") from None
     if not addresses:
-        raise WebhookRefused(f"The webhook host {host} has no address.")
+        raise WebhookUnresolved(f"The webhook host {host} has no address.")
     listed = any(not p.wildcard for p in matching)
     private = [a for a in addresses if not is_public(a)]
     if private and not listed:
@@ -454,6 +459,8 @@ class Deliverer:
 
         try:
             target = check_url(url, self.settings, self.resolver)
+        except WebhookUnresolved as exc:
+            return str(exc)
         except WebhookRefused as exc:
             return f"refused: {exc}"
         secret = self.settings.webhook_secret
