@@ -38,6 +38,7 @@ if TYPE_CHECKING:
         Unauthorized,
         UnsupportedMediaType,
         WaitTimeout,
+        WebhookRefused,
     )
     from .job import Job
     from .models import TERMINAL_STATUSES, Result
@@ -86,4 +87,5 @@ __all__ = [
     "Unauthorized",
     "UnsupportedMediaType",
     "WaitTimeout",
+    "WebhookRefused",
 ]

@@ -85,6 +85,11 @@ class DeviceUnavailable(InvalidRequest):
     `extras["device"]` is the device asked for."""
 
 
+class WebhookRefused(InvalidRequest):
+    """422 `webhook-refused`: this service may not call the webhook URL given (its host
+    is not among those the service allows); `errors` names the field."""
+
+
 class Unauthorized(FaisceauError):
     """401/403: missing or wrong API key."""
 

@@ -321,6 +321,7 @@ PROBLEM_TYPES: dict[str, ProblemType] = {p.slug: p for p in (
     ProblemType("problem-too-large", 413, "Problem too large", "ProblemTooLarge"),
     ProblemType("invalid-options", 422, "Invalid solver options", "InvalidOptions"),
     ProblemType("device-unavailable", 422, "Device unavailable", "DeviceUnavailable"),
+    ProblemType("webhook-refused", 422, "Webhook refused", "WebhookRefused"),
     # Keys and quotas.
     ProblemType("missing-api-key", 401, "API key required", "Unauthorized"),
     ProblemType("invalid-api-key", 401, "Invalid API key", "Unauthorized"),
