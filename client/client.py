@@ -25,7 +25,7 @@ from .job import Job
 
 DEFAULT_URL = "http://127.0.0.1:8000"
 CHUNK_BYTES = 1 << 20
-_MAGIC_SUFFIXES = ((b"BZh", ".txt.bz2"), (b"\x1f\x8b", ".txt.gz"))
+_MAGIC_SUFFIXES = ((b"BZh", ".txt.bz2"), (b"\x1f\x8b", ".txt.gz"), (b"PK\x03\x04", ".zip"))
 UploadProgress = Callable[[int, "int | None"], None]
 
 
@@ -95,7 +95,8 @@ class Client:
                name: str | None = None, *, progress: UploadProgress | None = None,
                **options: Any) -> Job:
         """Upload a BAL problem — a path (plain, .bz2, .gz; streamed), bytes, a binary
-        file object, or a problem-like object — with SolverOptions keys as keyword
+        file object, or a problem-like object — or a .zip of a COLMAP model (path, bytes or
+        file), with SolverOptions keys as keyword
         arguments (validated by the server). `name` labels the job in listings (default:
         the file's name); `progress(sent, total)` is called as the file's bytes are read
         for sending (`total` None when unknown). Returns the queued `Job`."""

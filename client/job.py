@@ -3,11 +3,14 @@ delete, restart."""
 
 from __future__ import annotations
 
+import io
 import json
 import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+import numpy as np
 
 from .models import RESULT_FORMATS, TERMINAL_STATUSES, Result, format_from_suffix
 from .progress import ProgressLine
@@ -72,6 +75,18 @@ class Job:
             raise ValueError(f"result() reads npz or json, not {format!r}; use download()")
         data = self.client.request("GET", f"{self.path}/result", params={"format": "npz"})
         return Result.from_npz(self.id, data.content, self.status().get("summary"))
+
+    def covariance(self) -> dict[str, Any]:
+        """The covariance of the solution (the job was submitted with `covariance=True`):
+        numpy arrays `cameras` (n, 9, 9) and `points` (m, 3, 3), the blocks of (J^T J)^-1,
+        and `variance_factor` and `rank`. A job without one raises `NotFound`, whose
+        message says why (not asked for, or the gauge is free)."""
+        data = self.client.request("GET", f"{self.path}/result",
+                                   params={"format": "covariance"}).content
+        with np.load(io.BytesIO(data)) as npz:
+            arrays = {key: npz[key] for key in npz.files}
+        return {**arrays, "variance_factor": float(arrays["variance_factor"]),
+                "rank": int(arrays["rank"])}
 
     def download(self, path: str | Path, format: str | None = None) -> Path:
         """Write the result to `path` in `format` (default: from the suffix); returns it."""

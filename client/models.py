@@ -18,9 +18,12 @@ __all__ = ["PARTIAL_TERMINATIONS", "RESULT_FORMATS", "TERMINAL_STATUSES", "JobSt
 # Solver terminations whose solution is the last accepted iterate of an interrupted solve.
 PARTIAL_TERMINATIONS = frozenset({"cancelled", "max_wall_time"})
 
-ResultFormat = Literal["json", "bal", "ply", "npz"]
-RESULT_FORMATS: tuple[str, ...] = ("json", "bal", "ply", "npz")
-_SUFFIX_FORMATS = {".json": "json", ".bal": "bal", ".txt": "bal", ".ply": "ply", ".npz": "npz"}
+ResultFormat = Literal["json", "bal", "ply", "npz", "colmap-text", "colmap-bin", "covariance"]
+RESULT_FORMATS: tuple[str, ...] = ("json", "bal", "ply", "npz", "colmap-text", "colmap-bin",
+                                   "covariance")
+# A .zip is a COLMAP model; `colmap-bin` and the covariance's npz are asked for by name.
+_SUFFIX_FORMATS = {".json": "json", ".bal": "bal", ".txt": "bal", ".ply": "ply", ".npz": "npz",
+                   ".zip": "colmap-text"}
 
 
 def format_from_suffix(path: str | Path) -> str:

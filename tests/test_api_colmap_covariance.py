@@ -20,6 +20,8 @@ from conftest import (
 )
 
 import solver
+from client import Client
+from client.errors import NotFound
 from solver.colmap import read_problem_zip
 from solver.colmap_convert import bal_to_colmap
 from solver.colmap_format import model_bytes
@@ -160,6 +162,7 @@ def test_covariance_with_two_cameras_fixed_is_the_librarys(api, workers, ladybug
         np.testing.assert_allclose(npz["points"], expected.covariance.points, rtol=1e-9,
                                    atol=1e-300)
         assert not npz["cameras"][:2].any()
+        expected_npz = {key: npz[key] for key in npz.files}
     result = api.get(f"/v1/jobs/{job_id}/result", params={"format": "json"}).json()
     np.testing.assert_allclose(result["camera_std"], expected.covariance.camera_std(),
                                rtol=1e-9)
@@ -169,9 +172,14 @@ def test_covariance_with_two_cameras_fixed_is_the_librarys(api, workers, ladybug
     assert np.shape(result["point_std"]) == (7776, 3)
     assert result["variance_factor"] == pytest.approx(expected.variance_factor, rel=1e-9)
     assert job["summary"]["covariance_info"]["method"] == "schur-dense"
+    with Client(str(api.base_url)) as client:
+        arrays = client.job(job_id).covariance()
+    np.testing.assert_array_equal(arrays["cameras"], expected_npz["cameras"])
+    np.testing.assert_array_equal(arrays["points"], expected_npz["points"])
+    assert arrays["variance_factor"] == result["variance_factor"]
 
 
-def test_a_free_gauge_succeeds_and_says_why_it_has_no_covariance(api, workers):
+def test_a_free_gauge_succeeds_and_says_why_it_has_no_covariance(api, workers, tmp_path):
     job_id = accepted_id(submit_multipart(api, DUBROVNIK.read_bytes(),
                                           {"max_iterations": 5, "covariance": True}))
     job = succeeded(api, job_id)
@@ -188,4 +196,9 @@ def test_a_free_gauge_succeeds_and_says_why_it_has_no_covariance(api, workers):
     body = problem_body(api.get(f"/v1/jobs/{plain}/result", params={"format": "covariance"}),
                         404, "no-covariance")
     assert "it was not asked for" in body["detail"]
+    with Client(str(api.base_url)) as client:
+        with pytest.raises(NotFound, match="gauge is free"):
+            client.job(job_id).covariance()
+        path = client.job(plain).download(tmp_path / "refined.zip")
+    assert read_problem_zip(path)[0].num_cameras == 3
     assert "camera_std" not in api.get(f"/v1/jobs/{plain}/result").json()
