@@ -267,10 +267,10 @@ class JobPage {
     try {
       const response = await apiFetch(`/v1/jobs/${this.id}/result?format=${format}`);
       const blob = await response.blob();
-      const ext = format === "bal" ? "bal.txt" : format;
+      const ext = format === "bal" ? "bal.txt" : format.startsWith("colmap-") ? "zip" : format;
       const link = document.createElement("a");
       link.href = URL.createObjectURL(blob);
-      link.download = `${this.id}.${ext}`;
+      link.download = format.startsWith("colmap-") ? `${this.id}-${format}.${ext}` : `${this.id}.${ext}`;
       document.body.append(link);
       link.click();
       link.remove();
