@@ -251,3 +251,22 @@ def test_a_host_that_does_not_resolve_is_tried_again(store):
         "The webhook host hooks.example.com cannot be resolved")
     due = store.redis.zscore(webhooks.pending_key(store), "j4")
     assert 0 < due - webhooks.time.time() <= webhooks.RETRY_DELAYS_S[0]
+
+
+def test_a_try_that_breaks_counts_as_a_try(store):
+    store.create_job("j5", {}, {}, 10)
+    webhooks.register(store, "j5", "http://127.0.0.1:9/x")
+    store.finish("j5", "succeeded")
+
+    def broken(record):
+        raise RuntimeError("no view")
+
+    deliverer = webhooks.Deliverer(store, settings("127.0.0.1"), broken)
+    for _ in range(webhooks.MAX_TRIES - 1):
+        assert deliverer.deliver("j5") == "pending"
+    assert deliverer.deliver("j5") == "failed"
+    view = webhooks.webhook_view(store.get_job("j5"))
+    assert view == {"url": "http://127.0.0.1:9/x", "state": "failed",
+                    "attempts": webhooks.MAX_TRIES, "delivered_at": None,
+                    "last_error": "internal error: RuntimeError: no view"}
+    assert store.redis.zcard(webhooks.pending_key(store)) == 0

@@ -426,7 +426,11 @@ class Deliverer:
             store.redis.zadd(key, {job_id: math.inf}, xx=True)
             return "skipped"
         attempt = int(record.get("webhook_attempts") or 0) + 1
-        error = self._try(record, url, attempt)
+        try:
+            error = self._try(record, url, attempt)
+        except Exception as exc:  # counted as a failed try, so retries stay bounded
+            log.exception("webhook of job %s: try %d failed unexpectedly", job_id, attempt)
+            error = _short(f"internal error: {type(exc).__name__}: {exc}")
         if error is None:
             state = "delivered"
         elif error.startswith("refused:") or attempt >= MAX_TRIES:
