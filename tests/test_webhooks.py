@@ -253,3 +253,49 @@ def test_without_the_setting_webhooks_are_refused(api, receiver):
     job_id = accepted_id(submit_raw(api, DUBROVNIK.read_bytes(), max_iterations=1))
     assert api.get(f"/v1/jobs/{job_id}").json()["webhook"] is None
     assert api.delete(f"/v1/jobs/{job_id}").status_code == 204
+
+
+def test_a_job_that_ends_while_no_api_runs_is_delivered_by_the_next(redis_url, receiver,
+                                                                  tmp_path):
+    """Deliveries wait in Redis: the worker finishes the job with the API stopped, and an
+    API started afterwards delivers it."""
+    import redis
+
+    env = base_env(FAISCEAU_REDIS_URL=redis_url, FAISCEAU_QUEUE="faisceau-webhooks-later",
+                   FAISCEAU_WEBHOOK_HOSTS="127.0.0.1", FAISCEAU_WEBHOOK_SECRET=SECRET)
+    port = free_port()
+    first = start_service(env, port, tmp_path / "first.log")
+    client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60)
+    pool = Workers(env, client, tmp_path)
+    second = None
+    try:
+        pool.ensure(1)
+        # Cancelled once the API is gone: the job ends with no API process running.
+        job_id = accepted_id(submit_raw(client, LADYBUG.read_bytes(),
+                                        **fixed_iterations(100_000),
+                                        webhook=receiver.url("/later")))
+        wait_until(lambda: client.get(f"/v1/jobs/{job_id}/events",
+                                      params={"after": 1, "wait": 5}).json()["events"],
+                   60, 0.05, "iteration 2")
+        stop_process(first)
+        store = redis.Redis.from_url(redis_url)
+        store.set(f"faisceau-webhooks-later:job:{job_id}:cancel", 1, ex=600)
+        key = f"faisceau-webhooks-later:job:{job_id}"
+        wait_until(lambda: store.hget(key, "status") == b"cancelled", 60, 0.05,
+                   "the worker to stop the job")
+        time.sleep(1.0)
+        assert not [r for r in receiver.requests if r["path"] == "/later"]
+        assert store.zscore("faisceau-webhooks-later:webhooks", job_id) <= time.time()
+
+        second = start_service(env, port, tmp_path / "second.log")
+        body = verified_body(receiver.received("/later")[0])
+        assert (body["id"], body["status"], body["partial"]) == (job_id, "cancelled", True)
+        hook = webhook_state(client, job_id, "delivered")
+        assert hook["attempts"] == 1
+        assert body["final_cost"] == client.get(f"/v1/jobs/{job_id}").json()["final_cost"]
+    finally:
+        pool.stop()
+        stop_process(first)
+        if second is not None:
+            stop_process(second)
+        client.close()
