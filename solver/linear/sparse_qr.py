@@ -35,9 +35,9 @@ from .base import PerSolveOptions, StepSolverOptions, StepSummary, failed
 # SuiteSparseQR_definitions.h: qmult's Y = Q^T X and solve's X = E (R \ B).
 SPQR_QTX = 0
 SPQR_RETX_EQUALS_B = 1
-# SPQR_ORDERING_COLAMD: on Ladybug 49-7776 a step took 3.7 s with COLAMD, 3.6 s with METIS,
-# 4.1 s with AMD and 5.6 s with SuiteSparseQR's default (AMD for this shape), the analysis
-# kept (docs/architecture.md, "Step solvers").
+# SPQR_ORDERING_COLAMD: a Ladybug 49-7776 step, the analysis kept, took 0.94 s (min of 4)
+# with COLAMD, 0.96 s with METIS, 1.00 s with SuiteSparseQR's default
+# (docs/architecture.md, "Step solvers").
 DEFAULT_ORDERING = 2
 
 
