@@ -91,7 +91,8 @@ def minres(operator: Apply, precondition: Apply, b: np.ndarray, eta: float,
     Choi's minres) on the symmetric A x = b from x = 0, M = `precondition` SPD.
 
     Stops when the M-norm residual estimate phibar <= eta |b|_M after at least
-    `min_iterations`, at `cap` iterations, at the deadline, or on an exact solve."""
+    `min_iterations`, at `cap` iterations, at the deadline, or on an exact solve (the
+    Lanczos process ends: beta = 0)."""
     dtype = b.dtype
     x = np.zeros_like(b)
     r1 = b.copy()
@@ -142,7 +143,7 @@ def minres(operator: Apply, precondition: Apply, b: np.ndarray, eta: float,
         w, w1 = w1, w
         x += dtype.type(phi) * w
         relative = phibar / beta1
-        if iteration >= min_iterations and (phibar <= tolerance or beta == 0.0):
+        if beta == 0.0 or (iteration >= min_iterations and phibar <= tolerance):
             return MinresResult(x, iteration, SUCCESS,
                                 f"converged: relative residual {relative:.3g}", relative, beta1)
         if past(deadline):
