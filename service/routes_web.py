@@ -51,7 +51,8 @@ def scene(job_id: str, backend: BackendDep, caller: CallerDep,
     try:
         problem = read_job_problem(store, job_id, backend.settings.max_decompressed_bytes)[0]
     except (BALFormatError, ColmapFormatError) as exc:
-        raise Problem(409, f"Job {job_id}'s input cannot be shown: invalid input: {exc}",
+        what = "COLMAP model" if isinstance(exc, ColmapFormatError) else "BAL file"
+        raise Problem(409, f"Job {job_id}'s input cannot be shown: invalid {what}: {exc}",
                       slug="no-scene", title="No scene") from None
     if source == "result":
         solution = store.load_result(job_id) if record.get("result_kind") else None
