@@ -41,14 +41,20 @@ SPQR_RETX_EQUALS_B = 1
 DEFAULT_ORDERING = 2
 
 
+# The bindings (and SuiteSparseQR) load with this module, which the factory imports before
+# a solve's clock starts.
+try:
+    from sparseqr import sparseqr as _sparseqr
+except ImportError as _error:  # pragma: no cover - the package is a dependency
+    _sparseqr, _import_error = None, _error
+
+
 def _bindings() -> tuple[Any, Any, Any]:
     """(ffi, lib, cholmod_common) of the `sparseqr` package, or a SolverError."""
-    try:
-        from sparseqr import sparseqr as bindings
-    except ImportError as error:  # pragma: no cover - the package is a dependency
+    if _sparseqr is None:  # pragma: no cover
         raise SolverError("linear_solver='sparse_qr' needs the sparseqr package (SuiteSparseQR "
-                          f"bindings): {error}") from error
-    return bindings.ffi, bindings.lib, bindings.cc
+                          f"bindings): {_import_error}")
+    return _sparseqr.ffi, _sparseqr.lib, _sparseqr.cc
 
 
 class _Pattern:
