@@ -5,12 +5,25 @@ them in its Full report block (a real headless Chromium)."""
 from __future__ import annotations
 
 import pytest
-from conftest import DUBROVNIK, accepted_id, submit_multipart, wait_terminal, wait_until
+from conftest import DUBROVNIK, ROOT, accepted_id, submit_multipart, wait_terminal, wait_until
 from test_full_report import FULL_REPORT_FIELDS
 from web.browser import available, start_chromium
 
 pytestmark = pytest.mark.integration
 
+ARTIFACTS = ROOT / "artifacts" / "web"
+# The Full report's rows as {"item:KEY" or "option:KEY": [cell texts]}, once it shows the
+# finished job (null before).
+READ_ROWS = """
+const rows = {};
+for (const row of document.querySelectorAll("#job-report tr")) {
+  const key = row.dataset.item ? `item:${row.dataset.item}`
+    : row.dataset.option ? `option:${row.dataset.option}` : null;
+  if (key) rows[key] = [...row.querySelectorAll("td")].map((cell) => cell.textContent);
+}
+const status = rows["item:status"];
+return status && status[0].startsWith("max_iterations") ? rows : null;
+"""
 OPTIONS = {"max_iterations": 10, "fixed_cameras": [0], "linear_solver": "cholmod",
            "num_threads": 1}
 
@@ -53,10 +66,12 @@ def test_job_page_shows_the_full_report(finished, service_url, tmp_path):
         driver.get(f"{service_url}/#/jobs/{finished['id']}")
         card = driver.find_element("id", "job-report-card")
         wait_until(card.is_displayed, 20, 0.1, "the Full report block")
+        # The block's rows, read in one script (a poll may re-render it between reads).
+        rows = wait_until(lambda: driver.execute_script(READ_ROWS), 20, 0.1,
+                          "the report of the finished job")
 
         def cells(attribute: str, key: str) -> list[str]:
-            row = driver.find_element("css selector", f'#job-report tr[data-{attribute}="{key}"]')
-            return [c.text for c in row.find_elements("tag name", "td")]
+            return rows[f"{attribute}:{key}"]
 
         assert cells("item", "num_parameters") == ["48"]
         assert cells("item", "num_effective_parameters") == ["39"]
@@ -77,5 +92,9 @@ def test_job_page_shows_the_full_report(finished, service_url, tmp_path):
         assert cells("option", "max_iterations") == ["10"]
         assert cells("option", "fixed_cameras") == ["0"]
         assert cells("option", "linear_solver") == ["cholmod"]
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
+        driver.execute_script("arguments[0].scrollIntoView()",
+                              driver.find_element("id", "job-report-card"))
+        driver.save_screenshot(str(ARTIFACTS / "job-full-report.png"))
     finally:
         driver.quit()

@@ -59,6 +59,7 @@ class JobPage {
     this.stopped = false;
     this.socket = null;
     this.options = null;
+    this.reportKey = null;
   }
 
   async start() {
@@ -112,7 +113,11 @@ class JobPage {
     this.enableActions();
   }
 
+  /** Render the Full report block; a poll that brings the same summary leaves it as is. */
   showReport(summary) {
+    const key = JSON.stringify([summary, this.options]);
+    if (key === this.reportKey) return;
+    this.reportKey = key;
     $("job-report-card").hidden = !renderReport($("job-report"), summary, this.options);
   }
 
