@@ -20,6 +20,7 @@ observed and not damped.
 
 from __future__ import annotations
 
+import threading
 import time
 import weakref
 from typing import Any
@@ -32,6 +33,9 @@ from ..jacobian import CAMERA_SIZE, POINT_SIZE, BAJacobian, Jacobian
 from ..options import SolverOptions
 from .base import PerSolveOptions, StepSolverOptions, StepSummary, failed
 
+# sparseqr keeps one cholmod_common (CHOLMOD's workspace) for the process: its calls must
+# not overlap, so solves on several threads take turns.
+_LOCK = threading.Lock()
 # SuiteSparseQR_definitions.h: qmult's Y = Q^T X and solve's X = E (R \ B).
 SPQR_QTX = 0
 SPQR_RETX_EQUALS_B = 1
@@ -193,20 +197,21 @@ class SparseQRSolver:
         m, n = jacobian.shape
         dtype = np.dtype(jacobian.dtype)
         rows, cols, key = augmented_pattern(jacobian)
-        if self._pattern is None or not _same_key(self._key, key):
-            self._pattern = _Pattern(rows, cols, (m + n, n), self.ordering)
-            self._key = key
-            self.symbolic_analyses += 1
-        t1 = time.perf_counter()
-        diagonal = np.asarray(per_solve.D, dtype=np.float64)
-        if not self._pattern.factor(augmented_values(jacobian, diagonal)):
-            return failed(np.zeros(n, dtype), "sparse_qr: SuiteSparseQR's factorization "
-                          "failed")
-        t2 = time.perf_counter()
+        values = augmented_values(jacobian, np.asarray(per_solve.D, dtype=np.float64))
         b = np.zeros(m + n)
         b[:m] = -np.asarray(residual, dtype=np.float64)
-        step = self._pattern.solve(b)
-        timings = {"symbolic_s": t1 - t0, "numeric_s": t2 - t1,
+        with _LOCK:
+            if self._pattern is None or not _same_key(self._key, key):
+                self._pattern = _Pattern(rows, cols, (m + n, n), self.ordering)
+                self._key = key
+                self.symbolic_analyses += 1
+            t1 = time.perf_counter()
+            if not self._pattern.factor(values):
+                return failed(np.zeros(n, dtype), "sparse_qr: SuiteSparseQR's factorization "
+                              "failed")
+            t2 = time.perf_counter()
+            step = self._pattern.solve(b)
+        timings = {"prepare_s": t1 - t0, "numeric_s": t2 - t1,
                    "solve_s": time.perf_counter() - t2}
         if step is None or not np.all(np.isfinite(step)):
             return failed(np.zeros(n, dtype), "sparse_qr: the step is not finite")
