@@ -1,17 +1,20 @@
 """float32 against float64 on the normal-equation step solvers (cholmod, pcg) and the
-augmented ones (lsmr, minres, sparse_qr), on real problems and a deliberately
-ill-conditioned synthetic one.
+augmented ones (lsmr, minres, sparse_qr), on real problems and deliberately
+ill-conditioned synthetic ones.
 
     python -m bench.conditioning --bal tests/data/ladybug-problem-49-7776-pre.txt.bz2
     python -m bench.conditioning --far 100 3000 0.3 --solvers cholmod pcg lsmr minres
+    python -m bench.conditioning --telephoto 60 1500 30
 
 `--far C P F` builds `far_points_problem(C, P, F)`: `make_synthetic(C, P)` with a fraction
-F of its points moved 10 to 1000 ring radii away along their observers' mean viewing ray
-(re-projected, noise added), so that point columns of J differ by up to ~1e6 in scale and
-the far points' depths are weakly determined. Every run is a full `solver.solve` with
-default options but the precision; C* is the lowest cost reached, cholmod's float64 minimum
-with tight tolerances included. Reports the final cost over C*, the status, LM iterations
-and wall time.
+F of its points moved 10 to 10^decades (`--decades`, default 3) ring radii away along
+their observers' mean viewing ray (re-projected, noise added), so that point columns of J
+differ by orders of magnitude in scale and the far points' depths are weakly determined.
+`--telephoto C P K` builds `telephoto_problem(C, P, K)`: near-affine cameras (moved K
+times farther back, focal lengths K times longer). Every run is a full `solver.solve` with
+default options but the precision; C* is the lowest cost reached, cholmod's float64
+minimum with tight tolerances included. Reports the final cost over C*, the status, LM
+iterations and wall time.
 """
 
 from __future__ import annotations
@@ -73,6 +76,26 @@ def far_points_problem(num_cameras: int, num_points: int, fraction: float, *,
                       truth.point_index.copy(), observations)
 
 
+def telephoto_problem(num_cameras: int, num_points: int, factor: float, *,
+                      noise_px: float = 0.5, seed: int = 0) -> BALProblem:
+    """`make_synthetic(C, P)` seen through near-affine cameras: each camera moved back
+    along its axis to `factor` times its distance from the ring's axis, its focal length
+    multiplied by `factor` (the images keep their size). Focal length and depth, and the
+    distortion terms (the normalized image radius shrinks by `factor`), become nearly
+    indistinguishable."""
+    synthetic = make_synthetic(num_cameras, num_points, noise_px=noise_px, seed=seed)
+    truth, start = synthetic.truth, synthetic.problem
+    rng = np.random.default_rng(seed + 1)
+    cameras, start_cameras = truth.cameras.copy(), start.cameras.copy()
+    for c in (cameras, start_cameras):  # ring cameras: t = -R c, so c -> factor c is t -> factor t
+        c[:, 3:6] *= factor
+        c[:, 6] *= factor
+    clean = project(cameras, truth.points, truth.camera_index, truth.point_index)
+    observations = clean + rng.normal(0.0, noise_px, size=clean.shape)
+    return BALProblem(start_cameras, start.points.copy(), truth.camera_index.copy(),
+                      truth.point_index.copy(), observations)
+
+
 def run(problem: BALProblem, name: str, precision: str) -> dict:
     """One default-options solve."""
     t0 = time.perf_counter()
@@ -100,6 +123,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--far", nargs=3, action="append", default=[],
                         metavar=("CAMERAS", "POINTS", "FRACTION"),
                         help="a far-points synthetic problem (repeatable)")
+    parser.add_argument("--telephoto", nargs=3, action="append", default=[],
+                        metavar=("CAMERAS", "POINTS", "FACTOR"),
+                        help="a near-affine-cameras synthetic problem (repeatable)")
     parser.add_argument("--solvers", nargs="+", default=list(SOLVERS))
     parser.add_argument("--precisions", nargs="+", default=list(PRECISIONS))
     parser.add_argument("--decades", type=float, default=3.0,
@@ -112,6 +138,9 @@ def main(argv: list[str] | None = None) -> int:
                          f"{args.decades:g} decades",
                          far_points_problem(int(cams), int(pts), float(fraction),
                                             decades=args.decades, seed=args.seed)))
+    for cams, pts, factor in args.telephoto:
+        problems.append((f"telephoto {cams}x{pts}, factor {factor}",
+                         telephoto_problem(int(cams), int(pts), float(factor), seed=args.seed)))
     print("command: python -m bench.conditioning " + shlex.join(argv or sys.argv[1:]))
     for label, problem in problems:
         tight = solve(problem, SolverOptions(linear_solver="cholmod", **TIGHT)).final_cost
