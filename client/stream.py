@@ -22,6 +22,7 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidSta
 from .errors import FaisceauError, ServerError, ServerUnavailable, WaitTimeout, error_class
 from .wire import (
     PROBLEM_BASE,
+    STREAM_CLOSE_SLUGS,
     EndMessage,
     ErrorMessage,
     IterationMessage,
@@ -182,6 +183,7 @@ def _refused(job_id: str, code: int | None, refusal: ErrorMessage | None) -> Fai
     if refusal is not None and refusal.status is not None:
         status = refusal.status
     slug = refusal.slug if refusal is not None else None
+    slug = slug or STREAM_CLOSE_SLUGS.get(code or 0)
     cls = error_class(status, slug) if status is not None else FaisceauError
     text = (refusal.detail if refusal is not None and refusal.detail
             else f"the server closed the stream of job {job_id} (code {code})")

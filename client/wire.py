@@ -359,28 +359,38 @@ def problem_slug(type_uri: str | None) -> str | None:
 
 @dataclass(frozen=True)
 class Column:
-    """One column of a table: the JSON key it shows, its heading, and its width in the
-    CLI's text table."""
+    """One column of a table: the JSON key it shows, its heading and width in the CLI's
+    text table, and its heading on the web page (which has room for symbols)."""
 
     key: str
     label: str
     width: int
+    heading: str
 
 
 # The live iteration table: Ceres' column order, plus `accepted`.
 ITERATION_COLUMNS: tuple[Column, ...] = (
-    Column("iteration", "iter", 5), Column("cost", "cost", 13),
-    Column("cost_change", "cost_change", 12), Column("gradient_max_norm", "|gradient|", 11),
-    Column("step_norm", "|step|", 11), Column("trust_region_radius", "tr_radius", 11),
-    Column("step_accepted", "accepted", 9), Column("linear_solver_iterations", "lin_iter", 9),
-    Column("iteration_time_s", "iter_time", 10), Column("wall_time_s", "total_time", 11),
+    Column("iteration", "iter", 5, "iter"), Column("cost", "cost", 13, "cost"),
+    Column("cost_change", "cost_change", 12, "Δcost"),
+    Column("gradient_max_norm", "|gradient|", 11, "|g|∞"),
+    Column("step_norm", "|step|", 11, "|step|"),
+    Column("trust_region_radius", "tr_radius", 11, "radius"),
+    Column("step_accepted", "accepted", 9, "ok"),
+    Column("linear_solver_iterations", "lin_iter", 9, "lin. it."),
+    Column("iteration_time_s", "iter_time", 10, "time s"),
+    Column("wall_time_s", "total_time", 11, "total s"),
 )
 # The job list (CLI `list`, the web page's recent jobs); `problem` is cameras/points/obs.
 JOB_COLUMNS: tuple[Column, ...] = (
-    Column("id", "id", 32), Column("name", "name", 24), Column("status", "status", 17),
-    Column("problem", "cameras/points/obs", 22), Column("final_cost", "final_cost", 13),
-    Column("iterations", "iterations", 10), Column("duration_s", "duration", 10),
+    Column("id", "id", 32, "job"), Column("name", "name", 24, "name"),
+    Column("status", "status", 17, "status"),
+    Column("problem", "cameras/points/obs", 22, "cameras/points/observations"),
+    Column("final_cost", "final_cost", 13, "final cost"),
+    Column("iterations", "iterations", 10, "iterations"),
+    Column("duration_s", "duration", 10, "duration"),
 )
+# Application close codes of the websocket (4000 + HTTP status) and their problem slugs.
+STREAM_CLOSE_SLUGS: dict[int, str] = {4404: "job-not-found", 4429: "too-many-streams"}
 
 
 def constants() -> dict[str, Any]:
@@ -390,8 +400,8 @@ def constants() -> dict[str, Any]:
         "terminal_statuses": [s.value for s in JobStatus if s in TERMINAL_STATUSES],
         "cancelling": CANCELLING,
         "message_types": sorted(MESSAGE_TYPES),
-        "iteration_columns": [{"key": c.key, "label": c.label} for c in ITERATION_COLUMNS],
-        "job_columns": [{"key": c.key, "label": c.label} for c in JOB_COLUMNS],
+        "iteration_columns": [{"key": c.key, "heading": c.heading} for c in ITERATION_COLUMNS],
+        "job_columns": [{"key": c.key, "heading": c.heading} for c in JOB_COLUMNS],
         "problem_base": PROBLEM_BASE,
         "problem_types": {p.slug: {"status": p.status, "title": p.title}
                           for p in PROBLEM_TYPES.values()},
@@ -406,6 +416,7 @@ __all__ = [
     "CancelState", "Column", "EndMessage", "ErrorMessage", "EventList", "IterationMessage",
     "JobAccepted", "JobLinks", "JobList", "JobStatus", "JobView", "OtherMessage",
     "PointsMessage", "ProblemSize", "ProblemType", "QueuedMessage", "RestartMessage",
-    "ResultKind", "SolutionMessage", "StreamMessage", "SummaryMessage", "ValidationError",
+    "ResultKind", "STREAM_CLOSE_SLUGS", "SolutionMessage", "StreamMessage", "SummaryMessage",
+    "ValidationError",
     "constants", "dump_message", "parse_message", "problem_slug",
 ]

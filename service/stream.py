@@ -104,8 +104,9 @@ async def _disconnected(websocket: WebSocket) -> None:
 
 
 async def _not_found(websocket: WebSocket, job_id: str) -> None:
+    # The close code (4404) says what the status would: the client maps it to JobNotFound.
     await websocket.send_text(dumps_safe(dump_message(ErrorMessage(
-        detail=f"There is no job {job_id!r}.", status=404, slug="job-not-found"))))
+        detail=f"There is no job {job_id!r}."))))
     await websocket.close(code=CLOSE_NOT_FOUND)
 
 

@@ -273,3 +273,12 @@ def test_wire_js_imports_in_node_with_the_contracts_values(tmp_path: Path):
                           str(STATIC / "js" / "wire.js")], capture_output=True, text=True,
                          timeout=60, check=True)
     assert json.loads(out.stdout) == {k.upper(): v for k, v in wire.constants().items()}
+
+
+def test_stream_close_codes_are_the_catalogues():
+    from service.stream import CLOSE_NOT_FOUND, CLOSE_TOO_MANY_STREAMS
+
+    assert wire.STREAM_CLOSE_SLUGS == {CLOSE_NOT_FOUND: "job-not-found",
+                                       CLOSE_TOO_MANY_STREAMS: "too-many-streams"}
+    for code, slug in wire.STREAM_CLOSE_SLUGS.items():
+        assert PROBLEM_TYPES[slug].status == code - 4000

@@ -61,7 +61,7 @@ const CELLS = {
   iterations: (job) => job.iterations ?? "", duration_s: (job) => formatDuration(job.duration_s),
   created_at: (job) => formatTime(job.created_at),
 };
-const COLUMNS = [...JOB_COLUMNS, { key: "created_at", label: "created" }];
+const COLUMNS = [...JOB_COLUMNS, { key: "created_at", heading: "created" }];
 const NUMERIC = new Set(["final_cost", "iterations", "duration_s"]);
 
 function cellText(job, key) {
@@ -101,7 +101,7 @@ async function refreshJobs() {
 
 function wireUpload() {
   $("jobs-head").replaceChildren(...COLUMNS.map((c) => Object.assign(
-    document.createElement("th"), { textContent: c.label })));
+    document.createElement("th"), { textContent: c.heading })));
   const zone = $("drop-zone");
   $("file-input").addEventListener("change", (e) => choose(e.target.files[0]));
   zone.addEventListener("dragover", (e) => { e.preventDefault(); zone.classList.add("over"); });

@@ -290,7 +290,7 @@ let wired = false;
 
 function wire() {
   $("iterations-head").replaceChildren(...ITERATION_COLUMNS.map((c) => Object.assign(
-    document.createElement("th"), { textContent: c.label, title: c.key })));
+    document.createElement("th"), { textContent: c.heading, title: c.key })));
   plot = new ConvergencePlot($("plot"));
   viewer = new PointView($("viewer"));
   $("cancel-button").addEventListener("click", () => page && page.cancel());
