@@ -39,9 +39,9 @@ _LOCK = threading.Lock()
 # SuiteSparseQR_definitions.h: qmult's Y = Q^T X and solve's X = E (R \ B).
 SPQR_QTX = 0
 SPQR_RETX_EQUALS_B = 1
-# SPQR_ORDERING_COLAMD: a Ladybug 49-7776 step, the analysis kept, took 0.94 s (min of 4)
-# with COLAMD, 0.96 s with METIS, 1.00 s with SuiteSparseQR's default
-# (docs/architecture.md, "Step solvers").
+# SPQR_ORDERING_COLAMD: on a Ladybug 49-7776 step COLAMD, METIS and SuiteSparseQR's default
+# ordering were within noise of each other (`python -m bench.augmented_solvers qr`,
+# docs/architecture.md "Step solvers").
 DEFAULT_ORDERING = 2
 
 
