@@ -17,7 +17,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .bal import BALProblem
-from .colmap_convert import ColmapMapping, apply_solution, bal_to_colmap, colmap_to_bal
+from .colmap_convert import (
+    SUPPORTED_MODELS,
+    ColmapMapping,
+    apply_solution,
+    bal_to_colmap,
+    colmap_to_bal,
+)
 from .colmap_format import (
     FILES,
     SUFFIX,
@@ -38,11 +44,14 @@ __all__ = [
     "ColmapFormatError",
     "ColmapMapping",
     "ColmapModel",
+    "SIGMA_FILE",
     "read_model",
+    "read_observation_sigmas",
     "read_model_zip",
     "read_problem",
     "read_problem_zip",
     "read_shared_problem",
+    "shared_intrinsics_reason",
     "solution_model",
     "write_model",
     "write_model_zip",
@@ -51,27 +60,119 @@ __all__ = [
 MAX_ZIP_BYTES = 2**31  # most decompressed bytes read from an archive's three files
 
 
-def read_problem(folder: str | os.PathLike) -> tuple[BALProblem, ColmapMapping]:
-    """The BAL problem of the COLMAP model in `folder`, and the mapping to write its
-    solution back (errors name the file and line inside `folder`)."""
-    model = read_model(folder)
+SIGMA_FILE = "observation_sigmas.txt"  # optional per-observation sigmas beside a model
+
+
+def read_problem(folder: str | os.PathLike, observation_sigma_px: float = 1.0, *,
+                 model: ColmapModel | None = None) -> tuple[BALProblem, ColmapMapping]:
+    """The BAL problem of the COLMAP model in `folder`, one BAL camera per image, and the
+    mapping to write its solution back (errors name the file and line inside `folder`).
+    With an `observation_sigmas.txt` in `folder` (`read_observation_sigmas`) the problem
+    holds per-observation sigmas, `observation_sigma_px` for the observations it omits.
+    `model` is the model of `folder` where it has been read already."""
+    model = model or read_model(folder)
     try:
-        return colmap_to_bal(model)
+        problem, mapping = colmap_to_bal(model)
     except ColmapFormatError as err:
         raise err.within(folder) from None
+    sigma = read_observation_sigmas(folder, mapping.keypoints, observation_sigma_px)
+    if sigma is not None:
+        problem = BALProblem(problem.cameras, problem.points, problem.camera_index,
+                             problem.point_index, problem.observations, sigma)
+    return problem, mapping
 
 
-def read_shared_problem(folder: str | os.PathLike) -> tuple[ModelProblem, ModelMapping]:
+def read_shared_problem(folder: str | os.PathLike, observation_sigma_px: float = 1.0, *,
+                        model: ColmapModel | None = None
+                        ) -> tuple[ModelProblem, ModelMapping]:
     """The COLMAP model in `folder` as a ModelProblem whose shared cameras stay shared
     (`solver.colmap_model`; solve it with `solver.model_problem.solve_model`, write it back
-    with `model_to_colmap` and `write_model`)."""
+    with `model_to_colmap` and `write_model`); sigmas and `model` as for `read_problem`."""
     from .colmap_model import colmap_to_model  # scipy.sparse: only where it is needed
 
-    model = read_model(folder)
+    model = model or read_model(folder)
     try:
-        return colmap_to_model(model)
+        problem, mapping = colmap_to_model(model)
     except ColmapFormatError as err:
         raise err.within(folder) from None
+    sigma = read_observation_sigmas(folder, mapping.keypoints, observation_sigma_px)
+    if sigma is not None:
+        problem.observation_sigma = sigma
+        mapping.initial.observation_sigma = sigma
+    return problem, mapping
+
+
+def shared_intrinsics_reason(model: ColmapModel) -> str | None:
+    """Why `model` needs the shared-intrinsics path (`read_shared_problem`), or None when
+    one BAL camera per image (`read_problem`) holds it exactly: a camera shared by several
+    images, or a camera model BAL's camera lacks (PINHOLE with fx != fy, OPENCV, ...)."""
+    counts: dict[int, int] = {}
+    for image in model.images.values():
+        counts[image.camera_id] = counts.get(image.camera_id, 0) + 1
+    for cam in model.cameras.values():
+        if counts.get(cam.camera_id, 0) > 1:
+            return f"camera {cam.camera_id} is shared by {counts[cam.camera_id]} images"
+    for cam in model.cameras.values():
+        if cam.model not in SUPPORTED_MODELS:
+            return f"camera {cam.camera_id} is {cam.model}"
+        if cam.model == "PINHOLE" and cam.params[0] != cam.params[1]:
+            return f"camera {cam.camera_id} is PINHOLE with fx != fy"
+    return None
+
+
+def read_observation_sigmas(folder: str | os.PathLike, keypoints: np.ndarray,
+                            default: float = 1.0) -> np.ndarray | None:
+    """Per-observation sigmas (pixels) from `folder`/observation_sigmas.txt, or None when
+    there is no such file. Each line is ``IMAGE_ID POINT2D_IDX SIGMA_PX`` (the keypoint
+    as images.txt numbers it, from 0), ``#`` starts a comment; observation k is keypoint
+    ``keypoints[k]`` = (image id, point2D idx). Observations the file omits get `default`.
+    A line that is not three numbers, a sigma that is not positive and finite, a keypoint
+    that observes no point of the model, or one given twice is a ColmapFormatError naming
+    the file and the line."""
+    path = Path(folder) / SIGMA_FILE
+    if not path.is_file():
+        return None
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as err:
+        raise ColmapFormatError(str(path), 0, f"not a UTF-8 text file: {err}") from None
+    keys = np.asarray(keypoints, dtype=np.int64).reshape(-1, 2)
+    index = {(i, k): n for n, (i, k) in enumerate(keys.tolist())}
+    images = {i for i, _ in keys.tolist()}
+    sigma = np.full(len(keys), float(default))
+    given: dict[int, int] = {}
+    for number, line in enumerate(text.splitlines(), 1):
+        fields = line.split("#", 1)[0].split()
+        if not fields:
+            continue
+        if len(fields) != 3:
+            raise ColmapFormatError(str(path), number, "expected 3 fields 'IMAGE_ID "
+                                    f"POINT2D_IDX SIGMA_PX', found {len(fields)}")
+        try:
+            image_id, idx = int(fields[0]), int(fields[1])
+        except ValueError:
+            raise ColmapFormatError(str(path), number, "IMAGE_ID and POINT2D_IDX must be "
+                                    f"integers, found {fields[0]!r} {fields[1]!r}") from None
+        try:
+            value = float(fields[2])
+        except ValueError:
+            raise ColmapFormatError(str(path), number, "SIGMA_PX is not a number: "
+                                    f"{fields[2]!r}") from None
+        if not (np.isfinite(value) and value > 0):
+            raise ColmapFormatError(str(path), number, "SIGMA_PX must be positive and "
+                                    f"finite, found {fields[2]}")
+        k = index.get((image_id, idx))
+        if k is None:
+            reason = (f"image {image_id} has no observation in the model (no such image, "
+                      "or none of its keypoints observes a 3D point)" if image_id not in images
+                      else f"keypoint {idx} of image {image_id} observes no 3D point")
+            raise ColmapFormatError(str(path), number, reason)
+        if k in given:
+            raise ColmapFormatError(str(path), number, f"keypoint {idx} of image "
+                                    f"{image_id} was already given on line {given[k]}")
+        given[k] = number
+        sigma[k] = value
+    return sigma
 
 
 def read_problem_zip(source: bytes | str | os.PathLike, *,

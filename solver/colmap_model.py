@@ -24,20 +24,22 @@ from .colmap_format import (
 )
 from .model_problem import ModelEvaluator, ModelProblem
 
-__all__ = ["ModelMapping", "colmap_to_model", "model_to_colmap"]
+__all__ = ["ModelMapping", "colmap_to_model", "model_to_colmap", "problem_to_colmap"]
 
 
 @dataclass(eq=False)
 class ModelMapping:
     """How a ModelProblem made by `colmap_to_model` relates to its model: camera c is
-    ``camera_ids[c]``, image i ``image_ids[i]``, point j ``point_ids[j]``; `initial` is
-    the problem as read (to tell what a solve left unchanged)."""
+    ``camera_ids[c]``, image i ``image_ids[i]``, point j ``point_ids[j]``, observation k
+    keypoint ``keypoints[k]`` = (image id, point2D idx); `initial` is the problem as read
+    (to tell what a solve left unchanged)."""
 
     model: ColmapModel
     camera_ids: np.ndarray
     image_ids: np.ndarray
     point_ids: np.ndarray
     initial: ModelProblem
+    keypoints: np.ndarray | None = None
 
 
 def colmap_to_model(model: ColmapModel) -> tuple[ModelProblem, ModelMapping]:
@@ -75,7 +77,8 @@ def colmap_to_model(model: ColmapModel) -> tuple[ModelProblem, ModelMapping]:
     mapping = ModelMapping(model, np.array([c.camera_id for c in cams], dtype=np.int64),
                            np.array([im.image_id for im in images], dtype=np.int64),
                            np.array([p.point3D_id for p in points], dtype=np.uint64),
-                           problem)
+                           problem,
+                           np.column_stack([track_images, track_idxs]).astype(np.int64))
     return problem, mapping
 
 
@@ -120,3 +123,37 @@ def _track_errors(problem: ModelProblem) -> np.ndarray:
     norms = np.hypot(r[:, 0], r[:, 1])
     sums = np.bincount(problem.point_index, weights=norms, minlength=m)
     return sums / np.maximum(np.bincount(problem.point_index, minlength=m), 1)
+
+
+def problem_to_colmap(problem: ModelProblem, fmt: str = "text", width: int = 640,
+                      height: int = 480) -> ColmapModel:
+    """A new COLMAP model holding `problem`: camera c is camera c + 1 (its model and
+    parameters, `width` x `height`), image i is image i + 1 named ``image-{i}.png`` with
+    the keypoints of its observations in observation order, point j is point j + 1, grey,
+    its track in observation order. `colmap_to_model` reads it back as `problem`, up to
+    the rounding of angle-axis through the quaternion."""
+    cameras = {c + 1: ColmapCamera(c + 1, name, width, height, p.copy())
+               for c, (name, p) in enumerate(problem.cameras)}
+    q = angle_axis_to_quaternion(problem.poses[:, :3])
+    n, m = problem.num_images, problem.num_points
+    order = np.argsort(problem.image_index, kind="stable")
+    starts = np.searchsorted(problem.image_index[order], np.arange(n + 1))
+    position = np.empty(problem.num_observations, dtype=np.int64)  # keypoint index
+    position[order] = np.arange(problem.num_observations) - np.repeat(
+        starts[:n], np.diff(starts))
+    images = {}
+    for i in range(n):
+        mine = order[starts[i]:starts[i + 1]]
+        images[i + 1] = ColmapImage(i + 1, q[i].copy(), problem.poses[i, 3:].copy(),
+                                    int(problem.image_camera[i]) + 1, f"image-{i}.png",
+                                    problem.observations[mine].reshape(-1, 2),
+                                    problem.point_index[mine] + 1)
+    by_point = np.argsort(problem.point_index, kind="stable")
+    bounds = np.searchsorted(problem.point_index[by_point], np.arange(m + 1))
+    grey = np.array([128, 128, 128], dtype=np.uint8)
+    points = {}
+    for j in range(m):
+        track = by_point[bounds[j]:bounds[j + 1]]
+        points[j + 1] = ColmapPoint(j + 1, problem.points[j].copy(), grey, 0.0,
+                                    problem.image_index[track] + 1, position[track])
+    return ColmapModel(cameras, images, points, "binary" if fmt == "binary" else "text")

@@ -181,6 +181,73 @@ class ModelProblem:
         return cls(cameras, poses, np.arange(len(cams)), problem.points, problem.camera_index,
                    problem.point_index, obs, getattr(problem, "observation_sigma", None))
 
+    def behind_camera(self) -> np.ndarray:
+        """Per observation, whether its point lies behind its image (depth <= 0), where
+        COLMAP zeroes the residual and Faisceau does not."""
+        if not self.num_observations:
+            return np.zeros(0, dtype=bool)
+        w = self.poses[:, :3]
+        cams = np.zeros((self.num_images, 9))
+        cams[:, :3] = w
+        rows = camera_table(cams, np.dtype(np.float64), False)[:, 6:9]  # R's third row
+        depth = (np.einsum("kj,kj->k", rows[self.image_index], self.points[self.point_index])
+                 + self.poses[self.image_index, 5])
+        return depth <= 0
+
+    def bal_poses(self) -> np.ndarray:
+        """The images' poses in BAL's frame (n x 6: R' = D R, t' = D t)."""
+        return np.column_stack([_flip_rotations(self.poses[:, :3]), self.poses[:, 3:] * _FLIP])
+
+    def info(self) -> dict[str, Any]:
+        """Counts and observations per image / per point, JSON-ready (`BALProblem.info`'s
+        keys where they apply, with num_images beside num_cameras)."""
+        from .bal import _count_stats
+
+        return {
+            "camera_models": "shared intrinsics",
+            "num_cameras": self.num_cameras,
+            "num_images": self.num_images,
+            "num_points": self.num_points,
+            "num_observations": self.num_observations,
+            "num_parameters": self.num_parameters,
+            "observations_per_image": _count_stats(
+                np.bincount(self.image_index, minlength=self.num_images)),
+            "observations_per_point": _count_stats(
+                np.bincount(self.point_index, minlength=self.num_points)),
+            "observation_uncertainty": "none" if self.observation_sigma is None else "sigma",
+        }
+
+    def to_bal(self, camera_ids: Sequence[int] | None = None) -> Any:
+        """The per-image BAL problem of this one (each image its own BAL camera with its
+        camera's f, k1, k2, observations centred on its principal point, in BAL's frame):
+        the same residuals up to the sign of y, so the same cost. A SolverError names the
+        first camera BAL cannot hold (OPENCV, PINHOLE with fx != fy), by its index or by
+        ``camera_ids[c]`` where given."""
+        from .bal import BALProblem
+
+        intrinsics = np.empty((self.num_cameras, 5))  # f, k1, k2, cx, cy
+        for c, (name, p) in enumerate(self.cameras):
+            if name == "SIMPLE_PINHOLE" or (name == "PINHOLE" and p[0] == p[1]):
+                intrinsics[c] = (p[0], 0.0, 0.0, *p[-2:])
+            elif name == "SIMPLE_RADIAL":
+                intrinsics[c] = (p[0], p[3], 0.0, p[1], p[2])
+            elif name == "RADIAL":
+                intrinsics[c] = (p[0], p[3], p[4], p[1], p[2])
+            else:
+                what = "PINHOLE with fx != fy" if name == "PINHOLE" else name
+                label = c if camera_ids is None else camera_ids[c]
+                raise SolverError(f"camera {label} is {what}, which a BAL camera (one focal "
+                                  "length, radial k1 and k2) cannot hold")
+        per_image = intrinsics[self.image_camera]
+        cams = np.empty((self.num_images, 9))
+        cams[:, :6] = self.bal_poses()
+        cams[:, 6:] = per_image[:, :3]
+        pp = per_image[self.image_index, 3:]
+        obs = np.column_stack([self.observations[:, 0] - pp[:, 0],
+                               -(self.observations[:, 1] - pp[:, 1])])
+        return BALProblem(cams, self.points.copy(), self.image_index.copy(),
+                          self.point_index.copy(), obs, self.observation_sigma)
+
     def to_bal_cameras(self) -> np.ndarray:
         """BAL cameras (n x 9) of a problem with one RADIAL camera per image at cx = cy =
         0 (the inverse of `from_bal`)."""
@@ -449,6 +516,18 @@ def check_model_options(options: SolverOptions) -> None:
     if options.covariance:
         raise SolverError("the covariance is not computed for camera models with shared "
                           "intrinsics (COLMAP models) yet: solve without covariance")
+
+
+def check_model_solve(problem: ModelProblem, options: SolverOptions,
+                      fixed_intrinsics: Sequence[int] = ()) -> None:
+    """The SolverError `solve_model` would raise before its first iteration, raised now:
+    options this path does not run, a step solver it lacks, an index out of range."""
+    from .linear.model_schur import ModelSchurSolver
+
+    check_model_options(options)
+    fixed_mask(problem, options, fixed_intrinsics)
+    ModelSchurSolver(problem.num_camera_parameters, problem.point_index, problem.num_points,
+                     StepSolverOptions.of(options))
 
 
 def solve_model(problem: ModelProblem, options: SolverOptions | None = None,

@@ -164,3 +164,64 @@ def _perturb_cameras(
     out[:, 3:6] += rng.normal(0.0, noise * depth, size=(n, 3))
     out[:, 6] *= 1.0 + rng.normal(0.0, noise, size=n)
     return out
+
+
+# ------------------------------------------------ camera models with shared intrinsics
+
+MODEL_PARAMS = {
+    "SIMPLE_PINHOLE": [500.0, 320.0, 240.0],
+    "PINHOLE": [510.0, 490.0, 320.0, 240.0],
+    "SIMPLE_RADIAL": [500.0, 320.0, 240.0, -0.08],
+    "RADIAL": [500.0, 320.0, 240.0, -0.08, 0.02],
+    "OPENCV": [510.0, 490.0, 320.0, 240.0, -0.08, 0.02, 0.003, -0.002],
+}
+"""Plausible parameters of every camera model (640 x 480 pixels), in COLMAP's order."""
+
+
+def synthetic_model(seed: int = 0, images: int = 24, points: int = 400, noise: float = 0.5,
+                    cameras: int = 2):
+    """`cameras` (2 or 3) COLMAP cameras, OPENCV, SIMPLE_RADIAL and then RADIAL, shared in
+    turn by `images` images on a ring (COLMAP's frame: the camera looks down +z) looking
+    at a cloud of points, each seen by 6 images: (truth, start) ModelProblems whose
+    observations carry Gaussian `noise` px; the start's intrinsics, poses and points are
+    perturbed. Same arguments, same problems."""
+    from .colmap_convert import quaternion_to_angle_axis
+    from .model_problem import ModelEvaluator, ModelProblem
+
+    if cameras not in (2, 3):
+        raise ValueError("synthetic_model makes 2 or 3 cameras")
+    rng = np.random.default_rng(seed)
+    names = ("OPENCV", "SIMPLE_RADIAL", "RADIAL")[:cameras]
+    cams = [(name, np.array(MODEL_PARAMS[name])) for name in names]
+    angles = np.linspace(0, 2 * np.pi, images, endpoint=False)
+    poses = np.zeros((images, 6))
+    for i, a in enumerate(angles):
+        centre = np.array([6 * np.cos(a), 6 * np.sin(a), 0.3 * np.sin(3 * a)])
+        z = -centre / np.linalg.norm(centre)
+        xa = np.cross([0.0, 0.0, 1.0], z)
+        xa /= np.linalg.norm(xa)
+        rot = np.array([xa, np.cross(z, xa), z])        # world to camera rows
+        q = Rotation.from_matrix(rot).as_quat()          # x y z w
+        poses[i, :3] = quaternion_to_angle_axis(np.array([[q[3], q[0], q[1], q[2]]]))[0]
+        poses[i, 3:] = -rot @ centre
+    xyz = rng.uniform(-1.5, 1.5, (points, 3))
+    image_camera = np.arange(images) % cameras
+    obs_i, obs_j = [], []
+    for j in range(points):
+        seen = rng.choice(images, size=6, replace=False)
+        obs_i += seen.tolist()
+        obs_j += [j] * 6
+    truth = ModelProblem(cams, poses, image_camera, xyz, obs_i, obs_j,
+                         np.zeros((len(obs_i), 2)))
+    uv = ModelEvaluator(truth).residuals(truth.x0())    # observations 0: the projections
+    observed = uv + noise * rng.standard_normal(uv.shape)
+    truth = ModelProblem(cams, poses, image_camera, xyz, obs_i, obs_j, observed)
+    start_cams = [(name, p * (1 + np.r_[0.02, 0.02, 0, 0, 0.2, 0.2, 0.2, 0.2][:len(p)]))
+                  for name, p in cams]
+    start_cams[1] = ("SIMPLE_RADIAL", cams[1][1] * np.array([1.03, 1, 1, 1.3]))
+    if cameras == 3:
+        start_cams[2] = ("RADIAL", cams[2][1] * np.array([1.03, 1, 1, 1.3, 1.3]))
+    start_poses = poses + np.r_[[0.01] * 3, [0.05] * 3] * rng.standard_normal(poses.shape)
+    start = ModelProblem(start_cams, start_poses, image_camera,
+                         xyz + 0.05 * rng.standard_normal(xyz.shape), obs_i, obs_j, observed)
+    return truth, start

@@ -17,6 +17,7 @@ from solver.colmap_format import (
 from solver.colmap_model import colmap_to_model, model_to_colmap
 from solver.errors import SolverError
 from solver.model_problem import ModelEvaluator, ModelProblem, solve_model
+from solver.synthetic import synthetic_model
 
 PARAMS = {
     "SIMPLE_PINHOLE": [500.0, 320.0, 240.0],
@@ -70,48 +71,6 @@ def test_unknown_model_and_wrong_parameter_count_are_clear_errors():
     with pytest.raises(SolverError, match="RADIAL takes 5 parameters"):
         ModelProblem([("RADIAL", [1.0, 2.0])], np.zeros((1, 6)), [0], np.zeros((0, 3)),
                      [], [], np.zeros((0, 2)))
-
-
-def synthetic_model(seed: int = 0, images: int = 24, points: int = 400, noise: float = 0.5):
-    """Two cameras (OPENCV and SIMPLE_RADIAL) shared by `images` images on a ring looking
-    at a cloud of points: (truth, start) ModelProblems, observations with `noise` px."""
-    rng = np.random.default_rng(seed)
-    from solver.colmap_convert import quaternion_to_angle_axis
-
-    cams = [("OPENCV", np.array(PARAMS["OPENCV"])),
-            ("SIMPLE_RADIAL", np.array(PARAMS["SIMPLE_RADIAL"]))]
-    angles = np.linspace(0, 2 * np.pi, images, endpoint=False)
-    poses = np.zeros((images, 6))
-    for i, a in enumerate(angles):
-        centre = np.array([6 * np.cos(a), 6 * np.sin(a), 0.3 * np.sin(3 * a)])
-        z = -centre / np.linalg.norm(centre)
-        xa = np.cross([0.0, 0.0, 1.0], z)
-        xa /= np.linalg.norm(xa)
-        rot = np.array([xa, np.cross(z, xa), z])        # world to camera rows
-        from scipy.spatial.transform import Rotation
-
-        q = Rotation.from_matrix(rot).as_quat()          # x y z w
-        poses[i, :3] = quaternion_to_angle_axis(np.array([[q[3], q[0], q[1], q[2]]]))[0]
-        poses[i, 3:] = -rot @ centre
-    xyz = rng.uniform(-1.5, 1.5, (points, 3))
-    image_camera = np.arange(images) % 2
-    obs_i, obs_j = [], []
-    for j in range(points):
-        seen = rng.choice(images, size=6, replace=False)
-        obs_i += seen.tolist()
-        obs_j += [j] * 6
-    truth = ModelProblem(cams, poses, image_camera, xyz, obs_i, obs_j,
-                         np.zeros((len(obs_i), 2)))
-    uv = ModelEvaluator(truth).residuals(truth.x0())    # observations 0: the projections
-    observed = uv + noise * rng.standard_normal(uv.shape)
-    truth = ModelProblem(cams, poses, image_camera, xyz, obs_i, obs_j, observed)
-    start_cams = [(name, p * (1 + np.r_[0.02, 0.02, 0, 0, 0.2, 0.2, 0.2, 0.2][:len(p)]))
-                  for name, p in cams]
-    start_cams[1] = ("SIMPLE_RADIAL", cams[1][1] * np.array([1.03, 1, 1, 1.3]))
-    start_poses = poses + np.r_[[0.01] * 3, [0.05] * 3] * rng.standard_normal(poses.shape)
-    start = ModelProblem(start_cams, start_poses, image_camera,
-                         xyz + 0.05 * rng.standard_normal(xyz.shape), obs_i, obs_j, observed)
-    return truth, start
 
 
 def test_evaluator_jacobian_matches_finite_differences():
