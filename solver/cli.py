@@ -12,6 +12,8 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from .backends.compiled import aot_manifest, numba_available
 from .backends.kernel_load import PRECISION_DTYPES, KernelLoad, load_kernels
 from .bal import BALProblem, read_bal, write_bal
@@ -22,6 +24,9 @@ from .report import IterationReport, SolveSummary
 
 if TYPE_CHECKING:
     from .colmap_convert import ColmapMapping
+    from .colmap_format import ColmapModel
+    from .colmap_model import ModelMapping
+    from .model_problem import ModelSolveSummary
 
 TABLE_HEADER = (f"{'iter':>4} {'cost':>13} {'cost_change':>11} {'|gradient|':>10} {'|step|':>10} "
                 f"{'tr_ratio':>9} {'tr_radius':>9} {'ls_iter':>7} {'iter_time':>9} "
@@ -66,7 +71,8 @@ def summary_text(s: SolveSummary) -> str:
 OUT_FORMATS = ("bal", "ply", "npz", "colmap-text", "colmap-bin")
 
 
-def out_format(out: Path, given: str | None, mapping: ColmapMapping | None) -> str:
+def out_format(out: Path, given: str | None,
+               mapping: ColmapMapping | ModelMapping | None) -> str:
     """The format to write: `given`, else from the suffix (.ply, .npz, .bal/.txt/.bz2/.gz:
     BAL), else a COLMAP model in the input's own format for a COLMAP input, else BAL."""
     if given:
@@ -102,20 +108,128 @@ def write_solution(problem: BALProblem, summary: SolveSummary, out: Path,
         write_bal(problem.with_solution(summary.cameras, summary.points), out)
 
 
-def read_problem(path: str) -> tuple[BALProblem, ColmapMapping | None]:
-    """A BAL file, or the COLMAP model in a folder with its mapping back."""
+def _warn_behind(behind: int, total: int) -> None:
+    if behind:
+        print(f"warning: {behind} of {total} observations have their point behind the "
+              "camera: COLMAP counts their residuals as zero, Faisceau counts them "
+              "(docs/colmap.md)", file=sys.stderr)
+
+
+def read_problem(path: str, observation_sigma_px: float = 1.0, *,
+                 model: ColmapModel | None = None
+                 ) -> tuple[BALProblem, ColmapMapping | None]:
+    """A BAL file, or the COLMAP model in a folder with its mapping back (one BAL camera
+    per image; per-observation sigmas from its observation_sigmas.txt, if any)."""
     if not Path(path).is_dir():
         return read_bal(path), None
     from .colmap import read_problem as read_colmap
     from .colmap_convert import behind_camera
 
-    problem, mapping = read_colmap(path)
-    behind = int(behind_camera(problem).sum())
-    if behind:
-        print(f"warning: {behind} of {problem.num_observations} observations have their "
-              "point behind the camera: COLMAP counts their residuals as zero, Faisceau "
-              "counts them (docs/colmap.md)", file=sys.stderr)
+    problem, mapping = read_colmap(path, observation_sigma_px, model=model)
+    _warn_behind(int(behind_camera(problem).sum()), problem.num_observations)
     return problem, mapping
+
+
+def shared_path_reason(args: argparse.Namespace) -> tuple[ColmapModel | None, str | None]:
+    """For a COLMAP model folder: the model, and why it takes the shared-intrinsics path
+    (None: the per-image BAL path, because no camera needs sharing or --split-cameras)."""
+    if not Path(args.file).is_dir():
+        return None, None
+    from .colmap import read_model, shared_intrinsics_reason
+
+    model = read_model(args.file)
+    return model, None if args.split_cameras else shared_intrinsics_reason(model)
+
+
+def _emitter(report: str):
+    if report == "jsonl":
+        def emit(r: IterationReport) -> None:
+            print(r.model_dump_json(), flush=True)
+    else:
+        print(TABLE_HEADER)
+
+        def emit(r: IterationReport) -> None:
+            print(table_line(r), flush=True)
+    return emit
+
+
+def _print_summary(args: argparse.Namespace, summary: SolveSummary, path: str | None) -> None:
+    """The summary record (jsonl, with the path on stderr) or text, with the path line."""
+    if args.report == "jsonl":
+        print(json.dumps(summary.record()), flush=True)
+        if path:
+            print(path, file=sys.stderr)
+        return
+    if args.report == "table":
+        print(f"\n{summary.full_report()}\n")
+    print(summary_text(summary) + (f"\n{path}" if path else ""))
+
+
+SPLIT_HINT = "use --split-cameras to solve one BAL camera per image"
+
+
+def _solve_shared(args: argparse.Namespace, options, model: ColmapModel, reason: str) -> int:
+    """A COLMAP model with shared intrinsics: solve_model, cameras kept shared."""
+    from .colmap import read_shared_problem
+    from .model_problem import check_model_solve, fixed_mask, solve_model
+
+    if args.covariance_file:
+        print(f"error: --covariance is not available for shared intrinsics ({reason}): "
+              f"{SPLIT_HINT}", file=sys.stderr)
+        return 2
+    problem, mapping = read_shared_problem(args.file, options.observation_sigma_px,
+                                           model=model)
+    fmt = out_format(Path(args.out), args.out_format, mapping) if args.out else None
+    try:
+        fixed_mask(problem, options)
+    except SolverError as err:
+        print(f"error: invalid options: {err}", file=sys.stderr)
+        return 2
+    try:
+        check_model_solve(problem, options)
+        what = "invalid options"
+        if fmt in ("bal", "npz"):
+            what = f"--out-format {fmt}"
+            problem.to_bal(mapping.camera_ids)
+    except SolverError as err:
+        print(f"error: {what}: {err} (shared intrinsics, because {reason}; {SPLIT_HINT}, "
+              "or see docs/camera-models.md)", file=sys.stderr)
+        return 2
+    _warn_behind(int(problem.behind_camera().sum()), problem.num_observations)
+    summary = solve_model(problem, options, _emitter(args.report))
+    path = (f"path: shared intrinsics ({problem.num_cameras} cameras, {problem.num_images} "
+            f"images; {reason}); --split-cameras gives one BAL camera per image")
+    _print_summary(args, summary, path)
+    if args.out:
+        write_shared_solution(summary, Path(args.out), fmt, mapping)
+    return 1 if summary.status == "failure" else 0
+
+
+def write_shared_solution(summary: ModelSolveSummary, out: Path, fmt: str,
+                          mapping: ModelMapping) -> None:
+    """Write a shared-intrinsics solution: colmap-text/colmap-bin with cameras kept
+    shared, bal and npz through one BAL camera per image (BAL-like camera models only),
+    ply with the points and the images' centres."""
+    solution = summary.problem
+    if fmt in ("colmap-text", "colmap-bin"):
+        from .colmap_format import write_model
+        from .colmap_model import model_to_colmap
+
+        write_model(model_to_colmap(mapping, solution), out,
+                    "text" if fmt == "colmap-text" else "binary")
+        return
+    from .export import npz_bytes, ply_bytes
+
+    if fmt == "ply":
+        cams = np.zeros((solution.num_images, 9))
+        cams[:, :6] = solution.bal_poses()  # the centres: ply_bytes reads only the pose
+        out.write_bytes(ply_bytes(solution.points, cams))
+        return
+    bal = solution.to_bal(mapping.camera_ids)
+    if fmt == "npz":
+        out.write_bytes(npz_bytes(bal.cameras, bal.points))
+    else:
+        write_bal(bal, out)
 
 
 def _solve(args: argparse.Namespace) -> int:
@@ -125,10 +239,22 @@ def _solve(args: argparse.Namespace) -> int:
     except ValueError as err:
         print(f"error: invalid options: {err}", file=sys.stderr)
         return 2
+    model, reason = shared_path_reason(args)
+    if reason is not None:
+        return _solve_shared(args, options.model_copy(update={"covariance": False}), model,
+                             reason)
     if options.device != "cpu":
         from .backends.opencl import select_device
         select_device(options.device)  # a DeviceError before any output, not mid-table
-    problem, mapping = read_problem(args.file)
+    try:
+        problem, mapping = read_problem(args.file, options.observation_sigma_px, model=model)
+    except ColmapFormatError as err:
+        if args.split_cameras and ("camera model" in err.reason or "fx" in err.reason):
+            print(f"error: {err} (with --split-cameras; without it, SIMPLE_PINHOLE, PINHOLE, "
+                  "SIMPLE_RADIAL, RADIAL and OPENCV cameras are refined with shared "
+                  "intrinsics)", file=sys.stderr)
+            return 2
+        raise
     from .backends.compiled import use_compiled
     from .bundle import fixed_parameters, solve, with_covariance
 
@@ -146,15 +272,7 @@ def _solve(args: argparse.Namespace) -> int:
                          (resolve_name(options, problem.num_cameras),))
             if options.device == "cpu" and use_compiled(options.cpu_kernels) else None)
 
-    if args.report == "jsonl":
-        def emit(r: IterationReport) -> None:
-            print(r.model_dump_json(), flush=True)
-    else:
-        print(TABLE_HEADER)
-
-        def emit(r: IterationReport) -> None:
-            print(table_line(r), flush=True)
-
+    emit = _emitter(args.report)
     summary = solve(problem, options.model_copy(update={"covariance": False}), emit)
     refused = None
     if options.covariance:
@@ -166,12 +284,10 @@ def _solve(args: argparse.Namespace) -> int:
     if load is not None:
         summary = summary.model_copy(update={"kernel_load_time_s": load.seconds,
                                              "kernels_compiled": load.compiled})
-    if args.report == "jsonl":
-        print(json.dumps(summary.record()), flush=True)
-    else:
-        if args.report == "table":
-            print(f"\n{summary.full_report()}\n")
-        print(summary_text(summary))
+    path = None if mapping is None else (
+        "path: one BAL camera per image" + (" (--split-cameras)" if args.split_cameras
+                                            else " (no camera is shared, all are BAL-like)"))
+    _print_summary(args, summary, path)
     if args.out:
         write_solution(problem, summary, Path(args.out), args.out_format, mapping)
     if refused is not None:
@@ -183,7 +299,13 @@ def _solve(args: argparse.Namespace) -> int:
 
 
 def _info(args: argparse.Namespace) -> int:
-    info = read_problem(args.file)[0].info()
+    model, reason = shared_path_reason(args)
+    if reason is not None:
+        from .colmap import read_shared_problem
+
+        info = read_shared_problem(args.file, model=model)[0].info()
+    else:
+        info = read_problem(args.file, model=model)[0].info()
     print(json.dumps(info, indent=2) if args.json else "\n".join(
         f"{key}: {value}" for key, value in info.items()))
     return 0
@@ -246,10 +368,19 @@ def build_parser() -> argparse.ArgumentParser:
         "--covariance", dest="covariance_file", metavar="FILE.npz",
         help="compute the covariance of the solution (options.covariance) and write it: "
         "cameras (n, 9, 9) and points (m, 3, 3), see docs/covariance.md")
+    p_solve.add_argument(
+        "--split-cameras", action="store_true",
+        help="COLMAP input: solve one BAL camera per image (the covariance and every "
+        "output; a shared camera is split where its images' intrinsics come apart) "
+        "instead of shared intrinsics, which a model takes by default when a camera is "
+        "shared by several images or is not BAL-like (OPENCV, PINHOLE with fx != fy); "
+        "see docs/camera-models.md")
     add_option_flags(p_solve, exclude=("covariance",))
     p_solve.set_defaults(run=_solve)
     p_info = sub.add_parser("info", help="counts and observation statistics of a BAL file")
     p_info.add_argument("file", help="a BAL file or a COLMAP model folder")
+    p_info.add_argument("--split-cameras", action="store_true",
+                        help="COLMAP input: count one BAL camera per image")
     p_info.add_argument("--json", action="store_true")
     p_info.set_defaults(run=_info)
     p_kernels = sub.add_parser(
