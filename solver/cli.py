@@ -185,9 +185,9 @@ def _solve_shared(args: argparse.Namespace, options, model: ColmapModel, reason:
     except SolverError as err:
         print(f"error: invalid options: {err}", file=sys.stderr)
         return 2
+    what = "invalid options"
     try:
         check_model_solve(problem, options)
-        what = "invalid options"
         if fmt in ("bal", "npz"):
             what = f"--out-format {fmt}"
             problem.to_bal(mapping.camera_ids)
