@@ -29,6 +29,7 @@ from starlette.requests import HTTPConnection
 from solver import SolverOptions
 from worker.settings import Settings
 from worker.store import TERMINAL, JobStore
+from worker.time_limit import capped_options
 
 from .auth import Caller
 from .problems import Problem
@@ -170,10 +171,10 @@ def check_problem_size(num_cameras: int, num_points: int, num_observations: int,
 def cap_wall_time(options: SolverOptions, settings: Settings) -> tuple[SolverOptions, list[str]]:
     """`options` with `max_wall_time_s` at most the job time limit, and a notice for the
     submitter when the value they chose was lowered."""
-    cap = settings.job_timeout_s
-    if options.max_wall_time_s <= cap:
+    capped = capped_options(options, settings)
+    cap = capped.max_wall_time_s
+    if cap == options.max_wall_time_s:
         return options, []
-    capped = options.model_copy(update={"max_wall_time_s": cap})
     if "max_wall_time_s" not in options.model_fields_set:
         return capped, []
     return capped, [f"max_wall_time_s was lowered from {options.max_wall_time_s:g} to "

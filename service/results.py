@@ -48,7 +48,7 @@ def result_response(store: JobStore, record: dict[str, Any], cameras: np.ndarray
     if fmt in COLMAP_FORMATS:
         from solver.export import colmap_zip_bytes
 
-        problem, mapping = _input_problem(store, job_id)
+        problem, mapping = _input_problem(store, job_id, mapping=True)
         return Response(colmap_zip_bytes(problem, cameras, points, fmt, mapping),
                         media_type="application/zip", headers=_attachment(job_id, "zip", f"-{fmt}"))
     if fmt == "bal":
@@ -78,9 +78,12 @@ def _bal_text(store: JobStore, job_id: str, cameras: np.ndarray, points: np.ndar
     return bal_bytes(problem.with_solution(cameras, points))
 
 
-def _input_problem(store: JobStore, job_id: str) -> tuple[Any, Any]:
-    """The job's input problem and, for a COLMAP upload, its mapping back to the model."""
-    return read_job_problem(store, job_id, get_settings().max_decompressed_bytes)
+def _input_problem(store: JobStore, job_id: str, *, mapping: bool = False
+                   ) -> tuple[Any, Any]:
+    """The job's input problem as stored parsed and, asked for and for a COLMAP upload,
+    its mapping back to the model (read from the uploaded model)."""
+    return read_job_problem(store, job_id, get_settings().max_decompressed_bytes,
+                            mapping=mapping)
 
 
 def _covariance_npz(store: JobStore, record: dict[str, Any]) -> bytes:

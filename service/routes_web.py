@@ -49,7 +49,8 @@ def scene(job_id: str, backend: BackendDep, caller: CallerDep,
     store = backend.store
     record = require_job(store, job_id, caller)
     try:
-        problem = read_job_problem(store, job_id, backend.settings.max_decompressed_bytes)[0]
+        problem = read_job_problem(store, job_id, backend.settings.max_decompressed_bytes,
+                                   mapping=False)[0]
     except (BALFormatError, ColmapFormatError) as exc:
         what = "COLMAP model" if isinstance(exc, ColmapFormatError) else "BAL file"
         raise Problem(409, f"Job {job_id}'s input cannot be shown: invalid {what}: {exc}",

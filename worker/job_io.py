@@ -1,17 +1,31 @@
 """A job's input and its covariance, as the worker writes them and the API reads them.
 
 The input blob is a BAL file (plain, bz2 or gzip) or a .zip of a COLMAP model, told apart
-by the zip's magic bytes. The covariance of a solve asked for with `options.covariance` is
-stored beside the solution, in the job's result hash, as the npz of
-`solver.covariance.Covariance.npz_bytes`; when it could not be computed the summary says why
-in `covariance_error`, and the job still succeeds with its solution.
+by the zip's magic bytes. The API checks it as it streams in (`service.ingest`) and stores
+it as uploaded. Its values are parsed once, by the first stage that needs them (the
+worker, normally; `/scene` of a job still queued): `read_job_problem` parses the blob and
+stores the problem's arrays beside it as a compact npz (`Keys.problem`), which every later
+reader (a later attempt, the `bal`, `ply` and `colmap-*` result formats, `/scene`, a
+restart) loads instead. The blob stays: a restart copies it, and the `colmap-text` and
+`colmap-bin` results of a COLMAP upload are written back into its model, which only the
+blob holds.
+
+The covariance of a solve asked for with `options.covariance` is stored beside the
+solution, in the job's result hash, as the npz of `solver.covariance.Covariance.npz_bytes`;
+when it could not be computed the summary says why in `covariance_error`, and the job
+still succeeds with its solution.
 """
 
 from __future__ import annotations
 
+import io
+import zipfile
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+from numpy.lib import format as npy_format
 from redis.client import Pipeline
+from redis.exceptions import WatchError
 
 from .store import JobStore
 
@@ -35,11 +49,26 @@ def input_is_zip(store: JobStore, job_id: str) -> bool:
     return first is not None and is_zip(first)
 
 
-def read_job_problem(store: JobStore, job_id: str, max_decompressed_bytes: int
-                     ) -> tuple[BALProblem, ColmapMapping | None]:
+def read_job_problem(store: JobStore, job_id: str, max_decompressed_bytes: int, *,
+                     mapping: bool = True) -> tuple[BALProblem, ColmapMapping | None]:
     """The BAL problem of job `job_id`'s input, with the mapping back into its COLMAP model
-    when the input is one (None for a BAL file). Raises the solver's format errors
-    (BALFormatError, ColmapFormatError), which name the line (and the file in the zip)."""
+    when the input is one and `mapping` is asked for (None for a BAL file, or when it is
+    not). The one way to a job's input problem: from the stored parsed form when there is
+    one, else parsed from the blob (and that parsed form stored). Raises the solver's
+    format errors (BALFormatError, ColmapFormatError), which name the line (and the file in
+    the zip)."""
+    if not (mapping and input_is_zip(store, job_id)):
+        stored: Any = store.redis.get(store.keys.problem(job_id))
+        if stored is not None:
+            return problem_from_npz(bytes(stored)), None
+    problem, colmap = _parse_input(store, job_id, max_decompressed_bytes)
+    save_parsed(store, job_id, problem_npz(problem))
+    return problem, colmap if mapping else None
+
+
+def _parse_input(store: JobStore, job_id: str, max_decompressed_bytes: int
+                 ) -> tuple[BALProblem, ColmapMapping | None]:
+    """The problem (and COLMAP mapping) of the stored blob, read by the solver's readers."""
     from solver import read_bal
 
     if input_is_zip(store, job_id):
@@ -47,6 +76,57 @@ def read_job_problem(store: JobStore, job_id: str, max_decompressed_bytes: int
 
         return read_problem_zip(store.input_bytes(job_id), max_bytes=max_decompressed_bytes)
     return read_bal(store.iter_input(job_id), max_decompressed_bytes=max_decompressed_bytes), None
+
+
+# deflate level 1: Ladybug's npz is 457 KB in 15 ms (level 6: 413 KB in 53 ms).
+PARSED_COMPRESSLEVEL = 1
+_PARSED_FIELDS = ("cameras", "points", "camera_index", "point_index", "observations",
+                  "observation_sigma", "observation_covariance")
+_INDEX_FIELDS = ("camera_index", "point_index")
+
+
+def problem_npz(problem: BALProblem) -> bytes:
+    """The problem's arrays as an npz (the indices as int32 when they fit): what
+    `problem_from_npz` reads back, value for value."""
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED,
+                         compresslevel=PARSED_COMPRESSLEVEL) as archive:
+        for name in _PARSED_FIELDS:
+            array = getattr(problem, name)
+            if array is None:
+                continue
+            if name in _INDEX_FIELDS and (array.size == 0 or array.max() < 2**31):
+                array = array.astype(np.int32)
+            with archive.open(f"{name}.npy", "w") as member:
+                npy_format.write_array(member, np.ascontiguousarray(array), allow_pickle=False)
+    return buffer.getvalue()
+
+
+def problem_from_npz(data: bytes) -> BALProblem:
+    """The BALProblem of an npz written by `problem_npz`."""
+    from solver import BALProblem
+
+    with np.load(io.BytesIO(data), allow_pickle=False) as arrays:
+        return BALProblem(**{name: arrays[name] for name in _PARSED_FIELDS
+                             if name in arrays.files})
+
+
+def save_parsed(store: JobStore, job_id: str, npz: bytes) -> None:
+    """Store job `job_id`'s parsed problem beside its blob, expiring with it. Nothing is
+    stored once the blob is gone (the job was deleted or expired) or while it changes: the
+    next reader parses it again."""
+    source, target = store.keys.input(job_id), store.keys.problem(job_id)
+    with store.redis.pipeline() as pipe:
+        try:
+            pipe.watch(source)
+            ttl_ms = int(pipe.pttl(source))
+            if ttl_ms == -2:
+                return
+            pipe.multi()
+            pipe.set(target, npz, px=ttl_ms if ttl_ms > 0 else None)
+            pipe.execute()
+        except WatchError:
+            return
 
 
 def covariance_after_solve(summary: SolveSummary, problem: BALProblem, options: SolverOptions,

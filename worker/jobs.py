@@ -1,12 +1,14 @@
 """The RQ job function: one run of one job, given only its id.
 
-Loads the input blob, parses it (a format error fails the job with the parser's message,
-line included), runs `solver.solve`, appends every iteration to the job's stream, checks
-the cancel flag and the time limit between iterations, stores the result (for a cancelled
-or time-limited solve, its last accepted iterate, marked `partial`). Whatever
-happens, the job leaves `running`. Every write of the attempt is fenced by its attempt
-number (`JobStore.owned_write`): an attempt the watchdog gave up on (its worker was
-stopped, not dead) stops at its next write and writes nothing more.
+Reads the job's input problem (`job_io.read_job_problem`: parsed from the input blob, a
+format error failing the job with the parser's message, line included, and stored parsed
+for every later reader; or, on a later attempt or a restart, loaded parsed), runs
+`solver.solve`, appends every iteration to the job's stream, checks the cancel flag and
+the time limit between iterations, stores the result (for a cancelled or time-limited
+solve, its last accepted iterate, marked `partial`). Whatever happens, the job leaves
+`running`. Every write of the attempt is fenced by its attempt number
+(`JobStore.owned_write`): an attempt the watchdog gave up on (its worker was stopped, not
+dead) stops at its next write and writes nothing more.
 """
 
 from __future__ import annotations
@@ -25,21 +27,20 @@ from redis import Redis
 from redis.exceptions import ConnectionError as RedisConnectionError
 from redis.exceptions import TimeoutError as RedisTimeoutError
 
+from . import time_limit
 from .job_io import covariance_after_solve, read_job_problem, save_covariance
 from .settings import Settings, get_settings
 from .store import Checkpoint, JobStore, StaleAttempt
+from .time_limit import within_budget as within_budget
 from .webhooks import mark_due
 
 log = logging.getLogger(__name__)
 
 
-# The solver is given what is left of `job_timeout_s` as its own `max_wall_time_s`, so it
-# stops itself (status `max_wall_time`, best solution so far). The worker fails the job
-# only as a backstop: when an iteration report comes this much past the limit after the
-# previous one was already past it (the solver should have stopped then). RQ's hard
-# timeout (`worker.queue.HARD_TIMEOUT_GRACE_S` later) covers an iteration that never ends.
-BACKSTOP_GRACE_S = 1.0
-MIN_SOLVE_BUDGET_S = 1e-3
+# The time limit's rule (the solver's own limit first, the worker's backstop after) is
+# `worker.time_limit`'s; each report passes this module's grace to its backstop check.
+BACKSTOP_GRACE_S = time_limit.BACKSTOP_GRACE_S
+MIN_SOLVE_BUDGET_S = time_limit.MIN_SOLVE_BUDGET_S
 # Solver terminations whose solution is the last accepted iterate of an interrupted solve.
 PARTIAL_TERMINATIONS = frozenset({"cancelled", "max_wall_time"})
 
@@ -118,9 +119,9 @@ class JobRun:
         record = self.store.get_job(self.job_id) or {}
         options = SolverOptions(**(record.get("options") or {}))
         problem = read_job_problem(self.store, self.job_id,
-                                   self.settings.max_decompressed_bytes)[0]
+                                   self.settings.max_decompressed_bytes, mapping=False)[0]
         options, resume_from, resume_precision = self._resume(problem, options)
-        options = within_budget(options, self.settings.job_timeout_s - self._elapsed())
+        options = time_limit.capped_options(options, self.settings, self._elapsed())
         options = within_thread_cap(options, self.settings.max_threads_per_job)
         self.points_wanted = self.store.points_wanted(self.job_id)
         self.last_checkpoint_s = self._elapsed()
@@ -202,7 +203,7 @@ class JobRun:
         self.iterations = max(self.iterations, event["iteration"])
         self.points_wanted = bool(wanted)
         previous, self.last_report_s = self.last_report_s, self._elapsed()
-        if previous > self.settings.job_timeout_s + BACKSTOP_GRACE_S:
+        if time_limit.ignored_limit(previous, self.settings, BACKSTOP_GRACE_S):
             raise JobTimeLimitExceeded
         return not cancelled
 
@@ -253,15 +254,6 @@ def result_kind(termination: str) -> str:
     """`partial` for a solution a solve was stopped at before it met its own criteria
     (cancelled, or out of wall time), `final` otherwise."""
     return "partial" if termination in PARTIAL_TERMINATIONS else "final"
-
-
-def within_budget(options: Any, remaining_s: float) -> Any:
-    """`options` (SolverOptions) with `max_wall_time_s` at most `remaining_s`, what is left
-    of the job's time limit once the input is read, so the solver's own limit comes first."""
-    budget = max(remaining_s, MIN_SOLVE_BUDGET_S)
-    if options.max_wall_time_s <= budget:
-        return options
-    return options.model_copy(update={"max_wall_time_s": budget})
 
 
 def within_thread_cap(options: Any, cap: int) -> Any:

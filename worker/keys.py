@@ -17,6 +17,10 @@ class Keys:
     def input(self, job_id: str) -> str:
         return f"{self.prefix}:job:{job_id}:input"
 
+    def problem(self, job_id: str) -> str:
+        """The input's parsed problem (an npz), stored by its first reader."""
+        return f"{self.prefix}:job:{job_id}:problem"
+
     def events(self, job_id: str) -> str:
         return f"{self.prefix}:job:{job_id}:events"
 
@@ -45,9 +49,10 @@ class Keys:
 
     def per_job(self, job_id: str) -> list[str]:
         """Every key that belongs to one job."""
-        return [self.job(job_id), self.input(job_id), self.events(job_id), self.result(job_id),
-                self.snapshot(job_id), self.checkpoint(job_id), self.points_wanted(job_id),
-                self.cancel(job_id), self.heartbeat(job_id)]
+        return [self.job(job_id), self.input(job_id), self.problem(job_id),
+                self.events(job_id), self.result(job_id), self.snapshot(job_id),
+                self.checkpoint(job_id), self.points_wanted(job_id), self.cancel(job_id),
+                self.heartbeat(job_id)]
 
     @property
     def jobs(self) -> str:

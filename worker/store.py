@@ -1,7 +1,8 @@
 """The job storage: records, input blobs, event streams, results, all in Redis.
 
 API and workers share nothing but the Redis URL. A job record is a hash; its input is a
-list of chunks (uploads stream in, nothing is held whole); its events are one bounded
+list of chunks (uploads stream in, nothing is held whole), and, once read, its parsed
+problem an npz beside it (`worker.job_io`); its events are one bounded
 Stream; its result is two float64 arrays. State changes go through `transition`, a
 WATCH/MULTI check-and-set, so a lost worker, a watchdog and a cancel never overwrite
 each other. A running attempt writes (events, progress, snapshots, checkpoints, its
@@ -110,15 +111,21 @@ class JobStore:
         return b"".join(self.redis.lrange(self.keys.input(job_id), 0, -1))
 
     def discard_input(self, job_id: str) -> None:
-        self.redis.delete(self.keys.input(job_id))
+        """Forget the job's input: its blob and its parsed problem."""
+        self.redis.delete(self.keys.input(job_id), self.keys.problem(job_id))
 
     def copy_input(self, source_id: str, job_id: str) -> int:
         """Copy job `source_id`'s stored input to `job_id`, chunk by chunk (one chunk in
-        memory at a time); returns the bytes copied (0 when the source has none left)."""
+        memory at a time), and its parsed problem when there is one (the new job's run
+        need not parse it again); returns the bytes copied (0 when the source has none
+        left)."""
         total = 0
         for chunk in self.iter_input(source_id):
             self.redis.rpush(self.keys.input(job_id), chunk)
             total += len(chunk)
+        parsed = self.redis.get(self.keys.problem(source_id)) if total else None
+        if parsed is not None:
+            self.redis.set(self.keys.problem(job_id), parsed)
         return total
 
     # -- records -----------------------------------------------------------------------
