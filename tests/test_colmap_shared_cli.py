@@ -286,3 +286,21 @@ def test_written_models_read_back_in_pycolmap(bal_like, tmp_path, fmt, split):
     assert recomputed == pytest.approx(ours, rel=1e-9)
     assert stored == pytest.approx(ours, rel=1e-9)
     assert ours < 5.0
+
+
+def test_bench_colmap_shared_agrees_at_the_start_and_at_the_end():
+    pytest.importorskip("pycolmap",
+                        reason="pycolmap is not installed (pip install 'faisceau[bench]')")
+    from bench.colmap_shared import run, table
+
+    result = run(images=12, points=200, cameras=3, rounds=1, seed=0)
+    assert result["start_costs"]["relative_difference"] < 1e-12
+    rows = {r["row"]: r for r in result["rows"]}
+    assert set(rows) == {"faisceau", "pycolmap", "pycolmap-tol"}
+    ours = rows["faisceau"]["final_cost"]
+    for row in rows.values():
+        assert row["initial_cost"] == pytest.approx(result["start_costs"]["faisceau"],
+                                                    rel=1e-12)
+        assert row["our_final_cost"] == pytest.approx(row["final_cost"], rel=1e-9)
+        assert row["final_cost"] == pytest.approx(ours, rel=1e-5)
+    assert table(result).count("\n") == 4
