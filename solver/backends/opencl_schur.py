@@ -268,6 +268,8 @@ class DeviceSchurStep:
         d2 = np.square(np.asarray(diagonal, dtype=np.float64))
         jc, jp = st.blocks(jacobian)
         r = st.residual(jacobian, residual)
+        # The buffers this step reads J and r from (the augmented solvers' products too).
+        self.jc, self.jp, self.r = jc, jp, r
         st.write("dc2", d2[:nc])
         st.write("dp2", d2[nc:])
         b, ix = st.buffers, st.index

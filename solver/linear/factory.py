@@ -29,6 +29,8 @@ AUTO_CHOLMOD_MAX_CAMERAS = 4000
 SCHUR_SOLVERS = ("cholmod", "dense_schur", "pcg")
 GENERAL_SOLVERS = ("dense_qr", "lsmr", "minres", "sparse_qr")
 PRECISIONS = ("float64", "float32", "mixed")
+# What runs on an OpenCL device (bundle-adjustment problems only).
+OPENCL_SOLVERS = ("pcg", "minres")
 CPU = (NUMPY, COMPILED)
 
 
@@ -52,6 +54,8 @@ def _table() -> dict[tuple[str, str, str], str]:
         table["pcg", OPENCL, precision] = (
             "opencl_pcg:MixedPrecisionPCGSolver" if precision == "mixed"
             else "opencl_pcg:OpenCLSchurPCGSolver")
+        # minres under `mixed` runs its float64 path, as on the CPU.
+        table["minres", OPENCL, precision] = "opencl_minres:OpenCLMinresSolver"
     return table
 
 
@@ -61,7 +65,7 @@ STEP_SOLVERS = _table()
 def resolve_name(options: SolverOptions | StepSolverOptions, num_cameras: int | None) -> str:
     """The concrete solver `auto` stands for, for a BA problem or (None) a general one.
 
-    On an OpenCL device only pcg runs, so `auto` is pcg there for BA problems.
+    On an OpenCL device pcg and minres run; `auto` is pcg there for BA problems.
     """
     if options.linear_solver != "auto":
         return options.linear_solver
@@ -121,11 +125,11 @@ def make_step_solver(options: SolverOptions | StepSolverOptions, structure: Any 
     num_cameras = None if structure is None else structure.num_cameras
     name = resolve_name(options, num_cameras)
     backend = backend_for(options.device, options.cpu_kernels).name
-    if backend == OPENCL and (name != "pcg" or structure is None):
-        raise SolverError(f"device={options.device!r} runs only linear_solver='pcg' on "
-                          f"bundle-adjustment problems, not {name!r}")
+    if backend == OPENCL and (name not in OPENCL_SOLVERS or structure is None):
+        raise SolverError(f"device={options.device!r} runs only linear_solver='pcg' or "
+                          f"'minres' on bundle-adjustment problems, not {name!r}")
     cls = step_solver_class(name, backend, options.precision)
-    if name in SCHUR_SOLVERS:
+    if name in SCHUR_SOLVERS or backend == OPENCL:
         if structure is None:
             raise ValueError(f"linear_solver={name!r} needs a bundle-adjustment problem")
         return cls(structure.camera_index, structure.point_index, structure.num_cameras,

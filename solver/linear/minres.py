@@ -37,6 +37,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any, Protocol
 
 import numpy as np
 import scipy.sparse as sp
@@ -77,7 +78,7 @@ class MinresResult:
     """One MINRES solve: x, iterations, termination, message, relative residual
     |A x - b|_{M} / |b|_{M} (M the preconditioner) and |b|_{M}."""
 
-    x: np.ndarray
+    x: Any
     iterations: int
     termination: str
     message: str
@@ -85,45 +86,109 @@ class MinresResult:
     rhs_norm: float
 
 
+class MinresVectors(Protocol):
+    """The vector operations of one preconditioned MINRES solve of A x = b (A symmetric,
+    M SPD); the backend holds the vectors x, v, y, r1, r2, w, w1 and does the vector work,
+    the loop holds only scalars (as `cg.CGVectors` for CG)."""
+
+    dtype: np.dtype
+
+    def start(self) -> float:
+        """x, w, w1 <- 0; r1, r2 <- b; y <- M b; return b.y."""
+
+    def lanczos(self, scale: float, shift: float) -> float:
+        """v <- scale y; y <- A v - shift r1 (no subtraction when shift is 0); return v.y."""
+
+    def orthogonalize(self, coefficient: float) -> float:
+        """y -= coefficient r2; (r1, r2) <- (r2, y); y <- M r2; return r2.y."""
+
+    def update(self, oldeps: float, delta: float, gamma: float, phi: float) -> None:
+        """w1 <- (v - oldeps w1 - delta w) / gamma; (w, w1) <- (w1, w); x += phi w."""
+
+    def solution(self) -> Any:
+        """x (an array, or the backend's handle of it)."""
+
+
+class HostMinresVectors:
+    """`MinresVectors` on host arrays of b's dtype: A and M callables; dot products
+    accumulate in float64 (`base.dot64`)."""
+
+    def __init__(self, operator: Apply, precondition: Apply, b: np.ndarray) -> None:
+        self.operator, self.precondition, self.b = operator, precondition, b
+        self.dtype = b.dtype
+        self.x = self.w = self.w1 = self.v = self.y = self.r1 = self.r2 = b
+
+    def start(self) -> float:
+        b = self.b
+        self.x = np.zeros_like(b)
+        self.r1 = b.copy()
+        self.y = self.precondition(self.r1)
+        self.r2 = self.r1.copy()
+        self.w = np.zeros_like(b)
+        self.w1 = np.zeros_like(b)
+        return dot64(self.r1, self.y)
+
+    def lanczos(self, scale: float, shift: float) -> float:
+        real = self.dtype.type
+        self.v = self.y * real(scale)
+        self.y = self.operator(self.v)
+        if shift:
+            self.y -= real(shift) * self.r1
+        return dot64(self.v, self.y)
+
+    def orthogonalize(self, coefficient: float) -> float:
+        self.y -= self.dtype.type(coefficient) * self.r2
+        self.r1, self.r2 = self.r2, self.y
+        self.y = self.precondition(self.r2)
+        return dot64(self.r2, self.y)
+
+    def update(self, oldeps: float, delta: float, gamma: float, phi: float) -> None:
+        real, w1 = self.dtype.type, self.w1
+        w1 *= real(-oldeps)
+        w1 -= real(delta) * self.w
+        w1 += self.v
+        w1 *= real(1.0 / gamma)
+        self.w, self.w1 = w1, self.w
+        self.x += real(phi) * self.w
+
+    def solution(self) -> np.ndarray:
+        return self.x
+
+
 def minres(operator: Apply, precondition: Apply, b: np.ndarray, eta: float,
            min_iterations: int, cap: int, deadline: float | None = None) -> MinresResult:
+    """Preconditioned MINRES (`minres_loop`) on host arrays: A x = b from x = 0, A =
+    `operator` symmetric, M = `precondition` SPD."""
+    return minres_loop(HostMinresVectors(operator, precondition, b), eta, min_iterations,
+                       cap, deadline)
+
+
+def minres_loop(vectors: MinresVectors, eta: float, min_iterations: int, cap: int,
+                deadline: float | None = None) -> MinresResult:
     """Preconditioned MINRES (Paige and Saunders 1975; the recurrences of scipy's and
-    Choi's minres) on the symmetric A x = b from x = 0, M = `precondition` SPD.
+    Choi's minres) on the backend's symmetric A x = b from x = 0, M SPD.
 
     Stops when the M-norm residual estimate phibar <= eta |b|_M after at least
     `min_iterations`, at `cap` iterations, at the deadline, or on an exact solve (the
     Lanczos process ends: beta = 0)."""
-    dtype = b.dtype
-    x = np.zeros_like(b)
-    r1 = b.copy()
-    y = precondition(r1)
-    beta1_sq = dot64(r1, y)
+    beta1_sq = vectors.start()
     if beta1_sq < 0 or not math.isfinite(beta1_sq):
-        return MinresResult(x, 0, FAILURE, "the preconditioner is not positive definite",
-                            math.nan, math.nan)
+        return MinresResult(vectors.solution(), 0, FAILURE,
+                            "the preconditioner is not positive definite", math.nan, math.nan)
     beta1 = math.sqrt(beta1_sq)
     if beta1 == 0.0:
-        return MinresResult(x, 0, SUCCESS, "zero right-hand side", 0.0, 0.0)
+        return MinresResult(vectors.solution(), 0, SUCCESS, "zero right-hand side", 0.0, 0.0)
     tolerance = eta * beta1
-    r2 = r1.copy()
-    w = np.zeros_like(b)
-    w1 = np.zeros_like(b)
     oldb, beta, dbar, epsln, phibar, cs, sn = 0.0, beta1, 0.0, 0.0, beta1, -1.0, 0.0
-    tiny = float(np.finfo(dtype).eps) * beta1
+    tiny = float(np.finfo(vectors.dtype).eps) * beta1
     for iteration in range(1, cap + 1):
-        v = y * dtype.type(1.0 / beta)
-        y = operator(v)
-        if iteration >= 2:
-            y -= dtype.type(beta / oldb) * r1
-        alfa = dot64(v, y)
-        y -= dtype.type(alfa / beta) * r2
-        r1, r2 = r2, y
-        y = precondition(r2)
+        alfa = vectors.lanczos(1.0 / beta, beta / oldb if iteration >= 2 else 0.0)
         oldb = beta
-        beta_sq = dot64(r2, y)
+        beta_sq = vectors.orthogonalize(alfa / beta)
         if beta_sq < 0 or not math.isfinite(beta_sq):
-            return MinresResult(x, iteration, FAILURE, "the preconditioner is not positive "
-                                "definite (r.M r < 0 in MINRES)", phibar / beta1, beta1)
+            return MinresResult(vectors.solution(), iteration, FAILURE, "the preconditioner "
+                                "is not positive definite (r.M r < 0 in MINRES)",
+                                phibar / beta1, beta1)
         beta = math.sqrt(beta_sq)
         # The QR factorization of the Lanczos tridiagonal, one plane rotation a step.
         oldeps = epsln
@@ -135,21 +200,15 @@ def minres(operator: Apply, precondition: Apply, b: np.ndarray, eta: float,
         cs, sn = gbar / gamma, beta / gamma
         phi = cs * phibar
         phibar = sn * phibar
-        # w <- (v - oldeps w_{k-2} - delta w_{k-1}) / gamma, x += phi w.
-        w1 *= dtype.type(-oldeps)
-        w1 -= dtype.type(delta) * w
-        w1 += v
-        w1 *= dtype.type(1.0 / gamma)
-        w, w1 = w1, w
-        x += dtype.type(phi) * w
+        vectors.update(oldeps, delta, gamma, phi)
         relative = phibar / beta1
         if beta == 0.0 or (iteration >= min_iterations and phibar <= tolerance):
-            return MinresResult(x, iteration, SUCCESS,
+            return MinresResult(vectors.solution(), iteration, SUCCESS,
                                 f"converged: relative residual {relative:.3g}", relative, beta1)
         if past(deadline):
-            return MinresResult(x, iteration, TIME_LIMIT,
+            return MinresResult(vectors.solution(), iteration, TIME_LIMIT,
                                 time_limit_message(iteration, relative), relative, beta1)
-    return MinresResult(x, cap, MAX_ITERATIONS,
+    return MinresResult(vectors.solution(), cap, MAX_ITERATIONS,
                         f"reached {cap} iterations: relative residual {phibar / beta1:.3g}",
                         phibar / beta1, beta1)
 
