@@ -173,7 +173,7 @@ def test_factory_builds_them_on_the_cpu(name, precision):
     assert step_solver_class(name, NUMPY, precision) is type(built)
 
 
-@pytest.mark.parametrize("name", ["minres", "sparse_qr"])
-def test_they_do_not_run_on_an_opencl_device(name):
-    with pytest.raises(SolverError, match=f"runs only linear_solver='pcg'.*'{name}'"):
-        step_solver_class(name, OPENCL, "float64")
+def test_sparse_qr_does_not_run_on_an_opencl_device():
+    with pytest.raises(SolverError, match="runs only linear_solver='minres', 'pcg', not "
+                       "'sparse_qr'"):
+        step_solver_class("sparse_qr", OPENCL, "float64")

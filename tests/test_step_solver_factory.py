@@ -47,7 +47,8 @@ def test_opencl_keys_name_the_device_solvers():
     """Looked up without a device: the classes, not instances."""
     assert step_solver_class("pcg", OPENCL, "float32").__name__ == "OpenCLSchurPCGSolver"
     assert step_solver_class("pcg", OPENCL, "mixed").__name__ == "MixedPrecisionPCGSolver"
-    assert {key[0] for key in STEP_SOLVERS if key[1] == OPENCL} == {"pcg"}
+    assert step_solver_class("minres", OPENCL, "mixed").__name__ == "OpenCLMinresSolver"
+    assert {key[0] for key in STEP_SOLVERS if key[1] == OPENCL} == {"pcg", "minres"}
 
 
 @pytest.mark.parametrize("linear_solver", ["cholmod", "dense_schur", "lsmr", "dense_qr"])
@@ -68,7 +69,8 @@ def test_schur_solver_without_structure_and_a_phased_precision_are_errors():
     with pytest.raises(SolverError, match="no single step solver"):
         make_step_solver(SolverOptions(precision="float32-then-float64",
                                        linear_solver="pcg"), STRUCTURE)
-    with pytest.raises(SolverError, match="OpenCL device runs only linear_solver='pcg'"):
+    with pytest.raises(SolverError, match="OpenCL device runs only linear_solver='minres', "
+                       "'pcg', not 'cholmod'"):
         step_solver_class("cholmod", OPENCL, "float64")
 
 
