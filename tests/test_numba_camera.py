@@ -13,7 +13,6 @@ import pytest
 
 pytest.importorskip("numba")
 
-from numba import njit  # noqa: E402
 
 from solver.backends import numba_camera  # noqa: E402
 from solver.bal import BALProblem, read_bal  # noqa: E402
@@ -145,8 +144,9 @@ def test_thread_count_does_not_change_the_cost(ladybug):
     assert one.linearize(x)[0] == two.linearize(x)[0]
 
 
-@njit
 def _correct_all(r, jc, jp, s, rho1, rho2):
+    """The helpers row by row, called from Python: JIT dispatchers, or the plain functions
+    the ahead-of-time build compiled into its kernels."""
     for i in range(r.shape[0]):
         factor, scaling, alpha_sq = numba_camera._corrector(s[i], rho1[i], rho2[i])
         numba_camera._correct_row(r, jc, jp, i, r[i, 0], r[i, 1], factor, scaling, alpha_sq)
