@@ -1,4 +1,4 @@
-"""Device × precision benchmark (issue 4): numpy vs each OpenCL device, × the precision
+"""Device × precision benchmark: numpy vs each OpenCL device, × the precision
 strategies, × the shared problems and a synthetic series. Every case is a full
 `solver.solve` (linear_solver=pcg, the one step solver on OpenCL) in a fresh subprocess.
 

@@ -1,4 +1,4 @@
-"""Issue 3's service measurements, side by side in one run: upload-to-result time through
+"""The service's overhead, side by side in one run: upload-to-result time through
 HTTP (embedded service, and Redis + one worker) against `read_bal` + `solver.solve` called
 directly on the same file; the time from a job's start to its first websocket event; and
 the throughput of many small jobs with 1, 2 and 4 workers. Run:

@@ -27,7 +27,8 @@ GZIP_EXCLUDED_TYPES = (*DEFAULT_EXCLUDED_CONTENT_TYPES, "application/x-bzip2",
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
-    """The API on `settings.redis_url`, or embedded (fakeredis and an in-process worker)."""
+    """The API on `settings.redis_url`, or embedded (a private redis-server and an
+    in-process worker)."""
     settings = settings or get_settings()
     backend = open_backend(settings)
 
