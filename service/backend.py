@@ -1,4 +1,5 @@
-"""What the routes talk to: the Redis clients (sync and async), the job store and the queue,
+"""What the routes talk to: the Redis clients (sync and async), the job store (and its async
+twin, `job_store.AsyncJobStore`) and the queue,
 the event tail and the stream slots. Built once per app and injected into routes. One code
 path for both modes: the clients are built from a URL, `FAISCEAU_REDIS_URL`'s or, without
 it, that of the embedded store's private redis-server (`worker.embedded`), started here.
@@ -24,6 +25,7 @@ from worker.store import JobStore
 from worker.watchdog import Watchdog
 from worker.webhooks import Deliverer
 
+from .job_store import AsyncJobStore
 from .quotas import StreamSlots
 from .tail import EventTail
 from .webhooks import start_deliverer
@@ -44,6 +46,11 @@ class Backend:
     embedded: EmbeddedBackend | None = None
     watchdog: Watchdog | None = field(default=None, repr=False)
     deliverer: Deliverer | None = field(default=None, repr=False)
+    # The async store of the routes and the stream, on `aredis` under `store`'s keys.
+    astore: AsyncJobStore = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.astore = AsyncJobStore(self.aredis, self.store.keys, self.queue)
 
     def start(self) -> None:
         """Start the embedded worker, or the API's own watchdog on a real Redis, and the

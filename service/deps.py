@@ -10,7 +10,7 @@ from typing import Annotated, Any
 
 from fastapi import Depends, Request
 
-from worker.store import JobStore, decode_record
+from worker.store import JobStore
 
 from .auth import Caller
 from .backend import Backend
@@ -43,12 +43,11 @@ def require_job(store: JobStore, job_id: str, caller: Caller) -> dict[str, Any]:
 
 
 async def require_job_async(backend: Backend, job_id: str, caller: Caller) -> dict[str, Any]:
-    """`require_job` on the async client: for `async def` routes, which must not make
+    """`require_job` on the async store: for `async def` routes, which must not make
     blocking Redis calls (they would stall the event loop and every other request)."""
     if not is_job_id(job_id):
         raise not_found(job_id)
-    raw = await backend.aredis.hgetall(backend.store.keys.job(job_id))
-    return _visible(decode_record(raw) if raw and b"status" in raw else None, job_id, caller)
+    return _visible(await backend.astore.get_job(job_id), job_id, caller)
 
 
 def _visible(record: dict[str, Any] | None, job_id: str, caller: Caller) -> dict[str, Any]:

@@ -12,7 +12,8 @@ from fastapi import APIRouter, FastAPI, Query
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 
-from .auth import CallerDep
+from .auth import Caller, CallerDep
+from .backend import Backend
 from .deps import BackendDep, require_job
 from .problems import Problem
 
@@ -42,6 +43,13 @@ def scene(job_id: str, backend: BackendDep, caller: CallerDep,
     """`initial`: the uploaded problem; `result`: the solution of a succeeded job, or the
     partial one of a cancelled solve. Points
     are decimated to every `stride`-th one so at most `max_points` are sent."""
+    return JSONResponse(job_scene(backend, job_id, caller, source, max_points))
+
+
+def job_scene(backend: Backend, job_id: str, caller: Caller, source: str,
+              max_points: int) -> dict[str, Any]:
+    """The scene of job `job_id`'s input problem (`initial`) or of its solution
+    (`result`), from the input's parsed form; 409 when there is none to show."""
     from solver import BALFormatError
     from solver.colmap import ColmapFormatError
     from worker.job_io import read_job_problem
@@ -62,9 +70,9 @@ def scene(job_id: str, backend: BackendDep, caller: CallerDep,
                           f"{record['status']}).", slug="no-result", title="No result",
                           job_status=record["status"])
         problem = problem.with_solution(*solution)
-    return JSONResponse({"id": job_id, "source": source,
-                         **scene_view(problem.cameras, problem.points, problem.camera_index,
-                                      problem.point_index, problem.observations, max_points)})
+    return {"id": job_id, "source": source,
+            **scene_view(problem.cameras, problem.points, problem.camera_index,
+                         problem.point_index, problem.observations, max_points)}
 
 
 def scene_view(cameras: np.ndarray, points: np.ndarray, camera_index: np.ndarray,

@@ -21,7 +21,6 @@ from typing import Any
 
 import numpy as np
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
-from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel
 
 from client.wire import (
@@ -34,8 +33,7 @@ from client.wire import (
     SummaryMessage,
     dump_message,
 )
-from worker.queue import queue_position_async
-from worker.store import TERMINAL, decode_event, decode_record
+from worker.store import TERMINAL
 
 from .auth import Caller, caller_of
 from .backend import Backend
@@ -115,7 +113,6 @@ class _Streamer:
                  points_every: int, caller: Caller) -> None:
         self.backend, self.ws, self.job_id = backend, websocket, job_id
         self.caller = caller
-        self.keys = backend.store.keys
         self.last_iteration = after
         self.points_every = max(0, points_every)
         self.last_points = -(10**9)
@@ -124,24 +121,23 @@ class _Streamer:
         self.position: int | None = None
 
     async def run(self) -> None:
-        aredis = self.backend.aredis
-        status, owner = await aredis.hmget(self.keys.job(self.job_id), ["status", "owner"])
-        if status is None or not self.caller.can_see({"owner": owner and owner.decode()}):
+        astore = self.backend.astore
+        status, owner = await astore.status_and_owner(self.job_id)
+        if status is None or not self.caller.can_see({"owner": owner}):
             await _not_found(self.ws, self.job_id)
             return
         await self._want_points()
         await self._replay()
-        events_key = self.keys.events(self.job_id)
+        events_key = astore.events_key(self.job_id)
         while True:
             await self._want_points()
             status = await self._status()
             if status == "queued":
                 await self._send_position()
-            entries = await aredis.xread({events_key: self.cursor}, count=1000)
-            for _, batch in entries:
-                for entry_id, fields in batch:
-                    self.cursor = entry_id
-                    await self._send_event(decode_event(fields))
+            entries = await astore.read_events(self.job_id, self.cursor)
+            for entry_id, event in entries:
+                self.cursor = entry_id
+                await self._send_event(event)
             if status in TERMINAL and not entries:
                 await self._finish(status)
                 return
@@ -153,19 +149,17 @@ class _Streamer:
         now = time.monotonic()
         if self.points_every and now - self.wanted_at >= POINTS_WANTED_REFRESH_S:
             self.wanted_at = now
-            await self.backend.aredis.set(self.keys.points_wanted(self.job_id), 1,
-                                          ex=POINTS_WANTED_TTL_S)
+            await self.backend.astore.want_points(self.job_id, POINTS_WANTED_TTL_S)
 
     async def _replay(self) -> None:
         """Everything so far from the latest attempt (after its restart marker, if any)."""
-        entries = await self.backend.aredis.xrange(self.keys.events(self.job_id))
-        events = [(eid, decode_event(f)) for eid, f in entries]
+        events = await self.backend.astore.entries(self.job_id)
         start = max((i + 1 for i, (_, e) in enumerate(events) if e.get("type") == "restart"),
                     default=0)
         for _, event in events[start:]:
             await self._send_event(event)
-        if entries:
-            self.cursor = entries[-1][0]
+        if events:
+            self.cursor = events[-1][0]
 
     async def _send(self, message: BaseModel | dict[str, Any]) -> None:
         """One message (a wire model, or a stored record passed through) as strict JSON
@@ -174,17 +168,16 @@ class _Streamer:
         await self.ws.send_text(dumps_safe(body))
 
     async def _status(self) -> str:
-        raw = await self.backend.aredis.hget(self.keys.job(self.job_id), "status")
-        return raw.decode() if raw else "failed"
+        return await self.backend.astore.status(self.job_id) or "failed"
 
     async def _send_position(self) -> None:
         """While the job waits: `{"type": "queued", "position": n}` when n changed (0 is
         the next job to run), checked at each wake-up (at most RECHECK_S apart)."""
-        aredis = self.backend.aredis
-        raw = await aredis.hgetall(self.keys.job(self.job_id))
-        if not raw:
+        astore = self.backend.astore
+        record = await astore.get_job(self.job_id)
+        if record is None:
             return
-        position = await queue_position_async(aredis, self.backend.queue, decode_record(raw))
+        position = await astore.queue_position(record)
         if position is not None and position != self.position:
             self.position = position
             await self._send(QueuedMessage(position=position))
@@ -202,7 +195,7 @@ class _Streamer:
             await self._send_points()
 
     async def _send_points(self) -> None:
-        snapshot = await run_in_threadpool(self.backend.store.load_snapshot, self.job_id)
+        snapshot = await self.backend.astore.load_snapshot(self.job_id)
         if snapshot is None or snapshot[0] <= self.last_points:
             return
         iteration, points = snapshot
@@ -212,14 +205,14 @@ class _Streamer:
                                                        points=points.tolist()))
 
     async def _finish(self, status: str) -> None:
-        store = self.backend.store
-        record = await run_in_threadpool(store.get_job, self.job_id) or {}
+        astore = self.backend.astore
+        record = await astore.get_job(self.job_id) or {}
         if status == "succeeded" or record.get("result_kind"):
             # A cancelled solve's last accepted iterate comes as a succeeded one's does.
             summary = {**(record.get("summary") or {}), "type": "summary"}
             summary.setdefault("status", status)
             await self._send(SummaryMessage.model_validate(summary))
-            solution = await run_in_threadpool(store.load_result, self.job_id)
+            solution = await astore.load_result(self.job_id)
             if solution is not None:
                 for message in solution_parts(*solution):
                     await self._send(message)

@@ -150,3 +150,92 @@ def test_the_api_and_the_worker_cap_the_wall_time_by_the_same_rule(fake_stack, m
     assert JobRun(store, settings, job_id, "w").run() == "succeeded"
     assert seen == [7.25]
     assert jobs.within_budget is time_limit.within_budget
+
+
+# -- one store: the API's async store answers as the sync one ---------------------------------
+
+
+def test_the_async_store_reads_what_the_sync_store_wrote():
+    import asyncio
+
+    import fakeredis
+
+    from service.job_store import AsyncJobStore
+    from worker.queue import rq_queue
+    from worker.store import JobStore
+
+    server = fakeredis.FakeServer()
+    settings = Settings(heartbeat_s=0.2, redis_url=None)
+    redis = fakeredis.FakeRedis(server=server)
+    stack = JobStore(redis, settings.queue), rq_queue(redis, settings), settings
+    store, queue, _ = stack
+    job_id = submit_fake(stack, DUBROVNIK.read_bytes(), max_iterations=3)
+    queued = store.get_job(job_id)
+
+    async def reads(stage: str) -> dict:
+        astore = AsyncJobStore(fakeredis.FakeAsyncRedis(server=server), store.keys, queue)
+        events, last = await astore.events_after(job_id, 0)
+        return {"record": await astore.get_job(job_id), "status": await astore.status(job_id),
+                "owner": await astore.status_and_owner(job_id),
+                "position": await astore.queue_position(await astore.get_job(job_id)),
+                "events": events, "last": last, "result": await astore.load_result(job_id),
+                "entries": [e for _, e in await astore.entries(job_id)],
+                "missing": await astore.get_job(store.new_id())}
+
+    before = asyncio.run(reads("queued"))
+    assert before["record"] == queued and before["status"] == "queued"
+    assert before["position"] == 0 and before["events"] == [] and before["last"] == "0-0"
+    assert before["result"] is None and before["missing"] is None
+    assert JobRun(store, settings, job_id, "w").run() == "succeeded"
+    after = asyncio.run(reads("succeeded"))
+    assert after["record"] == store.get_job(job_id)
+    assert after["owner"] == ("succeeded", None) and after["position"] is None
+    assert after["events"] == store.events(job_id, 0) and len(after["events"]) >= 1
+    assert after["entries"] == store.raw_events(job_id)
+    for mine, theirs in zip(after["result"], store.load_result(job_id), strict=True):
+        np.testing.assert_array_equal(mine, theirs)
+
+
+def test_routes_and_the_stream_build_no_redis_key_and_call_no_raw_client():
+    """Every read of the routes and the stream goes through a store's methods."""
+    service = Path(__file__).resolve().parents[1] / "service"
+    for name in ("routes_jobs.py", "routes_web.py", "stream.py", "deps.py", "job_layer.py"):
+        text = (service / name).read_text()
+        assert ".keys." not in text and "aredis" not in text, name
+
+
+def test_the_api_answers_the_same_views_through_its_async_store(tmp_path):
+    """Route level, in-process: the job object, its events and its result as the sync
+    store and the views compute them from the stored record."""
+    from conftest import wait_terminal
+    from fastapi.testclient import TestClient
+
+    from service import create_app
+    from service.views import job_view
+
+    app = create_app(Settings(redis_url=None, heartbeat_s=0.2, data_dir=tmp_path))
+    with TestClient(app) as client:
+        response = client.post("/v1/jobs", content=DUBROVNIK.read_bytes(),
+                               headers={"Content-Type": "application/octet-stream"},
+                               params={"max_iterations": 3})
+        assert response.status_code == 202, response.text
+        job_id = response.json()["id"]
+        assert wait_terminal(client, job_id)["status"] == "succeeded"
+        store = app.state.backend.store
+        body = client.get(f"/v1/jobs/{job_id}").json()
+        expected = job_view(store.get_job(job_id), None)
+        assert {k: v for k, v in body.items() if k != "duration_s"} == {
+            k: v for k, v in expected.items() if k != "duration_s"}
+        events = client.get(f"/v1/jobs/{job_id}/events", params={"after": 0}).json()
+        assert events == {"id": job_id, "status": "succeeded",
+                          "events": store.events(job_id, 0)}
+        cameras, points = store.load_result(job_id)
+        result = client.get(f"/v1/jobs/{job_id}/result").json()
+        assert result["cameras"] == cameras.tolist() and result["points"] == points.tolist()
+        bal = client.get(f"/v1/jobs/{job_id}/result", params={"format": "bal"})
+        assert bal.content == solver.bal.bal_bytes(
+            read_bal(DUBROVNIK).with_solution(cameras, points))
+        assert store.redis.exists(store.keys.problem(job_id))
+        missing = client.get(f"/v1/jobs/{store.new_id()}")
+        assert missing.status_code == 404
+        assert missing.json()["type"].endswith("/job-not-found")

@@ -354,11 +354,7 @@ class JobStore:
             self.keys.snapshot(job_id), mapping={"iteration": iteration, "points": data.tobytes()})
 
     def load_snapshot(self, job_id: str) -> tuple[int, np.ndarray] | None:
-        raw = self.redis.hgetall(self.keys.snapshot(job_id))
-        if not raw:
-            return None
-        points = np.frombuffer(raw[b"points"], np.float64).reshape(-1, 3).copy()
-        return int(raw[b"iteration"]), points
+        return decode_snapshot(self.redis.hgetall(self.keys.snapshot(job_id)))
 
     def save_checkpoint(self, job_id: str, checkpoint: Checkpoint,
                         pipe: Pipeline | None = None) -> None:
@@ -372,14 +368,14 @@ class JobStore:
         if not raw:
             return None
         return Checkpoint(int(raw[b"iteration"]), float(raw[b"initial_cost"]),
-                          *_decode_result(raw), float(raw[b"radius"]),
+                          *decode_result(raw), float(raw[b"radius"]),
                           raw.get(b"precision", b"").decode() or None)
 
     # -- results ------------------------------------------------------------------------
 
     def load_result(self, job_id: str) -> tuple[np.ndarray, np.ndarray] | None:
         raw = self.redis.hgetall(self.keys.result(job_id))
-        return _decode_result(raw) if raw else None
+        return decode_result(raw) if raw else None
 
     # -- cancel flag and heartbeats ------------------------------------------------------
 
@@ -449,7 +445,15 @@ def _encode_result(cameras: np.ndarray, points: np.ndarray) -> dict[str, bytes]:
             "points": np.ascontiguousarray(points, dtype=np.float64).tobytes()}
 
 
-def _decode_result(raw: dict[bytes, bytes]) -> tuple[np.ndarray, np.ndarray]:
+def decode_snapshot(raw: dict[bytes, bytes]) -> tuple[int, np.ndarray] | None:
+    """(iteration, points m x 3) of a snapshot hash (HGETALL), or None when empty."""
+    if not raw:
+        return None
+    points = np.frombuffer(raw[b"points"], np.float64).reshape(-1, 3).copy()
+    return int(raw[b"iteration"]), points
+
+
+def decode_result(raw: dict[bytes, bytes]) -> tuple[np.ndarray, np.ndarray]:
     """(cameras n x 9, points m x 3) of a hash written with `_encode_result`."""
     return (np.frombuffer(raw[b"cameras"], np.float64).reshape(-1, 9).copy(),
             np.frombuffer(raw[b"points"], np.float64).reshape(-1, 3).copy())
