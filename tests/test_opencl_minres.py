@@ -151,4 +151,5 @@ def test_ladybug_reaches_c_star_on_the_device(jacobian_stays_on_the_device, prec
                                                      precision=precision))
     assert set(jacobian_stays_on_the_device) == {"DeviceJacobian"}
     assert summary.converged
-    assert LADYBUG_C_STAR * (1 - 1e-9) <= summary.final_cost <= bound * LADYBUG_C_STAR
+    # A float32 solve may end slightly below C* (Trafalgar 21-11315 here: 0.9999984 C*).
+    assert LADYBUG_C_STAR * (1 - 1e-5) <= summary.final_cost <= bound * LADYBUG_C_STAR
