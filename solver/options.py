@@ -100,7 +100,7 @@ class SolverOptions(BaseModel):
         "CPU the process may run on; more than that is capped.")
     device: str = Field(
         "cpu", max_length=MAX_TEXT, description="Where the camera model, the Jacobian and "
-        "the pcg step run: cpu (numpy), opencl (first OpenCL device) or "
+        "the pcg or minres step run: cpu, opencl (first OpenCL device) or "
         "opencl:PLATFORM:DEVICE (indices or name substrings).")
 
     cpu_kernels: CpuKernelsName = Field(
