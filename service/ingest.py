@@ -20,7 +20,7 @@ from python_multipart.multipart import MultipartParser, parse_options_header
 from redis.asyncio import Redis as AsyncRedis
 from starlette.concurrency import run_in_threadpool
 
-from solver import BALFormatError
+from solver import BALFormatError, BALProblem
 from solver.bal import BALReader, Decompressor
 from worker.job_io import ZIP_MAGIC, is_zip
 from worker.settings import Settings
@@ -82,6 +82,13 @@ class UploadCheck:
                 self._check_size()
         ncam, npts, nobs = self.reader.header or (0, 0, 0)
         return {"num_cameras": ncam, "num_points": npts, "num_observations": nobs}
+
+    @property
+    def parsed(self) -> BALProblem | None:
+        """After `finish`: the problem, when the check read it whole (a COLMAP model up to
+        `validate_max_bytes`), to be stored parsed; None for a BAL file, whose check keeps
+        no values."""
+        return self.zip.problem if self.zip is not None else None
 
     def _read(self, piece: bytes) -> None:
         if self.reader.convert and self.decompressor.total > self.settings.validate_max_bytes:

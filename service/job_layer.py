@@ -18,6 +18,7 @@ from fastapi import Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
+from worker.job_io import problem_npz
 from worker.queue import enqueue, queue_position
 from worker.store import TERMINAL
 
@@ -76,6 +77,9 @@ async def submit_job(request: Request, backend: Backend, caller: Caller) -> JSON
             raise Problem(400, "The uploaded file is empty.", slug="empty-file",
                           title="Empty file")
         problem = await sink.inspect()
+        parsed = sink.check.parsed if sink.check is not None else None
+        if parsed is not None:
+            await astore.save_parsed(job_id, await run_in_threadpool(problem_npz, parsed))
     except BaseException:
         await astore.discard_input(job_id)
         await run_in_threadpool(quotas.release_slot, store, caller.owner, job_id)

@@ -105,6 +105,11 @@ class AsyncJobStore:
         """Where the job's upload streams to, checked chunk by chunk (`ingest`)."""
         return UploadSink(self.redis, self.keys.input(job_id), settings, UploadCheck(settings))
 
+    async def save_parsed(self, job_id: str, npz: bytes) -> None:
+        """Store an upload's parsed problem (`worker.job_io.problem_npz`) beside it, before
+        its job exists (it expires with the job, as the upload does)."""
+        await self.redis.set(self.keys.problem(job_id), npz)
+
     async def discard_input(self, job_id: str) -> None:
-        """Forget a refused upload's stored chunks."""
+        """Forget a refused upload: its stored chunks and parsed problem."""
         await self.redis.delete(self.keys.input(job_id), self.keys.problem(job_id))

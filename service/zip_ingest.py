@@ -9,7 +9,9 @@ is refused), and so is the declared total of the model's three files against the
 decompressed cap; Python's zipfile then never inflates an entry past its declared size (a
 lie about it fails its CRC check). A model up to `validate_max_bytes` decompressed is read
 whole by the solver's reader, whose errors name the file inside the archive and the line;
-a larger one is only counted here, streaming, and read whole by the worker.
+a larger one is only counted here, streaming, and read whole by the worker. The problem
+read here is kept (`problem`) for the API to store parsed, so the worker does not read
+the model again.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import tempfile
 import zipfile
 from typing import IO, Any
 
+from solver import BALProblem
 from solver.colmap import ColmapFormatError, read_problem_zip
 from solver.colmap import _find_model as find_model
 from worker.settings import Settings
@@ -45,6 +48,8 @@ class ZipUploadCheck:
         self.settings = settings
         self.file: IO[bytes] = tempfile.NamedTemporaryFile(prefix="faisceau-upload-",
                                                            suffix=".zip")
+        # The model's BAL problem once `finish` read it whole (up to validate_max_bytes).
+        self.problem: BALProblem | None = None
 
     def feed(self, data: bytes) -> None:
         self.file.write(data)
@@ -81,7 +86,7 @@ class ZipUploadCheck:
             if total > self.settings.validate_max_bytes:
                 size = _count(archive, fmt, members)
         if total <= self.settings.validate_max_bytes:
-            size = _read_whole(path, cap)
+            size, self.problem = _read_whole(path, cap)
         check_problem_size(size["num_cameras"], size["num_points"], size["num_observations"],
                            self.settings)
         return {**size, "format": "colmap-text" if fmt == "text" else "colmap-bin"}
@@ -112,9 +117,9 @@ def _refuse_bombs(archive: zipfile.ZipFile) -> None:
                           ratio=round(ratio), limit=MAX_RATIO)
 
 
-def _read_whole(path: str, cap: int) -> dict[str, int]:
+def _read_whole(path: str, cap: int) -> tuple[dict[str, int], BALProblem]:
     """The size of the model, read and checked whole by the solver's reader (400 naming
-    the file inside the archive and its line)."""
+    the file inside the archive and its line), and its BAL problem."""
     try:
         problem = read_problem_zip(path, max_bytes=cap)[0]
     except ColmapFormatError as err:
@@ -122,7 +127,7 @@ def _read_whole(path: str, cap: int) -> dict[str, int]:
         raise _format_problem(ARCHIVE if inner == path else inner, err.line,
                               err.reason.replace(path, ARCHIVE)) from None
     return {"num_cameras": problem.num_cameras, "num_points": problem.num_points,
-            "num_observations": problem.num_observations}
+            "num_observations": problem.num_observations}, problem
 
 
 def _count(archive: zipfile.ZipFile, fmt: str, members: dict[str, zipfile.ZipInfo]

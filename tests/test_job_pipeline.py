@@ -239,3 +239,52 @@ def test_the_api_answers_the_same_views_through_its_async_store(tmp_path):
         missing = client.get(f"/v1/jobs/{store.new_id()}")
         assert missing.status_code == 404
         assert missing.json()["type"].endswith("/job-not-found")
+
+
+def test_a_colmap_upload_is_stored_parsed_by_the_api_and_not_read_again(tmp_path,
+                                                                        monkeypatch):
+    """The API's check reads a COLMAP model whole: it stores that problem, the worker and
+    the BAL result load it, and only the colmap-text result reads the model again (for
+    what of the model the BAL problem lacks)."""
+    import io
+    import zipfile
+
+    from conftest import wait_terminal
+    from fastapi.testclient import TestClient
+
+    import solver.colmap
+    from service import create_app
+    from solver.colmap_convert import bal_to_colmap
+    from solver.colmap_format import model_bytes
+
+    problem = read_bal(DUBROVNIK)
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+        for kind, data in model_bytes(bal_to_colmap(problem), "text").items():
+            archive.writestr(f"sparse/0/{kind}.txt", data)
+    reads: list[int] = []
+    real = solver.colmap.read_problem_zip
+
+    def counted(*args, **kwargs):
+        reads.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(solver.colmap, "read_problem_zip", counted)  # the worker's
+    app = create_app(Settings(redis_url=None, heartbeat_s=0.2, data_dir=tmp_path))
+    with TestClient(app) as client:
+        response = client.post("/v1/jobs", content=buffer.getvalue(),
+                               headers={"Content-Type": "application/zip"},
+                               params={"max_iterations": 2})
+        assert response.status_code == 202, response.text
+        job_id = response.json()["id"]
+        assert wait_terminal(client, job_id)["status"] == "succeeded"
+        store = app.state.backend.store
+        stored = problem_from_npz(store.redis.get(store.keys.problem(job_id)))
+        np.testing.assert_array_equal(stored.observations, real(buffer.getvalue())[0]
+                                      .observations)
+        assert client.get(f"/v1/jobs/{job_id}/result", params={"format": "bal"}
+                          ).status_code == 200
+        assert reads == []
+        assert client.get(f"/v1/jobs/{job_id}/result", params={"format": "colmap-text"}
+                          ).status_code == 200
+        assert reads == [1]

@@ -2,11 +2,13 @@
 
 The input blob is a BAL file (plain, bz2 or gzip) or a .zip of a COLMAP model, told apart
 by the zip's magic bytes. The API checks it as it streams in (`service.ingest`) and stores
-it as uploaded. Its values are parsed once, by the first stage that needs them (the
-worker, normally; `/scene` of a job still queued): `read_job_problem` parses the blob and
-stores the problem's arrays beside it as a compact npz (`Keys.problem`), which every later
-reader (a later attempt, the `bal`, `ply` and `colmap-*` result formats, `/scene`, a
-restart) loads instead. The blob stays: a restart copies it, and the `colmap-text` and
+it as uploaded. Its values are parsed once: by the API for a COLMAP model its check read
+whole, which stores that problem; else by the first stage that needs them (the worker,
+normally; `/scene` of a job still queued), whose `read_job_problem` parses the blob and
+stores the problem's arrays beside it as a compact npz (`Keys.problem`); the API's check
+of a BAL file keeps no values, so that it never holds an upload whole. Every later reader
+(a later attempt, the `bal`, `ply` and `colmap-*` result formats, `/scene`, a restart)
+loads that npz instead. The blob stays: a restart copies it, and the `colmap-text` and
 `colmap-bin` results of a COLMAP upload are written back into its model, which only the
 blob holds.
 
@@ -78,7 +80,8 @@ def _parse_input(store: JobStore, job_id: str, max_decompressed_bytes: int
     return read_bal(store.iter_input(job_id), max_decompressed_bytes=max_decompressed_bytes), None
 
 
-# deflate level 1: Ladybug's npz is 457 KB in 15 ms (level 6: 413 KB in 53 ms).
+# Deflate level 1: Ladybug's npz is 457 KB, written in 14 ms; level 6 makes 413 KB in 49 ms
+# (`python -m bench.parsed_input --level N`).
 PARSED_COMPRESSLEVEL = 1
 _PARSED_FIELDS = ("cameras", "points", "camera_index", "point_index", "observations",
                   "observation_sigma", "observation_covariance")
