@@ -80,7 +80,7 @@ def cancel_job(backend: Backend, record: dict[str, Any]) -> dict[str, Any]:
         return {"id": job_id, "status": "cancelled"}
     if now["status"] in TERMINAL:
         # It ended before the worker saw the flag: the flag must not outlive the request.
-        store.redis.delete(store.keys.cancel(job_id))
+        store.clear_cancel(job_id)
         raise already_finished(now)
     return {"id": job_id, "status": "cancelling"}
 

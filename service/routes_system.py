@@ -108,12 +108,8 @@ def _visible_ids(store: JobStore, caller: Caller, job_ids: list[str | None]) -> 
     ids = [i for i in job_ids if i]
     if not caller.enforced or not ids:
         return set(ids)
-    with store.redis.pipeline(transaction=False) as pipe:
-        for job_id in ids:
-            pipe.hget(store.keys.job(job_id), "owner")
-        owners = pipe.execute()
-    return {i for i, owner in zip(ids, owners, strict=True)
-            if owner is not None and caller.can_see({"owner": owner.decode()})}
+    return {i for i, owner in zip(ids, store.owners(ids), strict=True)
+            if owner is not None and caller.can_see({"owner": owner})}
 
 
 @router.get("/v1/options/schema", summary="JSON schema of the solver options")

@@ -288,3 +288,15 @@ def test_a_colmap_upload_is_stored_parsed_by_the_api_and_not_read_again(tmp_path
         assert client.get(f"/v1/jobs/{job_id}/result", params={"format": "colmap-text"}
                           ).status_code == 200
         assert reads == [1]
+
+
+def test_the_store_answers_owners_and_clears_a_late_cancel(fake_stack):
+    store, _, _ = fake_stack
+    mine, theirs = store.new_id(), store.new_id()
+    store.create_job(mine, {}, {}, 0, owner="alice")
+    store.create_job(theirs, {}, {}, 0)
+    assert store.owners([mine, theirs, store.new_id()]) == ["alice", None, None]
+    store.request_cancel(mine, 60)
+    assert store.cancel_requested(mine)
+    store.clear_cancel(mine)
+    assert not store.cancel_requested(mine)

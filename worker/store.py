@@ -158,6 +158,13 @@ class JobStore:
         raw = self.redis.hgetall(self.keys.job(job_id))
         return decode_record(raw) if raw and b"status" in raw else None
 
+    def owners(self, job_ids: list[str]) -> list[str | None]:
+        """The owner of each job (None for a job without one, or without a record)."""
+        with self.redis.pipeline(transaction=False) as pipe:
+            for job_id in job_ids:
+                pipe.hget(self.keys.job(job_id), "owner")
+            return [o.decode() if o is not None else None for o in pipe.execute()]
+
     def get_jobs(self, job_ids: list[str]) -> list[dict[str, Any]]:
         with self.redis.pipeline() as pipe:
             for job_id in job_ids:
@@ -381,6 +388,10 @@ class JobStore:
 
     def request_cancel(self, job_id: str, ttl_s: int) -> None:
         self.redis.set(self.keys.cancel(job_id), 1, ex=ttl_s)
+
+    def clear_cancel(self, job_id: str) -> None:
+        """Drop the job's cancel flag (a cancel that came after the job ended)."""
+        self.redis.delete(self.keys.cancel(job_id))
 
     def cancel_requested(self, job_id: str) -> bool:
         return bool(self.redis.exists(self.keys.cancel(job_id)))
