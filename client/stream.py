@@ -75,26 +75,13 @@ def stream_url(base_url: str, job_id: str, after: int, points_every: int) -> str
     return f"{ws_scheme}://{rest.rstrip('/')}/v1/jobs/{job_id}/stream?{query}"
 
 
-def follow(
-    connect: Connect,
-    base_url: str,
-    job_id: str,
-    *,
-    headers: dict[str, str],
-    after: int = -1,
-    points_every: int = 0,
-    deadline: float | None = None,
-    open_timeout: float = 10.0,
-    max_reconnects: int = 5,
-    reconnect_delay: float = 0.5,
-) -> Iterator[dict[str, Any]]:
+def follow(connect: Connect, base_url: str, job_id: str, *, headers: dict[str, str],
+           **options: Any) -> Iterator[dict[str, Any]]:
     """Yield the job's stream messages (JSON objects as sent) once each, reconnecting up to
     `max_reconnects` times in a row (a received message resets the count). Ends after the
-    `end` message."""
-    for raw, _ in _follow(connect, base_url, job_id, headers=headers, after=after,
-                          points_every=points_every, deadline=deadline,
-                          open_timeout=open_timeout, max_reconnects=max_reconnects,
-                          reconnect_delay=reconnect_delay):
+    `end` message. `options`: those of `_follow` (after, points_every, deadline,
+    open_timeout, max_reconnects, reconnect_delay)."""
+    for raw, _ in _follow(connect, base_url, job_id, headers=headers, **options):
         yield raw
 
 
