@@ -18,6 +18,7 @@ from fastapi import Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
+from solver.colmap import fill_omitted_sigmas
 from worker.job_io import problem_npz
 from worker.queue import enqueue, queue_position
 from worker.store import TERMINAL
@@ -79,6 +80,7 @@ async def submit_job(request: Request, backend: Backend, caller: Caller) -> JSON
         problem = await sink.inspect()
         parsed = sink.check.parsed if sink.check is not None else None
         if parsed is not None:
+            parsed = fill_omitted_sigmas(parsed, options.observation_sigma_px)
             await astore.save_parsed(job_id, await run_in_threadpool(problem_npz, parsed))
     except BaseException:
         await astore.discard_input(job_id)

@@ -121,7 +121,9 @@ def _read_whole(path: str, cap: int) -> tuple[dict[str, int], BALProblem]:
     """The size of the model, read and checked whole by the solver's reader (400 naming
     the file inside the archive and its line), and its BAL problem."""
     try:
-        problem = read_problem_zip(path, max_bytes=cap)[0]
+        # Side-file sigmas left NaN where it omits an observation: the job's options
+        # give those (`fill_omitted_sigmas`, once the options are read).
+        problem = read_problem_zip(path, max_bytes=cap, observation_sigma_px=float("nan"))[0]
     except ColmapFormatError as err:
         inner = err.file.removeprefix(f"{path}:")
         raise _format_problem(ARCHIVE if inner == path else inner, err.line,

@@ -132,10 +132,17 @@ def read_observation_sigmas(folder: str | os.PathLike, keypoints: np.ndarray,
     path = Path(folder) / SIGMA_FILE
     if not path.is_file():
         return None
+    return parse_observation_sigmas(path.read_bytes(), str(path), keypoints, default)
+
+
+def parse_observation_sigmas(data: bytes, name: str, keypoints: np.ndarray,
+                             default: float = 1.0) -> np.ndarray:
+    """`read_observation_sigmas` of the side file's bytes; `name` names it in errors. A
+    NaN `default` marks the observations the file omits, for `fill_omitted_sigmas`."""
     try:
-        text = path.read_text(encoding="utf-8")
+        text = data.decode("utf-8")
     except UnicodeDecodeError as err:
-        raise ColmapFormatError(str(path), 0, f"not a UTF-8 text file: {err}") from None
+        raise ColmapFormatError(name, 0, f"not a UTF-8 text file: {err}") from None
     keys = np.asarray(keypoints, dtype=np.int64).reshape(-1, 2)
     index = {(i, k): n for n, (i, k) in enumerate(keys.tolist())}
     images = {i for i, _ in keys.tolist()}
@@ -146,45 +153,63 @@ def read_observation_sigmas(folder: str | os.PathLike, keypoints: np.ndarray,
         if not fields:
             continue
         if len(fields) != 3:
-            raise ColmapFormatError(str(path), number, "expected 3 fields 'IMAGE_ID "
+            raise ColmapFormatError(name, number, "expected 3 fields 'IMAGE_ID "
                                     f"POINT2D_IDX SIGMA_PX', found {len(fields)}")
         try:
             image_id, idx = int(fields[0]), int(fields[1])
         except ValueError:
-            raise ColmapFormatError(str(path), number, "IMAGE_ID and POINT2D_IDX must be "
+            raise ColmapFormatError(name, number, "IMAGE_ID and POINT2D_IDX must be "
                                     f"integers, found {fields[0]!r} {fields[1]!r}") from None
         try:
             value = float(fields[2])
         except ValueError:
-            raise ColmapFormatError(str(path), number, "SIGMA_PX is not a number: "
+            raise ColmapFormatError(name, number, "SIGMA_PX is not a number: "
                                     f"{fields[2]!r}") from None
         if not (np.isfinite(value) and value > 0):
-            raise ColmapFormatError(str(path), number, "SIGMA_PX must be positive and "
+            raise ColmapFormatError(name, number, "SIGMA_PX must be positive and "
                                     f"finite, found {fields[2]}")
         k = index.get((image_id, idx))
         if k is None:
             reason = (f"image {image_id} has no observation in the model (no such image, "
                       "or none of its keypoints observes a 3D point)" if image_id not in images
                       else f"keypoint {idx} of image {image_id} observes no 3D point")
-            raise ColmapFormatError(str(path), number, reason)
+            raise ColmapFormatError(name, number, reason)
         if k in given:
-            raise ColmapFormatError(str(path), number, f"keypoint {idx} of image "
+            raise ColmapFormatError(name, number, f"keypoint {idx} of image "
                                     f"{image_id} was already given on line {given[k]}")
         given[k] = number
         sigma[k] = value
     return sigma
 
 
-def read_problem_zip(source: bytes | str | os.PathLike, *,
-                     max_bytes: int = MAX_ZIP_BYTES) -> tuple[BALProblem, ColmapMapping]:
+def read_problem_zip(source: bytes | str | os.PathLike, *, max_bytes: int = MAX_ZIP_BYTES,
+                     observation_sigma_px: float = 1.0) -> tuple[BALProblem, ColmapMapping]:
     """The BAL problem of the COLMAP model in a .zip (see read_model_zip), and the mapping
-    to write its solution back."""
-    model = read_model_zip(source, max_bytes=max_bytes)
+    to write its solution back; with an `observation_sigmas.txt` beside the model's files,
+    its sigmas (`observation_sigma_px` for the observations it omits)."""
+    model, side = _read_zip(source, max_bytes)
     name = "the archive" if isinstance(source, bytes | bytearray) else str(source)
     try:
-        return colmap_to_bal(model)
+        problem, mapping = colmap_to_bal(model)
+        if side is not None:
+            sigma = parse_observation_sigmas(side[1], side[0], mapping.keypoints,
+                                             observation_sigma_px)
+            problem = BALProblem(problem.cameras, problem.points, problem.camera_index,
+                                 problem.point_index, problem.observations, sigma)
     except ColmapFormatError as err:
         raise ColmapFormatError(f"{name}:{err.file}", err.line, err.reason) from None
+    return problem, mapping
+
+
+def fill_omitted_sigmas(problem: BALProblem, default: float) -> BALProblem:
+    """`problem` with the sigmas a side file omitted (NaN: `parse_observation_sigmas`
+    with a NaN default) set to `default`; `problem` itself when there are none."""
+    sigma = problem.observation_sigma
+    if sigma is None or not np.isnan(sigma).any():
+        return problem
+    return BALProblem(problem.cameras, problem.points, problem.camera_index,
+                      problem.point_index, problem.observations,
+                      np.where(np.isnan(sigma), float(default), sigma))
 
 
 def solution_model(problem: BALProblem, cameras: np.ndarray, points: np.ndarray,
@@ -206,6 +231,13 @@ def read_model_zip(source: bytes | str | os.PathLike, *,
     folder (e.g. sparse/0/), binary preferred over text in the same folder. An archive
     with no complete model, or several, is an error that says what it holds; so is one
     whose three files would decompress to more than `max_bytes`."""
+    return _read_zip(source, max_bytes)[0]
+
+
+def _read_zip(source: bytes | str | os.PathLike, max_bytes: int
+              ) -> tuple[ColmapModel, tuple[str, bytes] | None]:
+    """The model in the archive, and (path, bytes) of the sigma side file beside its files
+    (None when there is none); the side file counts against `max_bytes` too."""
     name = "the archive" if isinstance(source, bytes | bytearray) else str(source)
     try:
         archive = zipfile.ZipFile(io.BytesIO(bytes(source)) if isinstance(
@@ -214,16 +246,20 @@ def read_model_zip(source: bytes | str | os.PathLike, *,
         raise ColmapFormatError(name, 0, f"not a readable .zip archive: {err}") from None
     with archive:
         folder, fmt, members = _find_model(archive, name)
-        total = sum(m.file_size for m in members.values())
+        side_path = posixpath.join(folder, SIGMA_FILE)
+        side_info = next((i for i in archive.infolist() if i.filename == side_path), None)
+        total = sum(m.file_size for m in members.values()) + (
+            side_info.file_size if side_info is not None else 0)
         if total > max_bytes:
             raise ColmapFormatError(name, 0, f"the model's files hold {total} bytes "
                                     f"decompressed, more than the limit of {max_bytes}")
         try:
             data = {kind: archive.read(member) for kind, member in members.items()}
+            side = None if side_info is None else (side_path, archive.read(side_info))
         except (zipfile.BadZipFile, OSError, NotImplementedError, RuntimeError) as err:
             raise ColmapFormatError(name, 0, f"cannot extract the model: {err}") from None
     try:
-        return parse_model(data, fmt)
+        return parse_model(data, fmt), side
     except ColmapFormatError as err:
         raise ColmapFormatError(f"{name}:{posixpath.join(folder, err.file)}", err.line,
                                 err.reason) from None

@@ -149,6 +149,44 @@ def test_a_bad_line_is_400_naming_the_file_in_the_zip_and_the_line(api, workers)
     assert api.get("/v1/health").status_code == 200
 
 
+def _zip_with_sigmas(files: dict[str, bytes], sigmas: str) -> bytes:
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w") as archive:
+        for kind, data in files.items():
+            archive.writestr(f"model/{kind}.txt", data)
+        archive.writestr("model/observation_sigmas.txt", sigmas)
+    return buffer.getvalue()
+
+
+def test_a_sigma_side_file_in_the_zip_weighs_the_observations_it_names(api, workers):
+    """Sigmas from model/observation_sigmas.txt; the observations it omits take the job's
+    observation_sigma_px, as on the command line."""
+    files = model_bytes(bal_to_colmap(solver.read_bal(DUBROVNIK)), "text")
+    plain = _zip_with_sigmas(files, "")
+    keypoints = read_problem_zip(plain)[1].keypoints
+    lines = [f"{image} {idx} 25.0" for image, idx in keypoints[::2].tolist()]
+    data = _zip_with_sigmas(files, "# IMAGE_ID POINT2D_IDX SIGMA_PX\n" + "\n".join(lines))
+    options = {"max_iterations": 5, "observation_sigma_px": 2.0}
+    job = succeeded(api, accepted_id(submit_multipart(api, data, options,
+                                                      filename="model.zip")))
+    problem = read_problem_zip(data, observation_sigma_px=2.0)[0]
+    assert sorted(set(problem.observation_sigma.tolist())) == [2.0, 25.0]
+    expected = solver.solve(problem, solver.SolverOptions(**options)).final_cost
+    assert job["summary"]["final_cost"] == pytest.approx(expected, rel=1e-9)
+    unweighted = solver.solve(read_problem_zip(plain)[0], solver.SolverOptions(**options))
+    assert abs(unweighted.final_cost - expected) > 1e-3 * expected
+
+
+def test_a_bad_sigma_side_file_line_is_400_naming_it(api, workers):
+    files = model_bytes(bal_to_colmap(solver.read_bal(DUBROVNIK)), "text")
+    data = _zip_with_sigmas(files, "# comment\n1 0 -3\n")
+    body = problem_body(submit_multipart(api, data, filename="model.zip"), 400,
+                        "colmap-format")
+    assert (body["file"], body["line"]) == ("model/observation_sigmas.txt", 2), body
+    assert "positive" in body["detail"], body
+    assert api.get("/v1/health").status_code == 200
+
+
 def test_covariance_with_two_cameras_fixed_is_the_librarys(api, workers, ladybug):
     options = {"max_iterations": 5, "covariance": True, "fixed_cameras": [0, 1]}
     job_id = accepted_id(submit_multipart(api, LADYBUG.read_bytes(), options))

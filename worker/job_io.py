@@ -52,23 +52,27 @@ def input_is_zip(store: JobStore, job_id: str) -> bool:
 
 
 def read_job_problem(store: JobStore, job_id: str, max_decompressed_bytes: int, *,
-                     mapping: bool = True) -> tuple[BALProblem, ColmapMapping | None]:
+                     mapping: bool = True, observation_sigma_px: float = 1.0
+                     ) -> tuple[BALProblem, ColmapMapping | None]:
     """The BAL problem of job `job_id`'s input, with the mapping back into its COLMAP model
     when the input is one and `mapping` is asked for (None for a BAL file, or when it is
     not). The one way to a job's input problem: from the stored parsed form when there is
     one, else parsed from the blob (and that parsed form stored). Raises the solver's
     format errors (BALFormatError, ColmapFormatError), which name the line (and the file in
-    the zip)."""
+    the zip). `observation_sigma_px`: the sigma of the observations a COLMAP model's
+    sigma side file omits, where the blob is parsed here."""
     if not (mapping and input_is_zip(store, job_id)):
         stored: Any = store.redis.get(store.keys.problem(job_id))
         if stored is not None:
             return problem_from_npz(bytes(stored)), None
-    problem, colmap = _parse_input(store, job_id, max_decompressed_bytes)
+    problem, colmap = _parse_input(store, job_id, max_decompressed_bytes,
+                                   observation_sigma_px)
     save_parsed(store, job_id, problem_npz(problem))
     return problem, colmap if mapping else None
 
 
-def _parse_input(store: JobStore, job_id: str, max_decompressed_bytes: int
+def _parse_input(store: JobStore, job_id: str, max_decompressed_bytes: int,
+                 observation_sigma_px: float = 1.0
                  ) -> tuple[BALProblem, ColmapMapping | None]:
     """The problem (and COLMAP mapping) of the stored blob, read by the solver's readers."""
     from solver import read_bal
@@ -76,7 +80,8 @@ def _parse_input(store: JobStore, job_id: str, max_decompressed_bytes: int
     if input_is_zip(store, job_id):
         from solver.colmap import read_problem_zip
 
-        return read_problem_zip(store.input_bytes(job_id), max_bytes=max_decompressed_bytes)
+        return read_problem_zip(store.input_bytes(job_id), max_bytes=max_decompressed_bytes,
+                                observation_sigma_px=observation_sigma_px)
     return read_bal(store.iter_input(job_id), max_decompressed_bytes=max_decompressed_bytes), None
 
 

@@ -119,7 +119,8 @@ class JobRun:
         record = self.store.get_job(self.job_id) or {}
         options = SolverOptions(**(record.get("options") or {}))
         problem = read_job_problem(self.store, self.job_id,
-                                   self.settings.max_decompressed_bytes, mapping=False)[0]
+                                   self.settings.max_decompressed_bytes, mapping=False,
+                                   observation_sigma_px=options.observation_sigma_px)[0]
         options, resume_from, resume_precision = self._resume(problem, options)
         options = time_limit.capped_options(options, self.settings, self._elapsed())
         options = within_thread_cap(options, self.settings.max_threads_per_job)
