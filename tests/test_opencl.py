@@ -134,15 +134,17 @@ def test_cli_lists_devices():
 
 # -- kernels against numpy -------------------------------------------------------------------
 
-def random_linearization(dtype: str, seed: int = 0):
-    """A random BA Jacobian (with a camera seeing one point twice, shuffled observations),
-    residual and damping: well conditioned, so float32 can meet 1e-5."""
+def random_linearization(dtype: str, seed: int = 0, num_points: int = 40,
+                         seen_twice: bool = True):
+    """A random BA Jacobian (shuffled observations; with `seen_twice`, a camera seeing one
+    point twice), residual and damping: well conditioned, so float32 can meet 1e-5."""
     rng = np.random.default_rng(seed)
-    num_cameras, num_points, per_point = 6, 40, 4
+    num_cameras, per_point = 6, 4
     point_index = np.repeat(np.arange(num_points), per_point)
     camera_index = np.concatenate([rng.choice(num_cameras, per_point, replace=False)
                                    for _ in range(num_points)])
-    camera_index[1] = camera_index[0]               # point 0 seen twice by one camera
+    if seen_twice:
+        camera_index[1] = camera_index[0]           # point 0 seen twice by one camera
     order = rng.permutation(len(point_index))
     camera_index, point_index = camera_index[order], point_index[order]
     nobs = len(point_index)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_opencl import FP64, LADYBUG, needs_opencl
+from test_opencl import FP64, LADYBUG, needs_opencl, random_linearization
 
 from solver import SolverError, SolverOptions, read_bal, solve
 from solver.jacobian import BAJacobian
@@ -27,20 +27,7 @@ STEP_TOLERANCE = [pytest.param("float64", 1e-10, marks=pytest.mark.skipif(
 def linearization(dtype: str, seed: int = 0, num_points: int = 40):
     """A random BA Jacobian (each camera sees a point at most once, shuffled observations),
     residual and damping."""
-    rng = np.random.default_rng(seed)
-    num_cameras, per_point = 6, 4
-    point_index = np.repeat(np.arange(num_points), per_point)
-    camera_index = np.concatenate([rng.choice(num_cameras, per_point, replace=False)
-                                   for _ in range(num_points)])
-    order = rng.permutation(len(point_index))
-    camera_index, point_index = camera_index[order], point_index[order]
-    nobs = len(point_index)
-    jacobian = BAJacobian(rng.standard_normal((nobs, 2, 9)).astype(dtype),
-                          rng.standard_normal((nobs, 2, 3)).astype(dtype),
-                          camera_index, point_index, num_cameras, num_points)
-    residual = rng.standard_normal(2 * nobs).astype(dtype)
-    diagonal = (0.5 + rng.random(jacobian.shape[1])).astype(dtype)
-    return jacobian, residual, diagonal
+    return random_linearization(dtype, seed, num_points, seen_twice=False)
 
 
 def device_solver(jacobian: BAJacobian, options: StepSolverOptions, preconditioner: str):
