@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import submit_fake
+from conftest import submit_fake, wait_terminal
 
 import solver.bal
 from solver import SolverOptions, read_bal
@@ -204,10 +204,20 @@ def test_routes_and_the_stream_build_no_redis_key_and_call_no_raw_client():
         assert ".keys." not in text and "aredis" not in text, name
 
 
+def _solved(client, content: bytes, content_type: str, max_iterations: int) -> str:
+    """Submit `content` as a raw body to the in-process app; its job id, once succeeded."""
+    response = client.post("/v1/jobs", content=content,
+                           headers={"Content-Type": content_type},
+                           params={"max_iterations": max_iterations})
+    assert response.status_code == 202, response.text
+    job_id = response.json()["id"]
+    assert wait_terminal(client, job_id)["status"] == "succeeded"
+    return job_id
+
+
 def test_the_api_answers_the_same_views_through_its_async_store(tmp_path):
     """Route level, in-process: the job object, its events and its result as the sync
     store and the views compute them from the stored record."""
-    from conftest import wait_terminal
     from fastapi.testclient import TestClient
 
     from service import create_app
@@ -215,12 +225,7 @@ def test_the_api_answers_the_same_views_through_its_async_store(tmp_path):
 
     app = create_app(Settings(redis_url=None, heartbeat_s=0.2, data_dir=tmp_path))
     with TestClient(app) as client:
-        response = client.post("/v1/jobs", content=DUBROVNIK.read_bytes(),
-                               headers={"Content-Type": "application/octet-stream"},
-                               params={"max_iterations": 3})
-        assert response.status_code == 202, response.text
-        job_id = response.json()["id"]
-        assert wait_terminal(client, job_id)["status"] == "succeeded"
+        job_id = _solved(client, DUBROVNIK.read_bytes(), "application/octet-stream", 3)
         store = app.state.backend.store
         body = client.get(f"/v1/jobs/{job_id}").json()
         expected = job_view(store.get_job(job_id), None)
@@ -249,7 +254,6 @@ def test_a_colmap_upload_is_stored_parsed_by_the_api_and_not_read_again(tmp_path
     import io
     import zipfile
 
-    from conftest import wait_terminal
     from fastapi.testclient import TestClient
 
     import solver.colmap
@@ -272,12 +276,7 @@ def test_a_colmap_upload_is_stored_parsed_by_the_api_and_not_read_again(tmp_path
     monkeypatch.setattr(solver.colmap, "read_problem_zip", counted)  # the worker's
     app = create_app(Settings(redis_url=None, heartbeat_s=0.2, data_dir=tmp_path))
     with TestClient(app) as client:
-        response = client.post("/v1/jobs", content=buffer.getvalue(),
-                               headers={"Content-Type": "application/zip"},
-                               params={"max_iterations": 2})
-        assert response.status_code == 202, response.text
-        job_id = response.json()["id"]
-        assert wait_terminal(client, job_id)["status"] == "succeeded"
+        job_id = _solved(client, buffer.getvalue(), "application/zip", 2)
         store = app.state.backend.store
         stored = problem_from_npz(store.redis.get(store.keys.problem(job_id)))
         np.testing.assert_array_equal(stored.observations, real(buffer.getvalue())[0]
