@@ -37,6 +37,8 @@ from .options import SolverOptions
 from .parallel import resolve_threads
 from .precision import working_dtype
 
+STATISTICS_CHUNK = 2048  # rows of the one-off numpy buffers of `statistics`
+
 if TYPE_CHECKING:
     from .bal import BALProblem
 
@@ -68,8 +70,7 @@ class BundleAdjustmentEvaluator:
         self.inv_sigma = self._inverse_sigma(problem, options)
         self.whitening = self._covariance_whitening(problem, options)
         nobs, dtype = self.num_observations, self.dtype
-        self._workspace = CameraWorkspace(nobs, dtype, threads=threads)
-        self._cost_residual = np.empty((nobs, 2), dtype=dtype)
+        self._numpy_buffers: tuple[CameraWorkspace, np.ndarray] | None = None
         self._residual = np.empty((nobs, 2), dtype=dtype)
         self._camera_blocks = np.empty((nobs, 2, CAMERA_SIZE), dtype=dtype)
         self._point_blocks = np.empty((nobs, 2, POINT_SIZE), dtype=dtype)
@@ -86,6 +87,22 @@ class BundleAdjustmentEvaluator:
             self._jacobian_kernels = JacobianKernels(
                 self.camera_index, self.point_index, self.num_cameras, self.num_points,
                 threads)
+
+    @property
+    def _workspace(self) -> CameraWorkspace:
+        """The numpy path's chunk buffers, made on first use (compiled kernels need none)."""
+        return self._numpy_path_buffers()[0]
+
+    @property
+    def _cost_residual(self) -> np.ndarray:
+        return self._numpy_path_buffers()[1]
+
+    def _numpy_path_buffers(self) -> tuple[CameraWorkspace, np.ndarray]:
+        if self._numpy_buffers is None:
+            nobs = self.num_observations
+            self._numpy_buffers = (CameraWorkspace(nobs, self.dtype, threads=self.threads),
+                                   np.empty((nobs, 2), dtype=self.dtype))
+        return self._numpy_buffers
 
     @property
     def grouping(self) -> ObservationGrouping:
@@ -155,10 +172,12 @@ class BundleAdjustmentEvaluator:
         cameras, points = self.split(np.asarray(x))
         return cameras.astype(np.float64), points.astype(np.float64)
 
-    def _raw_residuals(self, x: np.ndarray, out: np.ndarray) -> np.ndarray:
+    def _raw_residuals(self, x: np.ndarray, out: np.ndarray,
+                       workspace: CameraWorkspace | None = None) -> np.ndarray:
         cameras, points = self.split(np.asarray(x, dtype=self.dtype))
         return residuals(cameras, points, self.camera_index, self.point_index,
-                         self.observations, out=out, workspace=self._workspace, check=False)
+                         self.observations, out=out, check=False,
+                         workspace=self._workspace if workspace is None else workspace)
 
     def _whiten(self, r: np.ndarray) -> np.ndarray:
         if self.inv_sigma is not None:
@@ -223,7 +242,13 @@ class BundleAdjustmentEvaluator:
         chi2: sum_k s_k of the whitened residuals; degrees_of_freedom: 2 nobs - nparams;
         num_outliers: as the loss counts them (`Loss.num_outliers`).
         """
-        r = self._raw_residuals(x, self._cost_residual)
+        if self._numpy_buffers is None:
+            # Once per solve on the compiled path: small numpy buffers, not the fast path's.
+            r = self._raw_residuals(x, np.empty((self.num_observations, 2), self.dtype),
+                                    CameraWorkspace(self.num_observations, self.dtype,
+                                                    chunk=STATISTICS_CHUNK))
+        else:
+            r = self._raw_residuals(x, self._cost_residual)
         raw = self._squared_norms(r).astype(np.float64)
         s = raw if self.inv_sigma is None else raw * self.inv_sigma.astype(np.float64) ** 2
         if self.whitening is not None:

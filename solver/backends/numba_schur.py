@@ -2,11 +2,17 @@
 
 The same algebra as `solver.linear.schur` (the numpy reference), fused per point and per
 camera: V_p = sum Jp^T Jp + D_p^2, L_p^-1 (closed-form 3x3 Cholesky), L_p^-1 g_p,
-Zt_k = L_p^-1 Jp_k^T Jc_k and the reduced right-hand side -g_c + W V^-1 g_p in one pass over
-each point's observations; S = U - sum Zt_a^T Zt_b written straight into the storage the
-solver factors (the dense lower triangle, or CHOLMOD's values array); the implicit product
+A_k = L_p^-1 Jp_k^T and the reduced right-hand side -g_c + W V^-1 g_p in one pass over each
+point's observations; S = U - sum Zt_a^T Zt_b written straight into the storage the solver
+factors (the dense lower triangle, or CHOLMOD's values array); the implicit product
 S x = U x - Zc (Zp x) in one pass over the points; back-substitution; the Schur-Jacobi
 blocks and their inverses.
+
+Zt_k = L_p^-1 W_k^T = A_k Jc_k is never stored: an observation has two residuals, so A_k
+(3 x 2) and the camera block Jc_k (2 x 9) hold it in 6 values where Zt_k takes 27, and
+Zt_a^T Zt_b = Jc_a^T (A_a^T A_b) Jc_b has a 2x2 core. The step keeps 48 bytes per
+observation instead of 216 (float64), and S's pair sums do 2 multiply-adds per entry and
+pair instead of 3.
 
 Work is cut into `parts` (ranges of points, cameras or block rows of about equal cost); a
 kernel call does parts first..last-1 and releases the GIL, so the caller runs the parts on
@@ -16,7 +22,7 @@ several times slower than numpy's). Writes are race-free: a part owns its points
 cameras' blocks or its block rows of S, and sums over cameras made from points (the
 right-hand side, S x, Zc y) go into one partial array per part, added at the end in part
 order, so results do not depend on scheduling. Arrays: jc nobs x 2 x 9, jp nobs x 2 x 3,
-r nobs x 2 in the Jacobian's order; zt nobs x 3 x 9 in point-major order (`order[k]` is
+r nobs x 2 in the Jacobian's order; za nobs x 3 x 2 in point-major order (`order[k]` is
 the Jacobian row of point-major position k, `cam[k]`, `pt[k]` its camera and point);
 u cameras x 9 x 9. Per-point and per-camera sums accumulate in float64 whatever the
 storage type.
@@ -30,11 +36,12 @@ from .compiled import helper, kernel
 
 
 @kernel
-def eliminate_points(jc, jp, r, point_d2, order, point_ptr, cam, parts, zt, linv, sgp,
+def eliminate_points(jc, jp, r, point_d2, order, point_ptr, cam, parts, za, linv, sgp,
                      rhs_parts, first, last):
-    """Per point: L^-1 (into linv, rounded to its type), L^-1 g_p (sgp), Zt (zt, formed
-    from the rounded L^-1) and the point's terms of -g_c + W V^-1 g_p, summed per camera
-    into rhs_parts[part] (float64). Returns how many V_p are not positive definite."""
+    """Per point: L^-1 (into linv, rounded to its type), L^-1 g_p (sgp), A = L^-1 Jp^T per
+    observation (za, formed from the rounded L^-1) and the point's terms of
+    -g_c + W V^-1 g_p, summed per camera into rhs_parts[part] (float64). Returns how many
+    V_p are not positive definite."""
     nbad = 0
     for q in range(first, last):
         rhs = rhs_parts[q]
@@ -97,7 +104,7 @@ def eliminate_points(jc, jp, r, point_d2, order, point_ptr, cam, parts, zt, linv
             sgp[p, 0] = s0
             sgp[p, 1] = s1
             sgp[p, 2] = s2
-            # Zt from L^-1 as stored (rounded where the step is float32).
+            # A from L^-1 as stored (rounded where the step is float32).
             q00 = np.float64(lp[0, 0])
             q10 = np.float64(lp[1, 0])
             q11 = np.float64(lp[1, 1])
@@ -108,6 +115,7 @@ def eliminate_points(jc, jp, r, point_d2, order, point_ptr, cam, parts, zt, linv
                 o = order[k]
                 c = cam[k]
                 # A = L^-1 Jp^T (3 x 2); Zt = A Jc.
+                z = za[k]
                 a00 = q00 * jp[o, 0, 0]
                 a01 = q00 * jp[o, 1, 0]
                 a10 = q10 * jp[o, 0, 0] + q11 * jp[o, 0, 1]
@@ -116,14 +124,14 @@ def eliminate_points(jc, jp, r, point_d2, order, point_ptr, cam, parts, zt, linv
                 a21 = q20 * jp[o, 1, 0] + q21 * jp[o, 1, 1] + q22 * jp[o, 1, 2]
                 y0 = (jp[o, 0, 0] * u0 + jp[o, 0, 1] * u1 + jp[o, 0, 2] * u2) - r[o, 0]
                 y1 = (jp[o, 1, 0] * u0 + jp[o, 1, 1] * u1 + jp[o, 1, 2] * u2) - r[o, 1]
-                z = zt[k]
+                z[0, 0] = a00
+                z[0, 1] = a01
+                z[1, 0] = a10
+                z[1, 1] = a11
+                z[2, 0] = a20
+                z[2, 1] = a21
                 for j in range(9):
-                    c0 = np.float64(jc[o, 0, j])
-                    c1 = np.float64(jc[o, 1, j])
-                    z[0, j] = a00 * c0 + a01 * c1
-                    z[1, j] = a10 * c0 + a11 * c1
-                    z[2, j] = a20 * c0 + a21 * c1
-                    rhs[c, j] += c0 * y0 + c1 * y1
+                    rhs[c, j] += np.float64(jc[o, 0, j]) * y0 + np.float64(jc[o, 1, j]) * y1
     return nbad
 
 
@@ -150,10 +158,13 @@ def camera_hessian(jc, camera_obs, camera_ptr, camera_d2, parts, u, first, last)
 
 
 @helper(fastmath={"reassoc", "contract"})
-def _pair_sum(zt, pair_a, pair_b, start, end, left, right, tile):
-    """tile = sum over pairs e in start..end-1 of Zt_{pair_a[e]}^T Zt_{pair_b[e]} (9x9,
-    float64): the pairs' blocks gathered as columns of left and right (9 x 3 per pair),
-    then tile[r, c] = left[r, :n] . right[c, :n] in 3x3 groups of dot products.
+def _pair_sum(za, jc, order, pair_a, pair_b, start, end, left, right, tile):
+    """tile = sum over pairs e in start..end-1 of Zt_a^T Zt_b = Jc_a^T (A_a^T A_b) Jc_b
+    (a, b = pair_a[e], pair_b[e]; 9x9, float64): up to left.shape[1] / 2 pairs at a time,
+    Jc_a^T (A_a^T A_b) and Jc_b^T gathered as columns of left and right (9 x 2 per pair),
+    then tile[r, c] += left[r, :n] . right[c, :n] in 3x3 groups of dot products. The
+    buffers' width bounds their memory and keeps them in cache whatever the number of
+    points two cameras share.
 
     The one kernel compiled with reassociation (and fused multiply-adds): numba leaves
     LLVM's SLP vectorizer off, so 9x9 block products compile to scalar code, and strict
@@ -161,47 +172,62 @@ def _pair_sum(zt, pair_a, pair_b, start, end, left, right, tile):
     gathered pairs ran 2x faster than one BLAS product per block and ~4x faster than the
     scalar block products. Only the order of the additions changes (no finite-math
     assumptions: NaN and infinities propagate as usual)."""
-    n = 0
-    for e in range(start, end):
-        za = zt[pair_a[e]]
-        zb = zt[pair_b[e]]
+    for r in range(9):
         for c in range(9):
-            la = left[c]
-            rb = right[c]
-            for m in range(3):
-                la[n + m] = za[m, c]
-                rb[n + m] = zb[m, c]
-        n += 3
-    for r0 in range(0, 9, 3):
-        a0, a1, a2 = left[r0], left[r0 + 1], left[r0 + 2]
-        for c0 in range(0, 9, 3):
-            b0, b1, b2 = right[c0], right[c0 + 1], right[c0 + 2]
-            s00 = s01 = s02 = s10 = s11 = s12 = s20 = s21 = s22 = 0.0
-            for q in range(n):
-                x0, x1, x2 = a0[q], a1[q], a2[q]
-                y0, y1, y2 = b0[q], b1[q], b2[q]
-                s00 += x0 * y0
-                s01 += x0 * y1
-                s02 += x0 * y2
-                s10 += x1 * y0
-                s11 += x1 * y1
-                s12 += x1 * y2
-                s20 += x2 * y0
-                s21 += x2 * y1
-                s22 += x2 * y2
-            tile[r0 + 0, c0 + 0] = s00
-            tile[r0 + 0, c0 + 1] = s01
-            tile[r0 + 0, c0 + 2] = s02
-            tile[r0 + 1, c0 + 0] = s10
-            tile[r0 + 1, c0 + 1] = s11
-            tile[r0 + 1, c0 + 2] = s12
-            tile[r0 + 2, c0 + 0] = s20
-            tile[r0 + 2, c0 + 1] = s21
-            tile[r0 + 2, c0 + 2] = s22
+            tile[r, c] = 0.0
+    step = left.shape[1] // 2
+    for first in range(start, end, step):
+        n = 0
+        for e in range(first, min(end, first + step)):
+            ka, kb = pair_a[e], pair_b[e]
+            aa, ab = za[ka], za[kb]
+            # M = A_a^T A_b (2 x 2).
+            m00 = (np.float64(aa[0, 0]) * ab[0, 0] + np.float64(aa[1, 0]) * ab[1, 0]
+                   + np.float64(aa[2, 0]) * ab[2, 0])
+            m01 = (np.float64(aa[0, 0]) * ab[0, 1] + np.float64(aa[1, 0]) * ab[1, 1]
+                   + np.float64(aa[2, 0]) * ab[2, 1])
+            m10 = (np.float64(aa[0, 1]) * ab[0, 0] + np.float64(aa[1, 1]) * ab[1, 0]
+                   + np.float64(aa[2, 1]) * ab[2, 0])
+            m11 = (np.float64(aa[0, 1]) * ab[0, 1] + np.float64(aa[1, 1]) * ab[1, 1]
+                   + np.float64(aa[2, 1]) * ab[2, 1])
+            ja, jb = jc[order[ka]], jc[order[kb]]
+            for c in range(9):
+                a0, a1 = np.float64(ja[0, c]), np.float64(ja[1, c])
+                left[c, n] = a0 * m00 + a1 * m10
+                left[c, n + 1] = a0 * m01 + a1 * m11
+                right[c, n] = jb[0, c]
+                right[c, n + 1] = jb[1, c]
+            n += 2
+        for r0 in range(0, 9, 3):
+            a0, a1, a2 = left[r0], left[r0 + 1], left[r0 + 2]
+            for c0 in range(0, 9, 3):
+                b0, b1, b2 = right[c0], right[c0 + 1], right[c0 + 2]
+                s00 = s01 = s02 = s10 = s11 = s12 = s20 = s21 = s22 = 0.0
+                for q in range(n):
+                    x0, x1, x2 = a0[q], a1[q], a2[q]
+                    y0, y1, y2 = b0[q], b1[q], b2[q]
+                    s00 += x0 * y0
+                    s01 += x0 * y1
+                    s02 += x0 * y2
+                    s10 += x1 * y0
+                    s11 += x1 * y1
+                    s12 += x1 * y2
+                    s20 += x2 * y0
+                    s21 += x2 * y1
+                    s22 += x2 * y2
+                tile[r0 + 0, c0 + 0] += s00
+                tile[r0 + 0, c0 + 1] += s01
+                tile[r0 + 0, c0 + 2] += s02
+                tile[r0 + 1, c0 + 0] += s10
+                tile[r0 + 1, c0 + 1] += s11
+                tile[r0 + 1, c0 + 2] += s12
+                tile[r0 + 2, c0 + 0] += s20
+                tile[r0 + 2, c0 + 1] += s21
+                tile[r0 + 2, c0 + 2] += s22
 
 
 @kernel
-def assemble_schur(zt, u, row_parts, row_ptr, row_cols, pair_ptr, pair_a, pair_b,
+def assemble_schur(za, jc, order, u, row_parts, row_ptr, row_cols, pair_ptr, pair_a, pair_b,
                    row_offset, row_stride, lefts, rights, tiles, dense_n, out, first, last):
     """Write S's lower block triangle into the flat float64 array `out`, block row by block
     row: block t = (i, row_cols[t]) of row i is [diagonal] u[i] - sum over its observation
@@ -220,7 +246,8 @@ def assemble_schur(zt, u, row_parts, row_ptr, row_cols, pair_ptr, pair_a, pair_b
                     out[(9 * i + r) * dense_n:(9 * i + r) * dense_n + 9 * i] = 0.0
             for t in range(row_ptr[i], row_ptr[i + 1]):
                 j = row_cols[t]
-                _pair_sum(zt, pair_a, pair_b, pair_ptr[t], pair_ptr[t + 1], left, right, tile)
+                _pair_sum(za, jc, order, pair_a, pair_b, pair_ptr[t], pair_ptr[t + 1], left,
+                          right, tile)
                 if i == j:
                     for r in range(9):
                         for c in range(9):
@@ -320,10 +347,11 @@ def row_pattern(camera_ptr, camera_major, point_ptr, cam, pt, num_cameras):
 
 
 @kernel
-def camera_terms(zt, x, y, point_ptr, cam, parts, partial, first, last):
+def camera_terms(za, jc, order, x, y, point_ptr, cam, parts, partial, first, last):
     """partial[part] = sum over the part's points p and their observations k of
-    Zt_k^T y_p, per camera: with a camera vector x (length > 0) y_p = sum_{k' of p}
-    Zt_k' x[camera k'] (the Zc (Zp x) half of S x), else y_p = y[p] (Zc y)."""
+    Zt_k^T y_p = Jc_k^T (A_k^T y_p), per camera: with a camera vector x (length > 0)
+    y_p = sum_{k' of p} A_k' (Jc_k' x[camera k']) (the Zc (Zp x) half of S x), else
+    y_p = y[p] (Zc y)."""
     product = x.shape[0] > 0
     for q in range(first, last):
         acc = partial[q]
@@ -331,22 +359,38 @@ def camera_terms(zt, x, y, point_ptr, cam, parts, partial, first, last):
         for p in range(parts[q], parts[q + 1]):
             s, e = point_ptr[p], point_ptr[p + 1]
             if product:
-                y0 = y1 = y2 = 0.0
-                for k in range(s, e):
-                    b = 9 * cam[k]
-                    for j in range(9):
-                        xj = np.float64(x[b + j])
-                        y0 += zt[k, 0, j] * xj
-                        y1 += zt[k, 1, j] * xj
-                        y2 += zt[k, 2, j] * xj
+                y0, y1, y2 = _point_sum(za, jc, order, x, cam, s, e)
             else:
                 y0 = np.float64(y[3 * p])
                 y1 = np.float64(y[3 * p + 1])
                 y2 = np.float64(y[3 * p + 2])
             for k in range(s, e):
                 c = cam[k]
+                z = za[k]
+                t0 = np.float64(z[0, 0]) * y0 + np.float64(z[1, 0]) * y1 + np.float64(z[2, 0]) * y2
+                t1 = np.float64(z[0, 1]) * y0 + np.float64(z[1, 1]) * y1 + np.float64(z[2, 1]) * y2
+                jo = jc[order[k]]
                 for j in range(9):
-                    acc[c, j] += zt[k, 0, j] * y0 + zt[k, 1, j] * y1 + zt[k, 2, j] * y2
+                    acc[c, j] += np.float64(jo[0, j]) * t0 + np.float64(jo[1, j]) * t1
+
+
+@helper
+def _point_sum(za, jc, order, x, cam, s, e):
+    """sum over point-major positions s..e-1 of Zt_k x[camera k] = A_k (Jc_k x_c), float64."""
+    y0 = y1 = y2 = 0.0
+    for k in range(s, e):
+        b = 9 * cam[k]
+        jo = jc[order[k]]
+        t0 = t1 = 0.0
+        for j in range(9):
+            xj = np.float64(x[b + j])
+            t0 += np.float64(jo[0, j]) * xj
+            t1 += np.float64(jo[1, j]) * xj
+        z = za[k]
+        y0 += np.float64(z[0, 0]) * t0 + np.float64(z[0, 1]) * t1
+        y1 += np.float64(z[1, 0]) * t0 + np.float64(z[1, 1]) * t1
+        y2 += np.float64(z[2, 0]) * t0 + np.float64(z[2, 1]) * t1
+    return y0, y1, y2
 
 
 @kernel
@@ -368,7 +412,7 @@ def combine_parts(partial, u, x, out):
 
 
 @kernel
-def point_terms(zt, x, linv, sgp, point_ptr, cam, parts, out, first, last):
+def point_terms(za, jc, order, x, linv, sgp, point_ptr, cam, parts, out, first, last):
     """out[p] = sum over point p's observations of Zt_k x[camera k] (Zp x); with linv and
     sgp (length > 0) instead the back-substitution out[p] = -L_p^-T (Zp x + L_p^-1 g_p),
     that is d_p = V^-1 (-g_p - W^T x)."""
@@ -380,13 +424,10 @@ def point_terms(zt, x, linv, sgp, point_ptr, cam, parts, out, first, last):
             y2 = np.float64(sgp[p, 2])
         else:
             y0 = y1 = y2 = 0.0
-        for k in range(point_ptr[p], point_ptr[p + 1]):
-            b = 9 * cam[k]
-            for j in range(9):
-                xj = np.float64(x[b + j])
-                y0 += zt[k, 0, j] * xj
-                y1 += zt[k, 1, j] * xj
-                y2 += zt[k, 2, j] * xj
+        z0, z1, z2 = _point_sum(za, jc, order, x, cam, point_ptr[p], point_ptr[p + 1])
+        y0 += z0
+        y1 += z1
+        y2 += z2
         if back:
             lp = linv[p]
             out[p, 0] = -(lp[0, 0] * y0 + lp[1, 0] * y1 + lp[2, 0] * y2)
@@ -399,7 +440,7 @@ def point_terms(zt, x, linv, sgp, point_ptr, cam, parts, out, first, last):
 
 
 @kernel
-def schur_jacobi(zt, u, parts, pair_ptr, pair_a, pair_b, lefts, rights, blocks, work,
+def schur_jacobi(za, jc, order, u, parts, pair_ptr, pair_a, pair_b, lefts, rights, blocks, work,
                  inverse, first, last):
     """The diagonal blocks of S (blocks, float64: u[c] minus the sum over camera c's
     diagonal pairs, `target_pairs` with diagonal, of Zt_a^T Zt_b) and their inverses
@@ -410,7 +451,8 @@ def schur_jacobi(zt, u, parts, pair_ptr, pair_a, pair_b, lefts, rights, blocks, 
         left, right = lefts[q], rights[q]
         for c in range(parts[q], parts[q + 1]):
             m = blocks[c]
-            _pair_sum(zt, pair_a, pair_b, pair_ptr[c], pair_ptr[c + 1], left, right, m)
+            _pair_sum(za, jc, order, pair_a, pair_b, pair_ptr[c], pair_ptr[c + 1], left, right,
+                      m)
             w = work[c]
             for r in range(9):
                 for k in range(9):

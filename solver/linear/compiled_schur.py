@@ -22,6 +22,8 @@ from .schur import SchurStructure
 
 # Parts per thread: a thread that runs late leaves its parts to the others.
 PARTS_PER_THREAD = 4
+# Observation pairs gathered at a time by the S-block kernels (2 x 9 x 512 floats a part).
+PAIRS_PER_GATHER = 256
 
 
 def _bounds(indptr: np.ndarray, parts: int) -> np.ndarray:
@@ -44,13 +46,13 @@ class CompiledSchurLayout:
         self.num_observations = st.num_observations
         nobs = st.num_observations
         self.order = (np.arange(nobs, dtype=np.int64) if st.point_order is None
-                      else st.point_order.astype(np.int64))
-        self.point_ptr = st.point_indptr.astype(np.int64)
-        self.camera_ptr = st.camera_indptr.astype(np.int64)
-        self.cam = st.sorted_camera.astype(np.int64)
-        self.pt = st.sorted_point.astype(np.int64)
-        self.camera_major = st.camera_major.astype(np.int64)
-        self.camera_obs = st.camera_observations.astype(np.int64)
+                      else st.point_order.astype(np.int64, copy=False))
+        self.point_ptr = st.point_indptr.astype(np.int64, copy=False)
+        self.camera_ptr = st.camera_indptr.astype(np.int64, copy=False)
+        self.cam = st.sorted_camera.astype(np.int64, copy=False)
+        self.pt = st.sorted_point.astype(np.int64, copy=False)
+        self.camera_major = st.camera_major.astype(np.int64, copy=False)
+        self.camera_obs = st.camera_observations.astype(np.int64, copy=False)
         self.threads = st.threads
         parts = 1 if st.threads == 1 else st.threads * PARTS_PER_THREAD
         self.parts = parts
@@ -98,7 +100,8 @@ class CompiledSchurLayout:
 
     def gather_buffers(self, pair_ptr: np.ndarray) -> tuple[np.ndarray, ...]:
         """Each part's (left, right, tile) buffers for `numba_schur._pair_sum`."""
-        columns = POINT_SIZE * max(int(np.diff(pair_ptr).max(initial=0)), 1)
+        pairs = min(int(np.diff(pair_ptr).max(initial=0)), PAIRS_PER_GATHER)
+        columns = 2 * max(pairs, 1)
         shape = (self.parts, CAMERA_SIZE, columns)
         return (self.buffer("left", shape, np.float64), self.buffer("right", shape, np.float64),
                 self.buffer("tile", (self.parts, CAMERA_SIZE, CAMERA_SIZE), np.float64))
@@ -132,7 +135,8 @@ class CompiledSchurLayout:
 class CompiledSchurStep:
     """One LM step's Schur elimination on the compiled kernels (`schur.SchurStep`'s
     interface). V_p, L_p^-1, L_p^-1 g_p and the reduced right-hand side are computed in
-    float64; L^-1, L^-1 g_p and Zt are stored in the step's `dtype`, U + D_c^2 in float64."""
+    float64; L^-1, L^-1 g_p and A = L^-1 Jp^T (`za`, with the Jacobian's camera blocks the
+    factors of Zt, `numba_schur`) are stored in the step's `dtype`, U + D_c^2 in float64."""
 
     def __init__(self, layout: CompiledSchurLayout, jacobian: BAJacobian,
                  residual: np.ndarray, diagonal: np.ndarray, dtype: np.dtype | None = None
@@ -145,7 +149,7 @@ class CompiledSchurStep:
         d2 = np.square(np.asarray(diagonal, dtype=jacobian.dtype)).astype(np.float64)
         self.camera_d2 = d2[:CAMERA_SIZE * nc].reshape(nc, CAMERA_SIZE)
         point_d2 = d2[CAMERA_SIZE * nc:].reshape(npt, POINT_SIZE)
-        self.zt = lay.buffer("zt", (lay.num_observations, POINT_SIZE, CAMERA_SIZE), dtype)
+        self.za = lay.buffer("za", (lay.num_observations, POINT_SIZE, 2), dtype)
         self.point_inverse = np.empty((npt, POINT_SIZE, POINT_SIZE), dtype)
         self.scaled_gp = np.empty((npt, POINT_SIZE), dtype)
         r2 = np.asarray(residual, dtype=jacobian.dtype).reshape(-1, 2)
@@ -153,10 +157,22 @@ class CompiledSchurStep:
         self.num_bad_points = int(sum(lay.run(
             kernels.eliminate_points, lay.point_parts, jacobian.camera_blocks,
             jacobian.point_blocks, r2, point_d2, lay.order, lay.point_ptr, lay.cam,
-            lay.point_parts, self.zt, self.point_inverse, self.scaled_gp, rhs_parts)))
+            lay.point_parts, self.za, self.point_inverse, self.scaled_gp, rhs_parts)))
         self.points_ok = self.num_bad_points == 0
         self.rhs = rhs_parts.sum(axis=0).ravel().astype(dtype, copy=False)
         self._hessian: np.ndarray | None = None
+
+    @property
+    def factors(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(za, camera blocks, order): the kernels' arguments that stand for Zt."""
+        return self.za, self.jacobian.camera_blocks, self.layout.order
+
+    @property
+    def zt(self) -> np.ndarray:
+        """Zt = A Jc per observation, point-major (nobs x 3 x 9, the step's dtype), formed
+        on request for inspection: the step itself never stores it."""
+        jc = self.jacobian.camera_blocks[self.layout.order].astype(np.float64)
+        return np.matmul(self.za.astype(np.float64), jc).astype(self.dtype)
 
     def camera_hessian(self) -> np.ndarray:
         """U + D_c^2 as cameras x 9 x 9, float64 (computed once per step)."""
@@ -174,7 +190,7 @@ class CompiledSchurStep:
         pair_ptr, pair_a, pair_b = lay.pairs
         left, right, tile = lay.gather_buffers(pair_ptr)
         dummy = np.zeros(1, np.int64)
-        lay.run(kernels.assemble_schur, lay.row_parts, self.zt, self.camera_hessian(),
+        lay.run(kernels.assemble_schur, lay.row_parts, *self.factors, self.camera_hessian(),
                 lay.row_parts, lay.row_ptr, lay.row_cols, pair_ptr, pair_a, pair_b,
                 getattr(lay, "row_offset", dummy), getattr(lay, "row_stride", dummy),
                 left, right, tile, dense_n, out)
@@ -201,7 +217,7 @@ class CompiledSchurStep:
         x = np.ascontiguousarray(camera_step, dtype=self.dtype).ravel()
         full = np.empty(len(x) + POINT_SIZE * lay.num_points, self.dtype)
         full[:len(x)] = x
-        lay.run(kernels.point_terms, lay.point_parts, self.zt, x, self.point_inverse,
+        lay.run(kernels.point_terms, lay.point_parts, *self.factors, x, self.point_inverse,
                 self.scaled_gp, lay.point_ptr, lay.cam, lay.point_parts,
                 full[len(x):].reshape(-1, POINT_SIZE))
         return full
@@ -228,7 +244,7 @@ class CompiledSchurOperator:
         x = np.ascontiguousarray(x, self.dtype)
         out = np.empty(CAMERA_SIZE * lay.num_cameras, self.dtype)
         partial = lay.partial()
-        lay.run(kernels.camera_terms, lay.point_parts, self.step.zt, x, self._no_point,
+        lay.run(kernels.camera_terms, lay.point_parts, *self.step.factors, x, self._no_point,
                 lay.point_ptr, lay.cam, lay.point_parts, partial)
         kernels.combine_parts(partial, self.hessian, x, out)
         return out
@@ -237,7 +253,7 @@ class CompiledSchurOperator:
         """Zp x (3 per point) for a camera vector x."""
         lay = self.layout
         out = np.empty((lay.num_points, POINT_SIZE), self.dtype)
-        lay.run(kernels.point_terms, lay.point_parts, self.step.zt,
+        lay.run(kernels.point_terms, lay.point_parts, *self.step.factors,
                 np.ascontiguousarray(x, self.dtype), self._no_inverse, self._no_gp,
                 lay.point_ptr, lay.cam, lay.point_parts, out)
         return out.ravel()
@@ -247,7 +263,7 @@ class CompiledSchurOperator:
         lay = self.layout
         out = np.empty(CAMERA_SIZE * lay.num_cameras, self.dtype)
         partial = lay.partial()
-        lay.run(kernels.camera_terms, lay.point_parts, self.step.zt, self._no_camera,
+        lay.run(kernels.camera_terms, lay.point_parts, *self.step.factors, self._no_camera,
                 np.ascontiguousarray(y, self.dtype).ravel(), lay.point_ptr, lay.cam,
                 lay.point_parts, partial)
         kernels.combine_parts(partial, self._no_hessian, out, out)
@@ -269,7 +285,7 @@ class CompiledSchurOperator:
         blocks, inverse = np.empty(shape), np.empty(shape)
         pair_ptr, pair_a, pair_b = lay.diagonal_pairs
         left, right, _ = lay.gather_buffers(pair_ptr)
-        bad = lay.run(kernels.schur_jacobi, lay.camera_parts, self.step.zt, self.hessian,
+        bad = lay.run(kernels.schur_jacobi, lay.camera_parts, *self.step.factors, self.hessian,
                       lay.camera_parts, pair_ptr, pair_a, pair_b, left, right, blocks,
                       lay.buffer("factor", shape, np.float64), inverse)
         return blocks, inverse, int(sum(bad))

@@ -191,8 +191,10 @@ class SchurStructure:
         self._check_indices()
         order = np.argsort(self.point_index, kind="stable")
         self.point_order = None if np.array_equal(order, np.arange(len(order))) else order
-        self.sorted_camera = self.camera_index[order]
-        self.sorted_point = self.point_index[order]
+        # Point-major input (as the solver's locality order makes it) is used as it is.
+        in_place = self.point_order is None
+        self.sorted_camera = self.camera_index if in_place else self.camera_index[order]
+        self.sorted_point = self.point_index if in_place else self.point_index[order]
         self.point_indptr = np.zeros(self.num_points + 1, dtype=np.int32)
         np.cumsum(np.bincount(self.point_index, minlength=self.num_points),
                   out=self.point_indptr[1:])
@@ -204,8 +206,6 @@ class SchurStructure:
             self.num_blocks = self.num_cameras
             self.diagonal_block = np.arange(self.num_cameras)
         self.camera_major = np.argsort(self.sorted_camera, kind="stable")
-        self.zp_columns = self.sorted_camera.astype(np.int32)
-        self.zc_columns = self.sorted_point[self.camera_major].astype(np.int32)
         self.camera_indptr = np.zeros(self.num_cameras + 1, dtype=np.int32)
         np.cumsum(np.bincount(self.camera_index, minlength=self.num_cameras),
                   out=self.camera_indptr[1:])
@@ -262,6 +262,16 @@ class SchurStructure:
         ptr = self.point_indptr
         return [(int(ptr[p0]), int(ptr[p1]), int(p0), int(p1))
                 for p0, p1 in zip(bounds[:-1], bounds[1:], strict=True)]
+
+    @cached_property
+    def zp_columns(self) -> np.ndarray:
+        """Block columns (cameras) of Zt's point-major rows, int32 (numpy path only)."""
+        return self.sorted_camera.astype(np.int32)
+
+    @cached_property
+    def zc_columns(self) -> np.ndarray:
+        """Block columns (points) of Zt's camera-major rows, int32 (numpy path only)."""
+        return self.sorted_point[self.camera_major].astype(np.int32)
 
     def _check_indices(self) -> None:
         for name, index, n in (("camera", self.camera_index, self.num_cameras),
