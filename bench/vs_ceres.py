@@ -143,6 +143,8 @@ def run_row(row: str, problem: dict[str, Any], builds: dict[str, bundle_adjuster
 def build_kernels() -> str:
     """Build the ahead-of-time kernels before any timed run, as an install does
     (`python -m solver kernels`; where that fails, it fills numba's cache): what it said."""
+    # As an install does: pip byte-compiles what it installs (an editable checkout is not).
+    run_measured([sys.executable, "-m", "compileall", "-q", "solver"], cwd=ROOT, timeout_s=300)
     proc = run_measured([sys.executable, "-m", "solver", "kernels"], cwd=ROOT, timeout_s=900)
     return (proc.stdout.strip() or proc.stderr.strip()[-200:]).replace("\n", "; ")
 

@@ -40,3 +40,8 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   "$venv/bin/python" -m pip install -q -e "$root[server,test,opencl]"
   echo "$want" > "$stamp"
 fi
+# pip byte-compiles what it installs, but not an editable checkout: where the environment sets
+# PYTHONDONTWRITEBYTECODE, every process would compile the project's sources again (a CLI
+# solve of Ladybug: 1.1 s instead of 0.67 s). compileall skips what is up to date.
+"$venv/bin/python" -m compileall -q "$root/solver" "$root/service" "$root/worker" "$root/client" \
+  "$root/bench" >/dev/null
