@@ -24,6 +24,10 @@ from .schur import SchurStructure
 PARTS_PER_THREAD = 4
 # Observation pairs gathered at a time by the S-block kernels (2 x 9 x 512 floats a part).
 PAIRS_PER_GATHER = 256
+# Extra columns of those buffers: with rows of 2^k floats the nine rows' column n share one
+# L1 cache set (4 KiB aliasing), and each gathered pair writes all nine (~7% of S's
+# assembly on Ladybug).
+GATHER_PAD = 8
 
 
 def _bounds(indptr: np.ndarray, parts: int) -> np.ndarray:
@@ -101,7 +105,7 @@ class CompiledSchurLayout:
     def gather_buffers(self, pair_ptr: np.ndarray) -> tuple[np.ndarray, ...]:
         """Each part's (left, right, tile) buffers for `numba_schur._pair_sum`."""
         pairs = min(int(np.diff(pair_ptr).max(initial=0)), PAIRS_PER_GATHER)
-        columns = 2 * max(pairs, 1)
+        columns = 2 * max(pairs, 1) + GATHER_PAD
         shape = (self.parts, CAMERA_SIZE, columns)
         return (self.buffer("left", shape, np.float64), self.buffer("right", shape, np.float64),
                 self.buffer("tile", (self.parts, CAMERA_SIZE, CAMERA_SIZE), np.float64))
