@@ -9,7 +9,12 @@ problem's data is a few MiB, so on Ladybug and Trafalgar the imports are most of
 what is left is the solve's own.
 
     python -m bench.memory_floor --files /work/shared/bal/ladybug-problem-49-7776-pre.txt.bz2 \
-        /work/shared/bal/trafalgar-problem-21-11315-pre.txt.bz2 --doc docs/benchmarks.md
+        /work/shared/bal/trafalgar-problem-21-11315-pre.txt.bz2 --synthetic 25,50,100,200 \
+        --doc docs/benchmarks.md
+
+`--synthetic C,...` adds `solver.synthetic` problems of C cameras (200 points per camera,
+as `bench.vs_ceres`' series), written as plain BAL text: where, between the real files and
+that series, the whole process crosses Ceres' memory.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from bench.process_stats import run_measured
 ROOT = Path(__file__).resolve().parent.parent
 BLOCK = "memory-floor"
 ITERATIONS = 20
+POINTS_PER_CAMERA = 200
 ONE_MODEL = ("import numpy\nfrom pydantic import BaseModel\n"
              "class M(BaseModel):\n    x: int = 0\nM(x=1)")
 # The stages of the floor: (label, python -c code), each importing what the one before did.
@@ -50,6 +56,17 @@ def _peak(cmd: list[str]) -> float:
     return proc.peak_rss_mb
 
 
+def synthetic_file(cameras: int, work: Path) -> Path:
+    """A `bench.vs_ceres`-like synthetic problem of `cameras` cameras as plain BAL text."""
+    from bench.problems import load_spec, synthetic_spec
+    from solver import write_bal
+
+    out = work / f"synthetic-{cameras}-{cameras * POINTS_PER_CAMERA}.txt"
+    if not out.exists():
+        write_bal(load_spec(synthetic_spec(cameras, cameras * POINTS_PER_CAMERA)), out)
+    return out
+
+
 def measure(files: list[Path], builds: list[bundle_adjuster.Build], rounds: int,
             work: Path) -> dict[str, Any]:
     """Median peak RSS (MiB) of each import stage, and per file of our solve and of each
@@ -68,8 +85,14 @@ def measure(files: list[Path], builds: list[bundle_adjuster.Build], rounds: int,
         for key, cmd in commands.items():
             samples[key].append(_peak(cmd))
     medians = {key: statistics.median(v) for key, v in samples.items()}
-    return {"medians": medians, "files": [p.name for p in plains],
+    observations = {p.name: _observations(p) for p in plains}
+    return {"medians": medians, "files": [p.name for p in plains], "observations": observations,
             "builds": [b.name for b in builds], "rounds": rounds}
+
+
+def _observations(plain: Path) -> int:
+    with open(plain, "rb") as f:
+        return int(f.readline().split()[2])
 
 
 def table(result: dict[str, Any]) -> str:
@@ -78,14 +101,15 @@ def table(result: dict[str, Any]) -> str:
     lines = ["| what runs | peak RSS MiB |", "| --- | ---: |"]
     lines += [f"| {label} | {med[label]:.1f} |" for label, _ in IMPORTS]
     out = ["\n".join(lines), ""]
-    rows = ["| problem | bundle_adjuster MiB (build) | faisceau solve MiB | × Ceres "
+    rows = ["| problem | observations | bundle_adjuster MiB (build) | faisceau solve MiB | × Ceres "
             "| floor (one pydantic model) × Ceres | solve above the CLI's imports MiB |",
-            "| --- | ---: | ---: | ---: | ---: | ---: |"]
+            "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
     floor, imports = med[IMPORTS[2][0]], med[IMPORTS[3][0]]
     for name in result["files"]:
         ours = med[f"solve:{name}"]
         ba = min((med[f"ba:{b}:{name}"], b) for b in result["builds"])
-        rows.append(f"| {name} | {ba[0]:.1f} ({ba[1]}) | {ours:.1f} | {ours / ba[0]:.2f} "
+        rows.append(f"| {name} | {result['observations'][name]} | {ba[0]:.1f} ({ba[1]}) "
+                    f"| {ours:.1f} | {ours / ba[0]:.2f} "
                     f"| {floor / ba[0]:.2f} | {ours - imports:.1f} |")
     out.append("\n".join(rows))
     return "\n".join(out)
@@ -93,7 +117,8 @@ def table(result: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--files", nargs="+", type=Path, required=True)
+    parser.add_argument("--files", nargs="*", type=Path, default=[])
+    parser.add_argument("--synthetic", default="", help="camera counts, comma-separated")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--doc", type=Path, help="write the block into this markdown file")
     args = parser.parse_args(argv)
@@ -102,12 +127,15 @@ def main(argv: list[str] | None = None) -> int:
         print("no bundle_adjuster build found (see bench/bundle_adjuster.py)", file=sys.stderr)
         return 2
     with tempfile.TemporaryDirectory() as work:
-        result = measure(args.files, builds, args.rounds, Path(work))
+        files = list(args.files) + [synthetic_file(int(c), Path(work))
+                                    for c in args.synthetic.split(",") if c]
+        result = measure(files, builds, args.rounds, Path(work))
     rendered = table(result)
     print(rendered)
     if args.doc:
         command = ("python -m bench.memory_floor --files "
                    + " ".join(str(f) for f in args.files)
+                   + (f" --synthetic {args.synthetic}" if args.synthetic else "")
                    + (f" --rounds {args.rounds}" if args.rounds != 3 else "")
                    + f" --doc {args.doc}")
         write_block(args.doc, BLOCK, "\n".join([

@@ -24,6 +24,8 @@ def test_floor_stages_grow_and_the_table_compares_with_the_build(tmp_path: Path)
     assert solve >= stages[3] - 1
     table = memory_floor.table(result)
     assert "| fixture-gtsam-dubrovnik-3-7-pre.txt |" in table
-    ratio = float(table.splitlines()[-1].split("|")[4])
+    cells = table.splitlines()[-1].split("|")
+    assert int(cells[2]) == 19  # the fixture's observations, from its header
+    ratio = float(cells[5])
     true_rss = med["ba:true:fixture-gtsam-dubrovnik-3-7-pre.txt"]
     assert abs(ratio - solve / true_rss) < 0.01
