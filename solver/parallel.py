@@ -51,8 +51,17 @@ def balanced_ranges(indptr: np.ndarray, parts: int) -> list[tuple[int, int]]:
         return [(0, max(n, 0))]
     targets = float(indptr[-1]) * np.arange(1, parts) / parts
     cuts = np.clip(np.searchsorted(indptr, targets), 0, n)
-    bounds = np.unique(np.r_[0, cuts, n])
+    bounds = distinct_sorted(np.r_[0, cuts, n])
     return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+
+
+def distinct_sorted(values: np.ndarray) -> np.ndarray:
+    """The distinct values of a non-decreasing array, in order. `np.unique` would do, but in
+    numpy 2 its first call imports numpy.ma (~40 ms and ~2 MiB, inside a solve's clock)."""
+    values = np.asarray(values)
+    if len(values) == 0:
+        return values
+    return values[np.r_[True, values[1:] != values[:-1]]]
 
 
 def _reset_after_fork() -> None:

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..jacobian import CAMERA_SIZE, POINT_SIZE, BAJacobian
-from ..parallel import balanced_ranges, run_parts
+from ..parallel import balanced_ranges, distinct_sorted, run_parts
 from .block_products import (
     LOWER,
     lower_grams,
@@ -258,7 +258,7 @@ class SchurStructure:
         """(first obs, end obs, first point, end point) ranges of about `size` point-major
         observations, cut at point boundaries so each chunk holds whole points."""
         cuts = np.searchsorted(self.point_indptr, np.arange(0, self.num_observations, size))
-        bounds = np.unique(np.r_[cuts, self.num_points])
+        bounds = distinct_sorted(np.r_[cuts, self.num_points])
         ptr = self.point_indptr
         return [(int(ptr[p0]), int(ptr[p1]), int(p0), int(p1))
                 for p0, p1 in zip(bounds[:-1], bounds[1:], strict=True)]
