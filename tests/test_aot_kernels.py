@@ -103,3 +103,25 @@ def test_arguments_without_an_export_are_a_clear_error() -> None:
     assert kernel(np.ones(2), np.ones(2)).tolist() == [2.0, 2.0]
     with pytest.raises(SolverError, match="python -m solver kernels"):
         kernel(np.ones(2, np.float32), np.ones(2))
+
+
+DEFAULT_SOLVE = """
+import json, sys
+from solver import SolverOptions, read_bal, solve
+summary = solve(read_bal(sys.argv[1]), SolverOptions(max_iterations=5))
+print(json.dumps({"cost": summary.final_cost, "linear_solver": summary.linear_solver,
+                  "loaded": sorted(m for m in ("numba", "numpy.ma", "scipy")
+                                   if m in sys.modules)}))
+"""
+
+
+def test_a_default_solve_of_few_cameras_imports_neither_scipy_nor_numpy_ma(current_build
+                                                                           ) -> None:
+    # Either would be imported inside the solve's clock: numpy.ma alone costs ~40 ms.
+    done = subprocess.run([sys.executable, "-c", DEFAULT_SOLVE, str(DUBROVNIK)], cwd=ROOT,
+                          env={**os.environ, "FAISCEAU_KERNELS": "aot"}, check=True,
+                          capture_output=True, text=True, timeout=300)
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    assert out["linear_solver"] == "dense_schur"
+    assert out["loaded"] == []
+    assert out["cost"] < 2e4
