@@ -242,13 +242,10 @@ class BundleAdjustmentEvaluator:
         chi2: sum_k s_k of the whitened residuals; degrees_of_freedom: 2 nobs - nparams;
         num_outliers: as the loss counts them (`Loss.num_outliers`).
         """
-        if self._numpy_buffers is None:
-            # Once per solve on the compiled path: small numpy buffers, not the fast path's.
-            r = self._raw_residuals(x, np.empty((self.num_observations, 2), self.dtype),
-                                    CameraWorkspace(self.num_observations, self.dtype,
-                                                    chunk=STATISTICS_CHUNK))
-        else:
-            r = self._raw_residuals(x, self._cost_residual)
+        # Once per solve: one-off small numpy buffers, on either path.
+        r = self._raw_residuals(x, np.empty((self.num_observations, 2), self.dtype),
+                                CameraWorkspace(self.num_observations, self.dtype,
+                                                chunk=STATISTICS_CHUNK))
         raw = self._squared_norms(r).astype(np.float64)
         s = raw if self.inv_sigma is None else raw * self.inv_sigma.astype(np.float64) ** 2
         if self.whitening is not None:
