@@ -49,8 +49,10 @@ class OpenCLEvaluator(BundleAdjustmentEvaluator):
             num_cameras=self.num_cameras, num_points=self.num_points, weights=self.inv_sigma,
             block_dtype=block_dtype)
 
-    def _raw_residuals(self, x: np.ndarray, out: np.ndarray) -> np.ndarray:
-        """The unweighted residuals (nobs x 2) by the device kernel (`out` is not used)."""
+    def _raw_residuals(self, x: np.ndarray, out: np.ndarray,
+                       workspace: object | None = None) -> np.ndarray:
+        """The unweighted residuals (nobs x 2) by the device kernel (`out` and `workspace`,
+        the host path's buffers, are not used)."""
         cameras, points = self.split(np.asarray(x, dtype=self.dtype))
         return self.device.residuals(cameras, points)
 
