@@ -37,7 +37,13 @@ fi
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "bootstrap: installing the project into $venv" >&2
   "$venv/bin/python" -m pip install -q --upgrade pip
-  "$venv/bin/python" -m pip install -q -e "$root[server,test,opencl]"
+  # compat: the checkout goes on sys.path through a one-line .pth. The default editable
+  # mode installs an import hook that every Python process of the venv imports at start-up
+  # (pathlib, importlib.util): 25 ms of each CLI run. setuptools calls compat transitional;
+  # where it is gone, the default mode.
+  "$venv/bin/python" -m pip install -q -e "$root[server,test,opencl]" \
+    --config-settings editable_mode=compat 2>/dev/null \
+    || "$venv/bin/python" -m pip install -q -e "$root[server,test,opencl]"
   echo "$want" > "$stamp"
 fi
 # pip byte-compiles what it installs, but not an editable checkout: where the environment sets

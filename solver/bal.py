@@ -17,8 +17,10 @@ than its header allows is refused at its first token past the declared end; a nu
 have at most MAX_TOKEN_BYTES characters, and the text at most MAX_BYTES_PER_VALUE bytes
 per declared value (plus TEXT_SLACK_BYTES), whitespace included.
 
-Why it is fast: each block is converted to numbers in one C call (``np.fromstring``) and its
-layout is checked on byte masks (token starts, newlines). Only when a check fails is the
+Why it is fast: each block is converted to numbers in one compiled call (the Eisel–Lemire
+conversion of `solver.backends.numba_text` where the ahead-of-time kernels are built, else
+``np.fromstring``; both round correctly, so the values are the same) and its layout is
+checked on byte masks (token starts, newlines). Only when a check fails is the
 offending token looked up, to name its line and the reason.
 """
 
@@ -32,6 +34,7 @@ import re
 import zlib
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
+from functools import cache
 from pathlib import Path
 from typing import Any, BinaryIO, Literal, NoReturn
 
@@ -785,11 +788,10 @@ class BALReader:
                            f"than {MAX_TOKEN_BYTES} characters")
 
     def _numbers(self, block: _Block) -> np.ndarray:
-        text = block.text[int(block.starts[0]) : block.end]
-        try:
-            values = np.fromstring(text, dtype=np.float64, sep=" ")
-        except ValueError:
-            values = None
+        parse = _compiled_parser()
+        values = parse(block.text, block.end, block.starts) if parse is not None else None
+        if values is None:
+            values = _fromstring(block.text[int(block.starts[0]) : block.end])
         if values is None or len(values) != len(block.starts):
             t = self._first_unparsable(block)
             self._fail(block, t, f"{self._describe(self._count + t)} is not a number")
@@ -910,12 +912,32 @@ class BALReader:
         raise BALFormatError(block.token_line(t), f"{reason}: {_show(block.token(t))}")
 
 
+def _fromstring(text: bytes) -> np.ndarray | None:
+    """The numbers of whitespace-separated text (numpy's reference conversion), or None
+    where numpy refuses it."""
+    try:
+        return np.fromstring(text, dtype=np.float64, sep=" ")
+    except ValueError:
+        return None
+
+
+@cache
+def _compiled_parser() -> Callable[[bytes, int, np.ndarray], np.ndarray | None] | None:
+    """The compiled decimal conversion where its ahead-of-time build is current (reading
+    never waits on numba's JIT), else None: numpy's."""
+    from .backends import compiled
+
+    if compiled.aot_manifest() is None:
+        return None
+    from .backends import numba_text
+
+    return numba_text.parse_numbers
+
+
 def _count_numbers(text: bytes) -> int:
     """How many numbers np.fromstring reads from `text` (-1 when it stops early)."""
-    try:
-        return len(np.fromstring(text, dtype=np.float64, sep=" "))
-    except ValueError:
-        return -1
+    values = _fromstring(text)
+    return -1 if values is None else len(values)
 
 
 # ---------------------------------------------------------------- writing

@@ -73,3 +73,22 @@ def test_info_reports_counts():
     assert done.returncode == 0, done.stderr
     info = json.loads(done.stdout)
     assert (info["num_cameras"], info["num_points"], info["num_observations"]) == (3, 7, 19)
+
+
+def test_output_is_complete_in_a_file_and_a_closed_pipe_is_no_error(tmp_path):
+    """The process ends without the interpreter's teardown: what it printed must still
+    reach a file whole, and a reader that stops early (`| head -1`) is not a failure."""
+    log = tmp_path / "report.jsonl"
+    with open(log, "w") as stdout:
+        done = subprocess.run([sys.executable, "-m", "solver", "solve", str(DUBROVNIK),
+                               "--report", "jsonl", "--max-iterations", "4"], cwd=ROOT,
+                              stdout=stdout, stderr=subprocess.PIPE, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert json.loads(log.read_text().splitlines()[-1])["type"] == "summary"
+    reader_gone = subprocess.Popen([sys.executable, "-m", "solver", "solve", str(DUBROVNIK),
+                                    "--max-iterations", "4"], cwd=ROOT,
+                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    reader_gone.stdout.close()  # before the solve prints anything
+    stderr = reader_gone.stderr.read()
+    assert reader_gone.wait(timeout=120) == 0, stderr
+    assert "Traceback" not in stderr and "BrokenPipe" not in stderr
