@@ -116,11 +116,11 @@ def _bits(w, q, negative, powers):
 
 
 @kernel
-def parse_kernel(text, end, starts, powers, bits, first, last):
+def parse_kernel(text, end, starts, powers, bits):
     """bits[t] = the float64 bits of the decimal token at text[starts[t]:] (it ends at a
-    byte <= 32 or at `end`), for t in [first, last). Returns -1, or the first t whose token
-    is not one this kernel converts (the rest are then not written)."""
-    for t in range(first, last):  # noqa: PLR1702 - one pass over the token's grammar
+    byte <= 32 or at `end`), for every t. Returns -1, or the first t whose token is not one
+    this kernel converts (the rest are then not written)."""
+    for t in range(len(starts)):
         i = starts[t]
         negative = False
         if text[i] == 45 or text[i] == 43:  # - +
@@ -184,9 +184,8 @@ def parse_numbers(text: bytes, end: int, starts: np.ndarray) -> np.ndarray | Non
     values = np.empty(len(starts), dtype=np.float64)
     view = np.frombuffer(text, dtype=np.uint8)
     view.setflags(write=False)  # bytearray or bytes: the one signature
-    if len(starts) and parse_kernel(view, int(end), starts.astype(np.intp, copy=False),
-                                    powers_of_five(), values.view(np.uint64), 0,
-                                    len(starts)) >= 0:
+    if parse_kernel(view, int(end), starts.astype(np.intp, copy=False), powers_of_five(),
+                    values.view(np.uint64)) >= 0:
         return None
     return values
 
