@@ -11,7 +11,7 @@ import numpy as np
 
 from .backends.registry import OPENCL, backend_for
 from .bal import BALProblem
-from .errors import SolverError
+from .errors import CovarianceStopped, SolverError
 from .evaluator import BundleAdjustmentEvaluator
 from .fixed import FixedParameters, ObservationMask
 from .linear.factory import make_step_solver, preload
@@ -142,22 +142,41 @@ def fixed_parameters(problem: BALProblem, options: SolverOptions) -> FixedParame
 
 
 def with_covariance(summary: SolveSummary, problem: BALProblem, options: SolverOptions,
-                    fixed: FixedParameters | None = None) -> SolveSummary:
+                    fixed: FixedParameters | None = None,
+                    keep_going: Callable[[], bool] | None = None) -> SolveSummary:
     """The summary of a solve of `problem` with the covariance of its solution
     (`solver.covariance`: float64, on the CPU, in the problem's own numbering; the gauge
     as `options.covariance_gauge` says) and its variance factor. `solve` calls it when
     `options.covariance` is true; a caller that wants the solution even when the
-    covariance is refused solves without and calls this after. Raises SolverError."""
+    covariance is refused solves without and calls this after.
+
+    The covariance gets what the solve left of `options.max_wall_time_s`, and stops early
+    when `keep_going` returns False (asked between its parts). Raises SolverError, and
+    CovarianceStopped when it stops early."""
     from .covariance import compute_covariance
     from .parallel import resolve_threads
 
     if fixed is None:
         fixed = fixed_parameters(problem, options)
+    deadline = time.monotonic() + max(options.max_wall_time_s - summary.wall_time_s, 0.0)
+
+    def should_stop() -> CovarianceStopped | None:
+        if keep_going is not None and not keep_going():
+            return CovarianceStopped("the covariance computation was cancelled",
+                                     cancelled=True)
+        if time.monotonic() >= deadline:
+            return CovarianceStopped(
+                f"the covariance computation did not finish within max_wall_time_s "
+                f"({options.max_wall_time_s:g} s), which it shares with the solve",
+                cancelled=False)
+        return None
+
     cpu = options.model_copy(update={"precision": "float64", "device": "cpu"})
     evaluator = BundleAdjustmentEvaluator(problem, cpu)
     x = np.concatenate([summary.cameras.ravel(), summary.points.ravel()])
     covariance = compute_covariance(evaluator, x, fixed, options.covariance_gauge,
-                                    summary.chi2, resolve_threads(options.num_threads))
+                                    summary.chi2, resolve_threads(options.num_threads),
+                                    should_stop)
     return summary.model_copy(update={
         "covariance": covariance, "variance_factor": covariance.variance_factor,
         "covariance_info": covariance.record(),

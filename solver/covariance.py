@@ -35,13 +35,14 @@ from __future__ import annotations
 
 import io
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 
-from .errors import SolverError
+from .errors import CovarianceStopped, SolverError
 from .fixed import FixedParameters
 from .jacobian import CAMERA_SIZE, POINT_SIZE, BAJacobian
 from .linear.blas import factorization_blas
@@ -114,19 +115,27 @@ class Covariance:
         return buffer.getvalue()
 
 
+# Called between the parts of a computation: None to go on, or a CovarianceStopped to raise.
+StopCheck = Callable[[], CovarianceStopped | None]
+
+
 def compute_covariance(evaluator: Any, x: np.ndarray, fixed: FixedParameters | None = None,
                        gauge: str = "refuse", chi2: float | None = None,
-                       threads: int = 1) -> Covariance:
+                       threads: int = 1, should_stop: StopCheck | None = None) -> Covariance:
     """The covariance of the solution x of `evaluator`'s problem (a float64 CPU
     `BundleAdjustmentEvaluator`), `fixed` in that problem's numbering.
 
     Raises SolverError when J^T J is singular and `gauge` is "refuse", or when the
-    pseudo-inverse is asked of too many parameters.
+    pseudo-inverse is asked of too many parameters; CovarianceStopped when `should_stop`
+    returns one (it is asked between the parts of the work, each CHOLMOD solve batch and
+    point chunk among them, so a stop waits at most for one part).
     """
     t0 = time.perf_counter()
+    check = _checker(should_stop)
     x = np.asarray(x, dtype=np.float64)
     n, m = evaluator.num_cameras, evaluator.num_points
     _, _, jacobian = evaluator.linearize(x)
+    check()
     fixed_mask = np.zeros(jacobian.shape[1], dtype=bool)
     if fixed is not None:
         fixed.observations(evaluator.camera_index, evaluator.point_index).apply(jacobian)
@@ -136,7 +145,7 @@ def compute_covariance(evaluator: Any, x: np.ndarray, fixed: FixedParameters | N
         cameras, points, rank, rcond = _pseudo_inverse(jacobian, free, n, m)
         method = "pseudo-inverse"
     else:
-        cameras, points, rcond, method = _schur_inverse(jacobian, free, n, m, threads)
+        cameras, points, rcond, method = _schur_inverse(jacobian, free, n, m, threads, check)
         rank = int(free.sum())
     if chi2 is None:
         chi2 = float(evaluator.statistics(x)["chi2"])
@@ -144,6 +153,15 @@ def compute_covariance(evaluator: Any, x: np.ndarray, fixed: FixedParameters | N
     return Covariance(cameras, points, rank, int(free.sum()), dof,
                       chi2 / dof if dof > 0 else float("nan"), rcond, method,
                       time.perf_counter() - t0)
+
+
+def _checker(should_stop: StopCheck | None) -> Callable[[], None]:
+    """A function that raises what `should_stop` returns (does nothing without one)."""
+    def check() -> None:
+        stop = should_stop() if should_stop is not None else None
+        if stop is not None:
+            raise stop
+    return check
 
 
 def _describe(index: int, n: int) -> str:
@@ -161,8 +179,8 @@ def _refuse(what: str, rcond: float) -> SolverError:
         f"exist: {GAUGE_ADVICE}")
 
 
-def _schur_inverse(jacobian: BAJacobian, free: np.ndarray, n: int, m: int, threads: int
-                   ) -> tuple[np.ndarray, np.ndarray, float, str]:
+def _schur_inverse(jacobian: BAJacobian, free: np.ndarray, n: int, m: int, threads: int,
+                   check: Callable[[], None]) -> tuple[np.ndarray, np.ndarray, float, str]:
     """Camera and point blocks of H^-1 through the Schur complement (see the module)."""
     col_sq = jacobian.column_norms_sq().astype(np.float64)
     unseen = np.flatnonzero(free & (col_sq == 0))
@@ -182,6 +200,7 @@ def _schur_inverse(jacobian: BAJacobian, free: np.ndarray, n: int, m: int, threa
         raise _refuse(f"point {int(bad[0])}'s block (too few observations to fix it)",
                       float(np.nan_to_num(v_rcond[bad[0]])))
     blocks = step.schur_blocks()
+    check()
     free_c = free[:CAMERA_SIZE * n]
     # BLAS threads as the step solvers' factorizations use them (one for small S).
     with factorization_blas(n)():
@@ -189,12 +208,12 @@ def _schur_inverse(jacobian: BAJacobian, free: np.ndarray, n: int, m: int, threa
             inverse, s_rcond = _dense_inverse_blocks(structure, blocks, free_c)
             method = "schur-dense"
         else:
-            inverse, s_rcond = _cholmod_inverse_blocks(structure, blocks, free_c)
+            inverse, s_rcond = _cholmod_inverse_blocks(structure, blocks, free_c, check)
             method = "schur-cholmod"
     if s_rcond < MIN_RECIPROCAL_CONDITION_NUMBER:
         raise _refuse("the reduced camera system S", s_rcond)
     cameras = inverse[structure.diagonal_block].reshape(n, CAMERA_SIZE, CAMERA_SIZE)
-    points = _point_blocks(structure, step, inverse)
+    points = _point_blocks(structure, step, inverse, check)
     sc = scale[:CAMERA_SIZE * n].reshape(n, CAMERA_SIZE) * free_c.reshape(n, CAMERA_SIZE)
     sp_ = scale[CAMERA_SIZE * n:].reshape(m, POINT_SIZE) * free[CAMERA_SIZE * n:].reshape(
         m, POINT_SIZE)
@@ -245,8 +264,8 @@ def _dense_inverse_blocks(structure: SchurStructure, blocks: np.ndarray, free_c:
     return inverse[rows, cols].reshape(-1, BLOCK), rcond
 
 
-def _cholmod_inverse_blocks(structure: SchurStructure, blocks: np.ndarray,
-                            free_c: np.ndarray) -> tuple[np.ndarray, float]:
+def _cholmod_inverse_blocks(structure: SchurStructure, blocks: np.ndarray, free_c: np.ndarray,
+                            check: Callable[[], None]) -> tuple[np.ndarray, float]:
     """S^-1 on S's stored blocks from a CHOLMOD factor of S and solves for batches of
     block columns, and the pivot ratio min/max of the factor's D (LDL^T) over free rows."""
     from sksparse.cholmod import CholmodError, CholmodNotPositiveDefiniteError, cholesky
@@ -277,6 +296,7 @@ def _cholmod_inverse_blocks(structure: SchurStructure, blocks: np.ndarray,
     column_start = np.searchsorted(structure.block_cols[by_column], np.arange(n + 1))
     r9 = np.arange(CAMERA_SIZE)
     for j0 in range(0, n, batch):
+        check()
         j1 = min(n, j0 + batch)
         rhs = np.zeros((n9, CAMERA_SIZE * (j1 - j0)))
         rhs[CAMERA_SIZE * j0:CAMERA_SIZE * j1] = np.eye(CAMERA_SIZE * (j1 - j0))
@@ -288,8 +308,8 @@ def _cholmod_inverse_blocks(structure: SchurStructure, blocks: np.ndarray,
     return inverse.reshape(-1, BLOCK), rcond
 
 
-def _point_blocks(structure: SchurStructure, step: SchurStep, inverse: np.ndarray
-                  ) -> np.ndarray:
+def _point_blocks(structure: SchurStructure, step: SchurStep, inverse: np.ndarray,
+                  check: Callable[[], None]) -> np.ndarray:
     """V_p^-1 + V_p^-1 W_p^T S^-1 W_p V_p^-1 for every point, scaled space.
 
     With Zt_k = L_p^-1 W_k^T (`SchurStep.zt`, point-major) this is
@@ -306,6 +326,7 @@ def _point_blocks(structure: SchurStructure, step: SchurStep, inverse: np.ndarra
     camera, zt = structure.sorted_camera, step.zt
     p0 = 0
     while p0 < m:
+        check()
         done = ends[p0 - 1] if p0 else 0
         p1 = max(p0 + 1, int(np.searchsorted(ends, done + PAIR_CHUNK, side="right")))
         p1 = min(p1, m)

@@ -24,3 +24,12 @@ class LinearSolverError(SolverError):
 class DeviceError(SolverError):
     """The `device` option names no usable device: none matches, pyopencl is missing, or
     the device cannot build kernels (its compiler does not know this CPU, say)."""
+
+
+class CovarianceStopped(SolverError):
+    """A covariance computation stopped before its end: `cancelled` when its caller asked
+    it to stop, otherwise the solve's wall-time limit was reached."""
+
+    def __init__(self, reason: str, cancelled: bool) -> None:
+        self.cancelled = cancelled
+        super().__init__(reason)

@@ -11,9 +11,10 @@ import pytest
 import solver
 import solver.covariance as covariance_module
 from solver.bal import BALProblem, read_bal, write_bal
+from solver.bundle import with_covariance
 from solver.camera import residuals
 from solver.cli import build_parser, main
-from solver.errors import SolverError
+from solver.errors import CovarianceStopped, SolverError
 from solver.evaluator import BundleAdjustmentEvaluator
 from solver.fixed import FixedParameters
 from solver.options_cli import options_from_args
@@ -256,3 +257,52 @@ def test_pseudo_inverse_size_limit(monkeypatch: pytest.MonkeyPatch) -> None:
     with pytest.raises(SolverError, match="63 is more than its limit of 50; fix cameras"):
         solver.solve(problem, solver.SolverOptions(
             covariance=True, covariance_gauge="pseudo-inverse", max_iterations=2))
+
+
+@pytest.mark.parametrize("dense_cameras", [200, 0], ids=["dense-S", "cholmod-S"])
+def test_the_covariance_stops_when_asked_between_its_parts(
+        subset: BALProblem, dense_cameras: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """`keep_going` is asked between the parts (every CHOLMOD batch among them); the first
+    False raises CovarianceStopped naming the cancel, and the summary is left as it was."""
+    monkeypatch.setattr(covariance_module, "MAX_DENSE_CAMERAS", dense_cameras)
+    monkeypatch.setattr(covariance_module, "SOLVE_BATCH_ENTRIES", 54 * 9 * 2)
+    options = solver.SolverOptions(fixed_cameras="0,1", max_iterations=10)
+    summary = solver.solve(subset, options)
+    asked = []
+
+    def count(limit: int):
+        asked.clear()
+        return lambda: asked.append(1) is None and len(asked) <= limit
+
+    with_covariance(summary, subset, options, keep_going=count(10 ** 6))
+    parts = len(asked)
+    assert parts >= (6 if dense_cameras == 0 else 3)
+    for limit in (0, parts - 1):
+        with pytest.raises(CovarianceStopped,
+                           match=r"^the covariance computation was cancelled$") as stopped:
+            with_covariance(summary, subset, options, keep_going=count(limit))
+        assert stopped.value.cancelled and len(asked) == limit + 1
+    assert summary.covariance is None
+
+
+def test_the_covariance_gets_what_the_solve_left_of_its_wall_time(subset: BALProblem) -> None:
+    options = solver.SolverOptions(fixed_cameras="0,1", max_iterations=10)
+    summary = solver.solve(subset, options)
+    late = options.model_copy(update={"max_wall_time_s": summary.wall_time_s})
+    with pytest.raises(CovarianceStopped,
+                       match=r"did not finish within max_wall_time_s \(\d") as stopped:
+        with_covariance(summary, subset, late)
+    assert not stopped.value.cancelled
+    assert with_covariance(summary, subset, options).covariance.rank == 4 * 9 + 120 * 3
+
+
+def test_cli_covariance_past_the_time_limit_keeps_the_solution(
+        subset: BALProblem, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    path, solved, npz = tmp_path / "p.txt", tmp_path / "solved.txt", tmp_path / "c.npz"
+    write_bal(subset, path)
+    code = main(["solve", str(path), "--fix-cameras", "0,1", "--max-wall-time-s", "1e-9",
+                 "--covariance", str(npz), "--out", str(solved)])
+    assert code == 2
+    assert ("error: the covariance computation did not finish within max_wall_time_s (1e-09 s)"
+            in capsys.readouterr().err)
+    assert read_bal(solved).num_cameras == 6 and not npz.exists()

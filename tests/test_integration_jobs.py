@@ -169,3 +169,32 @@ def test_listing_info_metrics_and_formats(api, workers):
     np.testing.assert_array_equal(arrays["points"], result["points"])
     bad = api.get(f"/v1/jobs/{job_id}/result", params={"format": "obj"})
     assert bad.status_code == 422 and bad.json()["errors"][0]["field"] == "format"
+
+
+def test_cancel_while_the_covariance_is_computed_keeps_the_final_solution(api, workers):
+    """The solve is done; its covariance (several seconds on 400 cameras) stops at the
+    cancel: the job ends cancelled, its solution final and kept, the summary says why."""
+    import gzip
+
+    from solver.bal import bal_bytes
+    from solver.synthetic import make_synthetic
+
+    problem = make_synthetic(400, 24000, seed=3).problem
+    options = {**fixed_iterations(1), "covariance": True, "fixed_cameras": "0,1"}
+    job_id = accepted_id(submit_raw(api, gzip.compress(bal_bytes(problem)), **options))
+    wait_until(lambda: api.get(f"/v1/jobs/{job_id}/events",
+                               params={"after": 0, "wait": 5}).json()["events"],
+               120, 0.02, "the solve's last iteration")
+    assert api.post(f"/v1/jobs/{job_id}/cancel").status_code == 202
+    job = wait_terminal(api, job_id, timeout=60)
+    assert job["status"] == "cancelled"
+    assert job["result_kind"] == "final"
+    assert job["summary"]["status"] == "max_iterations"
+    assert job["summary"]["covariance_error"] == (
+        "The covariance was not computed: the covariance computation was cancelled.")
+    result = api.get(f"/v1/jobs/{job_id}/result").json()
+    assert np.array(result["points"]).shape == (24000, 3)
+    missing = api.get(f"/v1/jobs/{job_id}/result", params={"format": "covariance"})
+    assert missing.status_code == 404
+    assert missing.headers["content-type"] == "application/problem+json"
+    assert "computation was cancelled" in missing.json()["detail"]

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import io
 import zipfile
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -138,11 +139,14 @@ def save_parsed(store: JobStore, job_id: str, npz: bytes) -> None:
 
 
 def covariance_after_solve(summary: SolveSummary, problem: BALProblem, options: SolverOptions,
-                    partial: bool) -> tuple[SolveSummary, bytes | None, str | None]:
+                           partial: bool, keep_going: Callable[[], bool] | None = None
+                           ) -> tuple[SolveSummary, bytes | None, str | None]:
     """After a solve of `problem` asked for `options.covariance`: the summary with the
     covariance, its npz, and None; or, when it cannot be computed (a free gauge under
-    `covariance_gauge` "refuse", a solve stopped early), the summary unchanged, None and a
-    sentence saying why. A refused covariance never fails the job: the solution stands."""
+    `covariance_gauge` "refuse", a solve stopped early, a cancel or the time limit while it
+    is computed: `keep_going`, `solver.bundle.with_covariance`), the summary unchanged, None
+    and a sentence saying why. A refused covariance never fails the job: the solution
+    stands."""
     from solver import SolverError
     from solver.bundle import with_covariance as compute
 
@@ -150,7 +154,7 @@ def covariance_after_solve(summary: SolveSummary, problem: BALProblem, options: 
         return summary, None, ("The covariance was not computed: the solve was stopped "
                                f"before it finished ({summary.status}).")
     try:
-        summary = compute(summary, problem, options)
+        summary = compute(summary, problem, options, keep_going=keep_going)
     except SolverError as err:
         return summary, None, f"The covariance was not computed: {err}."
     return summary, summary.covariance.npz_bytes(), None

@@ -135,9 +135,16 @@ class JobRun:
                         snapshot_callback=self._on_snapshot, resume_from=resume_from,
                         resume_precision=resume_precision)
         covariance_error = None
+        cancelled = summary.status == "cancelled"
         if options.covariance and summary.status != "failure":
+            def keep_going() -> bool:
+                nonlocal cancelled
+                cancelled = cancelled or self.store.cancel_requested(self.job_id)
+                return not cancelled
+
             summary, npz, covariance_error = covariance_after_solve(
-                summary, problem, options, result_kind(summary.status) == "partial")
+                summary, problem, options, result_kind(summary.status) == "partial",
+                keep_going)
             if npz is not None:
                 self.store.owned_write(self.job_id, self.attempt, lambda pipe: save_covariance(
                     self.store, self.job_id, npz, pipe))
@@ -154,7 +161,9 @@ class JobRun:
         # iterate (as Ceres does on USER_FAILURE/termination): it is kept as the result.
         fields.update(cameras=summary.cameras, points=summary.points,
                       result_kind=result_kind(summary.status))
-        return ("cancelled" if summary.status == "cancelled" else "succeeded"), fields
+        # A cancel while the covariance was computed ends the job cancelled, its solution
+        # (final) kept.
+        return ("cancelled" if cancelled else "succeeded"), fields
 
     def _resume(self, problem: Any, options: Any) -> tuple[Any, tuple | None, str | None]:
         """From the last checkpoint of an earlier attempt, if there is one that fits: the
