@@ -456,9 +456,9 @@ class ModelEvaluator:
         skew[:, 1, 0], skew[:, 1, 2] = rx[:, 2], -rx[:, 0]
         skew[:, 2, 0], skew[:, 2, 1] = -rx[:, 1], rx[:, 0]
         j_pose = np.empty((nobs, 2, POSE_SIZE))
-        j_pose[:, :, :3] = -np.einsum("kri,kij,kjl->krl", j_pc, skew, jl)
+        j_pose[:, :, :3] = -np.matmul(np.matmul(j_pc, skew), jl)
         j_pose[:, :, 3:] = j_pc
-        j_point = np.einsum("kri,kij->krj", j_pc, rot)
+        j_point = np.matmul(j_pc, rot)
         if self.inv_sigma is not None:
             w = self.inv_sigma
             r *= w[:, None]
@@ -502,14 +502,11 @@ class ModelSolveSummary(SolveSummary):
 
 
 def check_model_options(options: SolverOptions) -> None:
-    """A SolverError for what the shared-intrinsics path does not run: compiled kernels,
-    OpenCL devices, precisions other than float64, the covariance."""
+    """A SolverError for what the shared-intrinsics path does not run: OpenCL devices,
+    precisions other than float64, the covariance."""
     if options.device != "cpu":
         raise SolverError(f"device={options.device!r} does not run camera models with "
                           "shared intrinsics (COLMAP models): solve with device='cpu'")
-    if options.cpu_kernels == "compiled":
-        raise SolverError("cpu_kernels='compiled' does not run camera models with shared "
-                          "intrinsics (COLMAP models): use cpu_kernels='numpy' or 'auto'")
     if options.precision != "float64":
         raise SolverError(f"precision={options.precision!r} does not run camera models "
                           "with shared intrinsics (COLMAP models): use precision='float64'")

@@ -131,7 +131,6 @@ def test_fixed_intrinsics_and_points_do_not_move_bit_for_bit():
 
 
 @pytest.mark.parametrize("update, message", [
-    ({"cpu_kernels": "compiled"}, "cpu_kernels='compiled' does not run"),
     ({"device": "opencl"}, "device='opencl' does not run"),
     ({"precision": "float32"}, "precision='float32' does not run"),
     ({"linear_solver": "pcg"}, "linear_solver='pcg' does not run"),

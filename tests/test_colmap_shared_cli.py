@@ -92,7 +92,6 @@ def test_shared_model_text_summary_and_other_outputs(shared, tmp_path):
 
 
 @pytest.mark.parametrize("flags, message", [
-    (("--cpu-kernels", "compiled"), "cpu_kernels='compiled' does not run"),
     (("--precision", "float32"), "precision='float32' does not run"),
     (("--linear-solver", "pcg"), "linear_solver='pcg' does not run"),
     (("--device", "opencl"), "device='opencl' does not run"),

@@ -72,9 +72,10 @@ def _warm_evaluator(dtypes: tuple[type, ...]) -> None:
 def warm_all() -> None:
     """Run every kernel in every dtype and step solver under the JIT (the ahead-of-time
     build's list of signatures), and the BAL reader's decimal conversion."""
-    from . import numba_schur, numba_text
+    from . import numba_model, numba_schur, numba_text
 
     numba_schur.warm_up(ALL_DTYPES)
+    numba_model.warm_up()
     numba_text.warm_up()
     _warm_evaluator(ALL_DTYPES)
 
@@ -137,7 +138,7 @@ def load_kernels(dtypes: Sequence[type] | None = None,
     from numba.core import event
 
     from ..linear.compiled_schur import SCHUR_SOLVERS
-    from . import numba_camera, numba_schur
+    from . import numba_camera, numba_model, numba_schur
 
     dtypes = ALL_DTYPES if dtypes is None else tuple(dtypes)
     schur = SCHUR_SOLVERS if solvers is None else tuple(s for s in SCHUR_SOLVERS
@@ -148,6 +149,8 @@ def load_kernels(dtypes: Sequence[type] | None = None,
     with event.install_recorder("numba:compile") as recorder:
         if schur:
             numba_schur.warm_up(dtypes, schur)
+        if solvers is None:
+            numba_model.warm_up()
         compiled = _helper_compilations(helper)
         _warm_evaluator(dtypes)
     return KernelLoad(time.perf_counter() - start, compiled + _count(recorder))

@@ -7,9 +7,11 @@ camera side,
 
     S = U + Dc^2 - W V^-1 W^T,   U = A^T A,  W = A^T B,  V = B^T B + Dp^2 (3x3 blocks),
 
-(A, B the Jacobian's camera-side and point columns) is formed with scipy.sparse products
-and factored by dense Cholesky (LAPACK) when it is small, by CHOLMOD (supernodal, lower
-half) otherwise. The points follow by back-substitution, dp = -V^-1 (B^T r + W^T dc).
+(A, B the Jacobian's camera-side and point columns) is summed block by block over pairs of
+co-observing images (`solver.linear.model_pairs`: compiled kernels, or their numpy
+reference with cpu_kernels="numpy") and factored by dense Cholesky (LAPACK) when it is
+small, by CHOLMOD (supernodal, lower half) otherwise. The points follow by
+back-substitution, dp = -V^-1 (B^T r + W^T dc).
 """
 
 from __future__ import annotations
@@ -21,13 +23,21 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
 
+from ..backends.compiled import use_compiled
 from ..errors import SolverError
 from ..options import SolverOptions
+from ..parallel import resolve_threads
 from .base import PerSolveOptions, StepSolverOptions, StepSummary, failed
 from .blas import blas_controller, factorization_blas
+from .model_pairs import ModelPairs
 
-# linear_solver="auto": dense Cholesky of S up to this many camera-side parameters.
+# linear_solver="auto": dense Cholesky of S up to this many camera-side parameters, and up
+# to the second number (S then takes 128 MB) where at least AUTO_DENSE_MIN_FILL of S's
+# image-pair blocks are there (most images see common points): CHOLMOD on a full S costs
+# ~4x LAPACK's dense factorization.
 AUTO_DENSE_MAX_PARAMETERS = 1500
+AUTO_FILLED_DENSE_MAX_PARAMETERS = 4000
+AUTO_DENSE_MIN_FILL = 0.5
 NAMES = ("auto", "dense_schur", "cholmod")
 
 
@@ -45,6 +55,9 @@ class ModelSchurSolver:
             options.linear_solver == "auto"
             and num_camera_parameters <= AUTO_DENSE_MAX_PARAMETERS))
         self.name = "dense_schur" if self.dense else "cholmod"
+        # Dense or CHOLMOD is chosen at the first step, from how full S is.
+        self._by_fill = (options.linear_solver == "auto" and not self.dense
+                         and num_camera_parameters <= AUTO_FILLED_DENSE_MAX_PARAMETERS)
         self.ordering = options.ordering
         self.nc = int(num_camera_parameters)
         self.num_points = int(num_points)
@@ -54,6 +67,10 @@ class ModelSchurSolver:
         self._by_point = sp.csr_matrix(
             (np.ones(nobs), (np.asarray(point_index), np.arange(nobs))),
             shape=(self.num_points, nobs))
+        self.compiled = use_compiled(options.cpu_kernels)
+        self.threads = resolve_threads(options.num_threads)
+        # Built at the first step, from the Jacobian's pattern (fixed for the solve).
+        self._pairs: ModelPairs | None = None
         if not self.dense:
             import sksparse.cholmod  # noqa: F401 - fail here, not in the first step
         # The libraries just loaded may bring their own BLAS: look again (as factory does).
@@ -64,9 +81,9 @@ class ModelSchurSolver:
               per_solve: PerSolveOptions) -> StepSummary:
         """Solve (J^T J + D^2) d = -J^T residual (exact: eta and the deadline unused).
 
-        With V = C C^T per point and B~ = B C^-T (row by row, B's pattern), G = A^T B~
-        gives W V^-1 W^T = G G^T, so S takes three sparse products (A^T A, A^T B~, G G^T)
-        and W itself is never formed."""
+        With V = C C^T per point and B~ = B C^-T (row by row), Zt_k = B~_k^T Jc_k gives
+        W V^-1 W^T as the sum of Zt_a^T Zt_b over pairs of one point's observations, and
+        the right-hand side's W V^-1 B^T r as A^T (B~ C^-1 B^T r): W is never formed."""
         t0 = time.perf_counter()
         a, b = jacobian.camera_side, jacobian.points
         nc, m = self.nc, self.num_points
@@ -80,14 +97,19 @@ class ModelSchurSolver:
             c_inv = np.linalg.inv(np.linalg.cholesky(v))     # C^-1, lower triangular
         except np.linalg.LinAlgError:
             return failed(np.zeros(n), "a point block of J^T J + D^2 is not positive definite")
-        rows = np.einsum("kri,kji->krj", blocks, c_inv[self._point_index])
-        b_tilde = sp.csr_matrix((rows.ravel(), b.indices, b.indptr), shape=b.shape)
-        a_t = a.T.tocsr()
-        g = (a_t @ b_tilde).tocsr()
-        g_c, g_p = a_t @ residual, (b.T @ residual).reshape(m, 3)
-        z = np.einsum("kij,kj->ki", c_inv, g_p).ravel()      # C^-1 B^T r
-        s = (a_t @ a) - g @ g.T + sp.diags(d2[:nc])
-        rhs = g @ z - g_c
+        if self._pairs is None:
+            self._pairs = ModelPairs(a, self._point_index, m,
+                                     None if self._by_fill else self.dense, self.compiled,
+                                     self.threads, AUTO_DENSE_MIN_FILL)
+            self.dense = self._pairs.dense
+            self.name = "dense_schur" if self.dense else "cholmod"
+        pairs = self._pairs
+        rows = np.matmul(blocks, c_inv[self._point_index].transpose(0, 2, 1))  # B~
+        jc = pairs.camera_blocks(a.data)                     # nobs x 2 x w
+        g_p = (b.T @ residual).reshape(m, 3)
+        z = np.einsum("kij,kj->ki", c_inv, g_p)              # C^-1 B^T r
+        rhs = a.T @ (np.einsum("krj,kj->kr", rows, z[self._point_index]).ravel() - residual)
+        s = pairs.reduced(jc, rows, d2[:nc])
         t1 = time.perf_counter()
         with self._blas():
             dc = self._solve_reduced(s, rhs)
@@ -103,21 +125,23 @@ class ModelSchurSolver:
             "eliminate": t1 - t0, "factorize_solve": t2 - t1,
             "back_substitute": time.perf_counter() - t2})
 
-    def _solve_reduced(self, s: sp.csr_matrix, rhs: np.ndarray) -> np.ndarray | str:
-        """S dc = rhs, or a message saying why S could not be factored."""
+    def _solve_reduced(self, s: np.ndarray, rhs: np.ndarray) -> np.ndarray | str:
+        """S dc = rhs from S's lower triangle (`ModelPairs.reduced`), or a message saying why
+        S could not be factored."""
         if self.dense:
             try:
-                factor = scipy.linalg.cho_factor(s.toarray(), lower=True, check_finite=False)
+                factor = scipy.linalg.cho_factor(s, lower=True, check_finite=False)
             except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
                 return "the reduced camera system is not positive definite"
             return scipy.linalg.cho_solve(factor, rhs, check_finite=False)
         from sksparse.cholmod import CholmodError, CholmodWarning, cholesky
 
+        pairs = self._pairs
+        lower = sp.csc_matrix((s, pairs.indices, pairs.indptr), shape=(self.nc, self.nc))
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("error", CholmodWarning)
-                factor = cholesky(sp.tril(s).tocsc(), mode="supernodal",
-                                  ordering_method=self.ordering)
+                factor = cholesky(lower, mode="supernodal", ordering_method=self.ordering)
         except (CholmodError, CholmodWarning) as exc:
             return f"CHOLMOD factorization of the reduced camera system failed: {exc}"
         return factor(rhs)

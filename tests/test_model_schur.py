@@ -1,0 +1,104 @@
+"""The shared-intrinsics step (`ModelSchurSolver` over `solver.linear.model_pairs`): its
+compiled pair sums against the numpy reference, and its steps against the dense normal
+equations, on models with one camera model and with several (padded camera blocks)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import solver
+from solver.linear import model_pairs
+from solver.linear.base import PerSolveOptions
+from solver.linear.model_pairs import pair_sums_reference
+from solver.linear.model_schur import ModelSchurSolver
+from solver.model_problem import ModelEvaluator, ModelProblem
+from solver.synthetic import synthetic_model
+
+
+def test_pair_sums_reference_matches_a_loop():
+    rng = np.random.default_rng(4)
+    items, pairs, targets = 50, 400, 17
+    left = rng.integers(0, items, pairs)
+    right = rng.integers(0, items, pairs)
+    target = np.sort(rng.integers(0, targets, pairs))
+    ptr = np.r_[0, np.cumsum(np.bincount(target, minlength=targets))].astype(np.int64)
+    x = rng.standard_normal((items, 3, 11))
+    start = rng.standard_normal((targets, 11, 11))
+    by_hand = start.copy()
+    for p in range(pairs):
+        by_hand[target[p]] -= x[left[p]].T @ x[right[p]]
+    pair_sums_reference(left, right, ptr, x, start, -1.0)
+    np.testing.assert_allclose(start, by_hand, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("dense", [True, False], ids=["dense", "cholmod"])
+@pytest.mark.parametrize("rank_max", [model_pairs.RANK_MAX_ENTRIES, 0], ids=["mark", "sort"])
+def test_compiled_reduced_system_matches_the_reference(dense, rank_max, monkeypatch):
+    """The fused kernel on two threads' parts against the numpy pair sums and scatter, on
+    camera blocks of two widths (OPENCV and SIMPLE_RADIAL images)."""
+    monkeypatch.setattr(model_pairs, "RANK_MAX_ENTRIES", rank_max)
+    _, problem = synthetic_model(images=10, points=200)
+    evaluator = ModelEvaluator(problem)
+    _, r, jac = evaluator.linearize(evaluator.x0())
+    diagonal = np.linspace(0.5, 1.5, jac.nc)
+    got = []
+    for compiled in (False, True):
+        pairs = model_pairs.ModelPairs(jac.camera_side, problem.point_index,
+                                       problem.num_points, dense, compiled, threads=2)
+        assert not pairs.uniform and pairs.width == 6 + 8
+        jc = pairs.camera_blocks(jac.camera_side.data)
+        rows = np.random.default_rng(2).standard_normal((problem.num_observations, 2, 3))
+        got.append(pairs.reduced(jc, rows, diagonal))
+    # Entrywise, relative to S's largest entry: the sums run in another order.
+    np.testing.assert_allclose(got[1], got[0], rtol=0, atol=1e-12 * np.abs(got[0]).max())
+    if dense:
+        a = jac.camera_side.toarray()
+        expected = np.tril(a.T @ a + np.diag(diagonal))
+        without_points = pairs.reduced(jc, np.zeros_like(rows), diagonal)
+        np.testing.assert_allclose(np.tril(without_points), expected, rtol=0,
+                                   atol=1e-12 * np.abs(expected).max())
+
+
+def one_model_problem(images: int = 9, points: int = 150) -> ModelProblem:
+    """Every image on one SIMPLE_RADIAL camera: camera blocks all of one width."""
+    _, start = synthetic_model(images=images, points=points)
+    cams = [start.cameras[1]]
+    return ModelProblem(cams, start.poses, np.zeros(images, dtype=int), start.points,
+                        start.image_index, start.point_index, start.observations)
+
+
+def dense_step(evaluator: ModelEvaluator, x: np.ndarray, d: np.ndarray) -> np.ndarray:
+    _, r, jac = evaluator.linearize(x)
+    j = jac.toarray()
+    return np.linalg.solve(j.T @ j + np.diag(d * d), -j.T @ r)
+
+
+@pytest.mark.parametrize("linear_solver", ["dense_schur", "cholmod"])
+@pytest.mark.parametrize("cpu_kernels", ["numpy", "compiled"])
+@pytest.mark.parametrize("shape", ["two camera models", "one camera model"])
+def test_steps_match_the_dense_normal_equations(linear_solver, cpu_kernels, shape):
+    problem = (synthetic_model(images=9, points=150)[1] if shape == "two camera models"
+               else one_model_problem())
+    options = solver.SolverOptions(linear_solver=linear_solver, cpu_kernels=cpu_kernels)
+    evaluator = ModelEvaluator(problem, options)
+    x = evaluator.x0()
+    _, r, jac = evaluator.linearize(x)
+    d = np.random.default_rng(1).uniform(0.1, 2.0, jac.shape[1])
+    step_solver = ModelSchurSolver(problem.num_camera_parameters, problem.point_index,
+                                   problem.num_points, options)
+    assert step_solver.name == linear_solver
+    got = step_solver.solve(jac, r, PerSolveOptions(D=d)).step
+    np.testing.assert_allclose(got, dense_step(evaluator, x, d), rtol=1e-9, atol=1e-11)
+    again = step_solver.solve(*evaluator.linearize(x)[2:0:-1], PerSolveOptions(D=d)).step
+    np.testing.assert_array_equal(again, got)
+
+
+def test_compiled_and_numpy_solves_agree_to_1e12():
+    _, start = synthetic_model(images=12, points=300)
+    summaries = [solver.model_problem.solve_model(start, solver.SolverOptions(
+        cpu_kernels=kernels, max_iterations=8)) for kernels in ("numpy", "compiled")]
+    numpy_run, compiled_run = summaries
+    assert compiled_run.iterations == numpy_run.iterations
+    assert compiled_run.final_cost == pytest.approx(numpy_run.final_cost, rel=1e-12)
+    np.testing.assert_allclose(compiled_run.points, numpy_run.points, rtol=0, atol=1e-9)
