@@ -293,11 +293,6 @@ class ModelJacobian:
         self.camera_side.data *= s[:self.nc][self.camera_side.indices]
         self.points.data *= s[self.nc:][self.points.indices]
 
-    def zero_columns(self, fixed: np.ndarray) -> None:
-        """Zero the columns where the parameter mask `fixed` is True, in place."""
-        self.camera_side.data[fixed[:self.nc][self.camera_side.indices]] = 0
-        self.points.data[fixed[self.nc:][self.points.indices]] = 0
-
     def toarray(self) -> np.ndarray:
         return sp.hstack([self.camera_side, self.points]).toarray()
 
@@ -395,6 +390,11 @@ class ModelEvaluator:
         self._b_indices = np.broadcast_to(
             (3 * p.point_index[:, None, None] + np.arange(3)), (nobs, 2, 3)).ravel().copy()
         self._b_indptr = np.arange(0, 6 * nobs + 1, 3, dtype=np.int64)
+        self._all_valid = bool(self._valid.all())
+        if self.fixed is not None:
+            nc = self.num_camera_parameters
+            self._fixed_a = np.flatnonzero(self.fixed[:nc][self._a_indices])
+            self._fixed_b = np.flatnonzero(self.fixed[nc:][self._b_indices])
 
     def x0(self) -> np.ndarray:
         return self.problem.x0()
@@ -445,7 +445,10 @@ class ModelEvaluator:
         pc, rx, rot, jl = self._camera_points(x, True)
         r = np.empty((nobs, 2))
         j_pc = np.empty((nobs, 2, 3))
-        j_intr = np.zeros((nobs, 2, self.kmax))
+        # The camera side's values, [pose | intrinsics] per row, as its CSR rows hold them
+        # (padded where a camera model has fewer intrinsics than the widest).
+        camera = (np.empty if self._all_valid else np.zeros)((nobs, 2, POSE_SIZE + self.kmax))
+        j_pose, j_intr = camera[:, :, :POSE_SIZE], camera[:, :, POSE_SIZE:]
         for model, obs, cols in self.groups:
             r[obs], j_pc[obs], j_intr[obs, :, :model.num_params] = project_jacobian(
                 model, self._params(x, cols), pc[obs])
@@ -455,28 +458,28 @@ class ModelEvaluator:
         skew[:, 0, 1], skew[:, 0, 2] = -rx[:, 2], rx[:, 1]
         skew[:, 1, 0], skew[:, 1, 2] = rx[:, 2], -rx[:, 0]
         skew[:, 2, 0], skew[:, 2, 1] = -rx[:, 1], rx[:, 0]
-        j_pose = np.empty((nobs, 2, POSE_SIZE))
         j_pose[:, :, :3] = -np.matmul(np.matmul(j_pc, skew), jl)
         j_pose[:, :, 3:] = j_pc
         j_point = np.matmul(j_pc, rot)
         if self.inv_sigma is not None:
             w = self.inv_sigma
             r *= w[:, None]
-            for block in (j_pose, j_intr, j_point):
+            for block in (camera, j_point):
                 block *= w[:, None, None]
         s = np.einsum("ki,ki->k", r, r)
         cost = 0.5 * float(np.sum(s if self.loss.is_trivial else self.loss.rho(s)))
         if not self.loss.is_trivial:
             _, rho1, rho2 = self.loss.evaluate(s)
-            correct(r, (j_pose, j_intr, j_point), s, rho1, rho2)
-        data = np.concatenate([j_pose, j_intr], axis=2).ravel()[self._valid]
+            correct(r, (camera, j_point), s, rho1, rho2)
+        data = camera.ravel() if self._all_valid else camera.ravel()[self._valid]
         a = sp.csr_matrix((data, self._a_indices, self._a_indptr),
                           shape=(2 * nobs, self.num_camera_parameters))
         b = sp.csr_matrix((j_point.ravel(), self._b_indices, self._b_indptr),
                           shape=(2 * nobs, 3 * p.num_points))
         jacobian = ModelJacobian(a, b)
         if self.fixed is not None:
-            jacobian.zero_columns(self.fixed)
+            a.data[self._fixed_a] = 0
+            b.data[self._fixed_b] = 0
         return cost, r.ravel(), jacobian
 
     def statistics(self, x: np.ndarray) -> dict[str, float | int]:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -224,3 +226,32 @@ def test_fixing_every_image_of_a_camera_holds_its_intrinsics():
     np.testing.assert_array_equal(refined.cameras[0][1], mapped.cameras[0][1])
     np.testing.assert_array_equal(refined.poses[0], mapped.poses[0])
     assert not np.array_equal(refined.cameras[1][1], mapped.cameras[1][1])
+
+
+def test_robust_whitened_linearization_with_fixed_columns():
+    """A robust loss, per-observation sigmas and fixed parameters together: the evaluator's
+    Jacobian is the trivial-loss one with Ceres' correction applied block by block, and
+    fixed columns are zero; the residual is corrected the same way."""
+    from solver.loss import correct, make_loss
+    from solver.model_problem import fixed_mask
+
+    _, start = synthetic_model(images=8, points=60)
+    sigma = np.random.default_rng(5).uniform(0.5, 2.0, start.num_observations)
+    start = dataclasses.replace(start, observation_sigma=sigma)
+    robust = solver.SolverOptions(loss="cauchy:2", fixed_cameras=(0,), fixed_points=(4,))
+    plain = robust.model_copy(update={"loss": "trivial"})
+    fixed = fixed_mask(start, robust)
+    x = start.x0()
+    cost, r, jac = ModelEvaluator(start, robust, fixed).linearize(x)
+    _, r0, jac0 = ModelEvaluator(start, plain, fixed).linearize(x)
+    r0 = r0.reshape(-1, 2)
+    blocks = jac0.toarray().reshape(-1, 2, start.num_parameters)
+    s = np.einsum("ki,ki->k", r0, r0)
+    loss = make_loss("cauchy:2")
+    _, rho1, rho2 = loss.evaluate(s)
+    correct(r0, (blocks,), s, rho1, rho2)
+    assert cost == pytest.approx(0.5 * loss.rho(s).sum(), rel=1e-14)
+    np.testing.assert_allclose(r.reshape(-1, 2), r0, rtol=1e-13, atol=0)
+    dense = jac.toarray()
+    np.testing.assert_allclose(dense, blocks.reshape(dense.shape), rtol=1e-12, atol=1e-12)
+    assert not dense[:, fixed].any() and dense[:, ~fixed].any(axis=0).sum() > 0
