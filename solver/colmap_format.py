@@ -511,21 +511,60 @@ def _images_binary(data: bytes) -> dict[int, ColmapImage]:
     return images
 
 
+# Track entries gathered at a time (an index of 64 bytes each while they are).
+TRACK_CHUNK = 1 << 18
+# A points3D.bin record's fixed part: POINT3D_ID, X Y Z, R G B, ERROR, track length.
+_POINT_HEAD = np.dtype([("id", "<u8"), ("xyz", "<f8", (3,)), ("rgb", "u1", (3,)),
+                        ("error", "<f8"), ("length", "<u8")])
+
+
 def _points_binary(data: bytes) -> dict[int, ColmapPoint]:
+    """The points of points3D.bin: one walk over the records' track lengths finds where
+    each starts, then numpy reads every fixed part and track at once."""
     cur = _Cursor(data, "points3D.bin")
     (count,) = cur.unpack("Q")
-    points: dict[int, ColmapPoint] = {}
+    raw, head, size = cur.raw, _POINT_HEAD.itemsize, len(cur.raw)
+    # A count larger than the records that fit ends in the truncation message below.
+    starts = np.empty(min(count, (size - cur.at) // head + 1), dtype=np.int64)
+    length_at = struct.Struct("<Q").unpack_from
+    at = cur.at
     for k in range(count):
-        cur.record = f"point {k} (byte {cur.at})"
-        point_id, x, y, z, r, g, b, error, length = cur.unpack("Q3d3BdQ")
-        track = cur.array("<i4", 2 * length).astype(np.int64)
-        if point_id in points:
-            cur.fail(f"POINT3D_ID {point_id} appears twice")
-        points[point_id] = ColmapPoint(point_id, np.array([x, y, z]),
-                                       np.array([r, g, b], dtype=np.uint8), error,
-                                       track[0::2].copy(), track[1::2].copy())
+        if at + head > size:
+            cur.at, cur.record = at, f"point {k} (byte {at})"
+            cur.take(head)
+        starts[k] = at
+        at += head + 8 * length_at(raw, at + head - 8)[0]
+        if at > size:
+            cur.at, cur.record = starts[k], f"point {k} (byte {starts[k]})"
+            cur.take(at - starts[k])
+    cur.at = at
     cur.done()
-    return points
+    starts = starts[:count]
+    byte = np.frombuffer(raw, dtype=np.uint8)
+    fixed = byte[starts[:, None] + np.arange(head)].view(_POINT_HEAD).ravel()
+    lengths = fixed["length"].astype(np.int64)
+    ends = np.cumsum(lengths)
+    first = ends - lengths
+    entry = np.arange(int(ends[-1]) if count else 0) - np.repeat(first, lengths)
+    offsets = np.repeat(starts + head, lengths) + 8 * entry
+    track = np.empty((len(offsets), 2), dtype=np.int64)
+    for e0 in range(0, len(offsets), TRACK_CHUNK):
+        chunk = offsets[e0:e0 + TRACK_CHUNK]
+        track[e0:e0 + len(chunk)] = byte[chunk[:, None] + np.arange(8)].view("<i4")
+    ids = fixed["id"]
+    if len(np.unique(ids)) < count:
+        seen: set[int] = set()
+        for point_id in ids.tolist():
+            if point_id in seen:
+                cur.fail(f"POINT3D_ID {point_id} appears twice")
+            seen.add(point_id)
+    xyz, rgb, error = fixed["xyz"].copy(), fixed["rgb"].copy(), fixed["error"].tolist()
+    images, keypoints = track[:, 0].copy(), track[:, 1].copy()
+    bounds = np.r_[0, ends].tolist()
+    return {point_id: ColmapPoint(point_id, xyz[k], rgb[k], error[k],
+                                  images[bounds[k]:bounds[k + 1]],
+                                  keypoints[bounds[k]:bounds[k + 1]])
+            for k, point_id in enumerate(ids.tolist())}
 
 
 def _cameras_binary_bytes(model: ColmapModel) -> bytes:

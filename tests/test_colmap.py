@@ -576,3 +576,37 @@ def test_cli_writes_a_bal_input_as_a_model_and_warns_on_points_behind(tmp_path):
     done = run_cli("solve", str(tmp_path / "behind"), "--max-iterations", "1")
     assert done.returncode == 0, done.stderr
     assert "have their point behind the camera" in done.stderr
+
+
+def test_binary_points_errors(tmp_path):
+    """points3D.bin read at once: truncation inside a track, a count larger than its
+    records, a repeated id and trailing bytes are each named."""
+    model = small_model()
+    write_model(model, tmp_path, "binary")
+    path = tmp_path / "points3D.bin"
+    data = path.read_bytes()
+    last = len(model.points) - 1
+    cases = [
+        (data[:-3], rf"points3D.bin: the file ends inside point {last} \(byte \d+\)"),
+        (struct.pack("<Q", len(model.points) + 1) + data[8:],
+         rf"the file ends inside point {last + 1} \(byte {len(data)}\)"),
+        (struct.pack("<Q", 2 ** 62) + data[8:], r"the file ends inside point \d+"),
+        (data + b"\0", "1 bytes follow the last record"),
+    ]
+    first_id = next(iter(model.points))
+    second_at = 8 + 51 + 8 * len(model.points[first_id].image_ids)
+    cases.append((data[:second_at] + struct.pack("<Q", first_id) + data[second_at + 8:],
+                  f"points3D.bin: POINT3D_ID {first_id} appears twice"))
+    for content, message in cases:
+        path.write_bytes(content)
+        with pytest.raises(ColmapFormatError, match=message):
+            read_model(tmp_path)
+    path.write_bytes(data)
+    again = read_model(tmp_path)
+    for point_id, point in model.points.items():
+        read = again.points[point_id]
+        np.testing.assert_array_equal(read.xyz, point.xyz)
+        np.testing.assert_array_equal(read.rgb, point.rgb)
+        assert read.error == point.error
+        np.testing.assert_array_equal(read.image_ids, point.image_ids)
+        np.testing.assert_array_equal(read.point2D_idxs, point.point2D_idxs)
