@@ -176,3 +176,34 @@ def test_a_server_left_running_on_the_directory_is_stopped_before_a_new_one(tmp_
         assert second.client().get("kept") == b"yes"
     finally:
         second.stop()
+
+
+def test_a_stop_stores_the_running_jobs_checkpoint_and_the_restart_resumes_from_it(tmp_path):
+    """Checkpoints an hour apart: the only one is the stop's, taken at the job's next
+    accepted iteration, so the restart goes on from where the stop found the job."""
+    service = Service(tmp_path / "data", tmp_path)
+    service.env["FAISCEAU_CHECKPOINT_S"] = "3600"
+    options = fixed_iterations(40)
+    try:
+        with service.start() as api:
+            job_id = accepted_id(submit_raw(api, LADYBUG.read_bytes(), **options))
+
+            def iteration() -> int:
+                job = api.get(f"/v1/jobs/{job_id}").json()
+                running = job["status"] == "running"
+                return (job["progress"] or {}).get("iteration", 0) if running else 0
+
+            seen = wait_until(lambda: iteration() >= 5 and iteration(), 60, 0.02,
+                              "the job to run a few iterations")
+        service.stop(signal.SIGINT)
+        log = (tmp_path / "service-1.log").read_text()
+        assert f"stopping while job {job_id} runs, its checkpoint stored" in log
+        with service.start() as api:
+            job = wait_terminal(api, job_id, timeout=120)
+    finally:
+        if service.proc is not None:
+            stop_process(service.proc)
+    assert job["status"] == "succeeded", job["error"]
+    assert job["attempts"] == 2
+    assert job["summary"]["iterations"] == options["max_iterations"]
+    assert job["summary"]["resumed_from_iteration"] >= seen

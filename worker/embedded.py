@@ -37,6 +37,7 @@ from redis import Redis
 from redis.exceptions import BusyLoadingError, RedisError
 from redis.exceptions import ConnectionError as RedisConnectionError
 
+from .jobs import checkpoint_before_stop
 from .process import build, preload_solver
 from .registration import take_name
 from .settings import Settings, configure
@@ -53,6 +54,8 @@ APPENDFSYNC = "everysec"
 MAX_SOCKET_PATH = 100
 START_TIMEOUT_S = 60.0
 STOP_TIMEOUT_S = 30.0
+# How long a stop waits for the running job's checkpoint (its next accepted iteration).
+STOP_CHECKPOINT_S = 5.0
 PR_SET_PDEATHSIG = 1
 
 
@@ -271,18 +274,23 @@ class EmbeddedBackend:
 
     def stop(self) -> None:
         """Stop the worker taking jobs, its presence and its watchdog. A job running now
-        stays `running` in the store; at the next start on this directory the watchdog
-        re-queues it (it resumes from its last checkpoint) or, after its last attempt,
-        fails it."""
+        is asked for a checkpoint at its next accepted iteration (waited for up to
+        STOP_CHECKPOINT_S) and stays `running` in the store; at the next start on this
+        directory the watchdog re-queues it (it resumes from that checkpoint) or, after
+        its last attempt, fails it."""
         self._stopping = True
         self.worker._stop_requested = True
         self.watchdog.stop()
         with suppress(RedisError):
             current = self.worker.get_current_job_id()
             if current:
-                log.warning("stopping while job %s runs: the next start on %s re-queues it "
-                            "(or fails it, after its last attempt)",
-                            current.rsplit("-", 1)[0], self.server.data_dir)
+                job_id = current.rsplit("-", 1)[0]
+                stored = (self.settings.checkpoint_s > 0
+                          and checkpoint_before_stop(STOP_CHECKPOINT_S))
+                log.warning("stopping while job %s runs%s: the next start on %s re-queues "
+                            "it (or fails it, after its last attempt)", job_id,
+                            ", its checkpoint stored" if stored else "",
+                            self.server.data_dir)
         with suppress(RedisError):
             self.presence.stop()
 

@@ -49,6 +49,21 @@ class JobTimeLimitExceeded(Exception):
     """Raised from the solve callback when the solve ignored the job's time limit."""
 
 
+# A process about to stop asks its running job for a checkpoint at its next accepted
+# iteration, so the attempt that resumes it loses nothing (`checkpoint_before_stop`).
+_checkpoint_asked = threading.Event()
+_checkpoint_stored = threading.Event()
+
+
+def checkpoint_before_stop(timeout_s: float) -> bool:
+    """Ask the job running in this process to store a checkpoint at its next accepted
+    iteration, and wait up to `timeout_s` for it; whether one was stored. (Only where the
+    settings keep checkpoints at all: `checkpoint_s` > 0.)"""
+    _checkpoint_stored.clear()
+    _checkpoint_asked.set()
+    return _checkpoint_stored.wait(timeout_s)
+
+
 def run_job(job_id: str) -> str:
     """Run job `job_id` to a terminal status; returns that status ("skipped" when the job
     was not queued any more: cancelled, deleted or taken by another worker; "superseded"
@@ -210,6 +225,9 @@ class JobRun:
         cancelled, wanted = self.store.owned_write(self.job_id, self.attempt, publish)[-2:]
         if checkpoint is not None:
             self.last_checkpoint_s = self._elapsed()
+            if _checkpoint_asked.is_set():
+                _checkpoint_asked.clear()
+                _checkpoint_stored.set()
         self.iterations = max(self.iterations, event["iteration"])
         self.points_wanted = bool(wanted)
         previous, self.last_report_s = self.last_report_s, self._elapsed()
@@ -227,7 +245,8 @@ class JobRun:
             self.store.owned_write(self.job_id, self.attempt, lambda pipe: self.store.save_snapshot(
                 self.job_id, iteration, points, pipe))
         due = self.settings.checkpoint_s > 0 and (
-            self._elapsed() - self.last_checkpoint_s >= self.settings.checkpoint_s)
+            _checkpoint_asked.is_set()
+            or self._elapsed() - self.last_checkpoint_s >= self.settings.checkpoint_s)
         if due and iteration > self.offset and self.initial_cost is not None:
             self.pending_checkpoint = (iteration, np.asarray(cameras), np.asarray(points))
 
