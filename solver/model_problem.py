@@ -40,6 +40,7 @@ import numpy as np
 import scipy.sparse as sp
 from pydantic import Field
 
+from .backends.compiled import use_compiled
 from .camera import camera_table
 from .camera_models import CameraModel, camera_model, project, project_jacobian
 from .errors import SolverError
@@ -47,6 +48,7 @@ from .linear.base import StepSolverOptions
 from .lm import minimize
 from .loss import correct, make_loss
 from .options import SolverOptions
+from .parallel import balanced_ranges, resolve_threads, run_parts
 from .report import CONVERGED_STATUSES, IterationReport, SolveSummary
 
 IterationCallback = Callable[[IterationReport], bool | None]
@@ -370,6 +372,9 @@ class ModelEvaluator:
             cols = offsets[self.camera_of[obs]][:, None] + np.arange(model.num_params)
             self.groups.append((model, obs, cols))
         self._pattern()
+        self.compiled = use_compiled(options.cpu_kernels)
+        if self.compiled:
+            self._kernel_inputs(model_of, offsets)
 
     def _pattern(self) -> None:
         """The CSR patterns of both halves of J, fixed for the problem."""
@@ -396,6 +401,49 @@ class ModelEvaluator:
             self._fixed_a = np.flatnonzero(self.fixed[:nc][self._a_indices])
             self._fixed_b = np.flatnonzero(self.fixed[nc:][self._b_indices])
 
+    def _kernel_inputs(self, model_of: np.ndarray, offsets: np.ndarray) -> None:
+        """The per-observation arrays of `numba_model.project_models`, and its parts."""
+        p, nobs = self.problem, self.problem.num_observations
+        self._image = p.image_index.astype(np.int64)
+        self._point = p.point_index.astype(np.int64)
+        self._model = model_of[self.camera_of].astype(np.int64)
+        self._offset = (POSE_SIZE * p.num_images + offsets[self.camera_of]).astype(np.int64)
+        self._observed = np.array(p.observations, dtype=np.float64, order="C")
+        self._ones = np.ones(nobs)
+        self._weight = self._ones if self.inv_sigma is None else np.ascontiguousarray(
+            self.inv_sigma, dtype=np.float64)
+        self._threads = resolve_threads(self.options.num_threads)
+        self._parts = balanced_ranges(np.arange(nobs + 1), 4 * self._threads)
+
+    def _project_compiled(self, x: np.ndarray, weight: np.ndarray, jacobian: bool
+                          ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """(r, camera-side values, point values) from the compiled kernel: r whitened by
+        `weight`, the Jacobian's values only with `jacobian`."""
+        from .backends.numba_model import project_models
+
+        if not (x.flags.c_contiguous and x.flags.writeable):
+            x = np.array(x)                 # the kernel's one type of x
+        p, nobs = self.problem, self.problem.num_observations
+        n6 = POSE_SIZE * p.num_images
+        cams = np.zeros((p.num_images, 9))
+        cams[:, :6] = x[:n6].reshape(-1, POSE_SIZE)
+        table = camera_table(cams, np.dtype(np.float64), jacobian)
+        rot = np.ascontiguousarray(table[:, :9]).reshape(-1, 3, 3)
+        jl = np.ascontiguousarray(table[:, 15:24]).reshape(-1, 3, 3) if jacobian else rot
+        r = np.empty((nobs, 2))
+        width = POSE_SIZE + self.kmax
+        camera = ((np.empty if self._all_valid else np.zeros)((nobs, 2, width)) if jacobian
+                  else np.empty((0, 2, width)))
+        jpoint = np.empty((nobs if jacobian else 0, 2, 3))
+
+        def run(_: int, part: tuple[int, int]) -> None:
+            project_models(x, rot, jl, self._image, self._point, self._model, self._offset,
+                           self._observed, weight, self.num_camera_parameters, r, camera,
+                           jpoint, jacobian, *part)
+
+        run_parts(run, self._parts, self._threads)
+        return r, (camera if jacobian else None), (jpoint if jacobian else None)
+
     def x0(self) -> np.ndarray:
         return self.problem.x0()
 
@@ -420,6 +468,8 @@ class ModelEvaluator:
     def residuals(self, x: np.ndarray) -> np.ndarray:
         """Raw pixel residuals (nobs x 2)."""
         x = np.asarray(x, dtype=np.float64)
+        if self.compiled:
+            return self._project_compiled(x, self._ones, False)[0]
         pc, *_ = self._camera_points(x, False)
         r = np.empty((self.problem.num_observations, 2))
         for model, obs, cols in self.groups:
@@ -441,6 +491,30 @@ class ModelEvaluator:
     def linearize(self, x: np.ndarray) -> tuple[float, np.ndarray, ModelJacobian]:
         """(cost, corrected residual (2 nobs,), corrected ModelJacobian) at x."""
         x = np.asarray(x, dtype=np.float64)
+        p, nobs = self.problem, self.problem.num_observations
+        if self.compiled:
+            r, camera, j_point = self._project_compiled(x, self._weight, True)
+        else:
+            r, camera, j_point = self._project_numpy(x)
+        s = np.einsum("ki,ki->k", r, r)
+        cost = 0.5 * float(np.sum(s if self.loss.is_trivial else self.loss.rho(s)))
+        if not self.loss.is_trivial:
+            _, rho1, rho2 = self.loss.evaluate(s)
+            correct(r, (camera, j_point), s, rho1, rho2)
+        data = camera.ravel() if self._all_valid else camera.ravel()[self._valid]
+        a = sp.csr_matrix((data, self._a_indices, self._a_indptr),
+                          shape=(2 * nobs, self.num_camera_parameters))
+        b = sp.csr_matrix((j_point.ravel(), self._b_indices, self._b_indptr),
+                          shape=(2 * nobs, 3 * p.num_points))
+        jacobian = ModelJacobian(a, b)
+        if self.fixed is not None:
+            a.data[self._fixed_a] = 0
+            b.data[self._fixed_b] = 0
+        return cost, r.ravel(), jacobian
+
+    def _project_numpy(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(whitened r, camera-side values, point values) in numpy: the reference of
+        `numba_model.project_models`."""
         p, nobs = self.problem, self.problem.num_observations
         pc, rx, rot, jl = self._camera_points(x, True)
         r = np.empty((nobs, 2))
@@ -466,21 +540,7 @@ class ModelEvaluator:
             r *= w[:, None]
             for block in (camera, j_point):
                 block *= w[:, None, None]
-        s = np.einsum("ki,ki->k", r, r)
-        cost = 0.5 * float(np.sum(s if self.loss.is_trivial else self.loss.rho(s)))
-        if not self.loss.is_trivial:
-            _, rho1, rho2 = self.loss.evaluate(s)
-            correct(r, (camera, j_point), s, rho1, rho2)
-        data = camera.ravel() if self._all_valid else camera.ravel()[self._valid]
-        a = sp.csr_matrix((data, self._a_indices, self._a_indptr),
-                          shape=(2 * nobs, self.num_camera_parameters))
-        b = sp.csr_matrix((j_point.ravel(), self._b_indices, self._b_indptr),
-                          shape=(2 * nobs, 3 * p.num_points))
-        jacobian = ModelJacobian(a, b)
-        if self.fixed is not None:
-            a.data[self._fixed_a] = 0
-            b.data[self._fixed_b] = 0
-        return cost, r.ravel(), jacobian
+        return r, camera, j_point
 
     def statistics(self, x: np.ndarray) -> dict[str, float | int]:
         """rms_reprojection_error_px (raw pixels), chi2 (whitened) and degrees of freedom

@@ -18,7 +18,7 @@ from solver.colmap_format import (
 )
 from solver.colmap_model import colmap_to_model, model_to_colmap
 from solver.errors import SolverError
-from solver.model_problem import ModelEvaluator, ModelProblem, solve_model
+from solver.model_problem import ModelEvaluator, ModelProblem, fixed_mask, solve_model
 from solver.synthetic import synthetic_model
 
 PARAMS = {
@@ -255,3 +255,40 @@ def test_robust_whitened_linearization_with_fixed_columns():
     dense = jac.toarray()
     np.testing.assert_allclose(dense, blocks.reshape(dense.shape), rtol=1e-12, atol=1e-12)
     assert not dense[:, fixed].any() and dense[:, ~fixed].any(axis=0).sum() > 0
+
+
+def every_model_problem(sigma: bool) -> ModelProblem:
+    """One camera of each COLMAP model, shared in turn by 15 images (the synthetic ring)."""
+    from solver.synthetic import MODEL_PARAMS
+
+    _, start = synthetic_model(images=15, points=120, cameras=3)
+    cams = [(name, np.array(params) * 1.01) for name, params in MODEL_PARAMS.items()]
+    sigmas = (np.random.default_rng(3).uniform(0.5, 2.0, start.num_observations)
+              if sigma else None)
+    return ModelProblem(cams, start.poses, np.arange(15) % 5, start.points,
+                        start.image_index, start.point_index, start.observations, sigmas)
+
+
+@pytest.mark.parametrize("loss", ["trivial", "huber:1.5"])
+@pytest.mark.parametrize("sigma", [False, True], ids=["unit", "sigmas"])
+def test_compiled_projection_matches_numpy(loss, sigma):
+    """`numba_model.project_models` against the numpy evaluator, for every camera model at
+    once (padded camera blocks), whitened and robust: residuals, cost and Jacobian to
+    1e-12, and a fixed column zero on both paths."""
+    problem = every_model_problem(sigma)
+    options = {name: solver.SolverOptions(cpu_kernels=name, loss=loss, fixed_points=(2,))
+               for name in ("numpy", "compiled")}
+    fixed = fixed_mask(problem, options["numpy"])
+    numpy_path, compiled = (ModelEvaluator(problem, options[k], fixed) for k in options)
+    assert compiled.compiled and not numpy_path.compiled
+    x = problem.x0() * (1 + 1e-3 * np.random.default_rng(1).standard_normal(
+        problem.num_parameters))
+    np.testing.assert_allclose(compiled.residuals(x), numpy_path.residuals(x), rtol=1e-12,
+                               atol=1e-9)
+    assert compiled.cost(x) == pytest.approx(numpy_path.cost(x), rel=1e-12)
+    (c1, r1, j1), (c2, r2, j2) = compiled.linearize(x), numpy_path.linearize(x)
+    assert c1 == pytest.approx(c2, rel=1e-12)
+    np.testing.assert_allclose(r1, r2, rtol=1e-12, atol=1e-9)
+    dense1, dense2 = j1.toarray(), j2.toarray()
+    np.testing.assert_allclose(dense1, dense2, rtol=1e-12, atol=1e-12 * np.abs(dense2).max())
+    assert not dense1[:, fixed].any() and np.abs(dense1).sum(axis=0)[~fixed].min() > 0

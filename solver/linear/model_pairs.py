@@ -100,12 +100,12 @@ class ModelPairs:
         lower = image[a] >= image[b]
         a, b = a[lower], b[lower]
         keys = image[a] * num_images + image[b]
-        target_keys, target = np.unique(keys, return_inverse=True)
-        by_target = np.argsort(target, kind="stable")
-        self.left, self.right = a[by_target], b[by_target]
+        by_target = np.argsort(keys, kind="stable")
+        self.left, self.right, keys = a[by_target], b[by_target], keys[by_target]
+        starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
+        target_keys = keys[starts]
         self.num_targets = len(target_keys)
-        self.target_ptr = np.zeros(self.num_targets + 1, dtype=np.int64)
-        np.cumsum(np.bincount(target, minlength=self.num_targets), out=self.target_ptr[1:])
+        self.target_ptr = np.r_[starts, len(keys)].astype(np.int64)
         diagonal = np.searchsorted(target_keys, image * num_images + image)
         by_diagonal = np.argsort(diagonal, kind="stable")
         self.own = by_diagonal.astype(np.int64)
