@@ -102,3 +102,19 @@ def test_compiled_and_numpy_solves_agree_to_1e12():
     assert compiled_run.iterations == numpy_run.iterations
     assert compiled_run.final_cost == pytest.approx(numpy_run.final_cost, rel=1e-12)
     np.testing.assert_allclose(compiled_run.points, numpy_run.points, rtol=0, atol=1e-9)
+
+
+def test_pairs_made_in_small_chunks_are_the_same(monkeypatch):
+    """Every ordered pair of one point's observations with the first's image >= the
+    second's, however many pairs are made at a time."""
+    rng = np.random.default_rng(8)
+    point_index = rng.integers(0, 40, 300)
+    image = rng.integers(0, 12, 300)
+    whole = model_pairs._lower_pairs(point_index, 40, image)
+    monkeypatch.setattr(model_pairs, "PAIR_CHUNK", 7)
+    chunked = model_pairs._lower_pairs(point_index, 40, image)
+    expected = {(a, b) for a in range(300) for b in range(300)
+                if point_index[a] == point_index[b] and image[a] >= image[b]}
+    for left, right in (whole, chunked):
+        assert len(left) == len(expected)
+        assert set(zip(left.tolist(), right.tolist(), strict=True)) == expected

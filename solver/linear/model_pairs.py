@@ -28,6 +28,8 @@ POSE_SIZE = 6
 # Pairs per numpy product in `pair_sums_reference`; blocks per pass of `_scatter`.
 REFERENCE_CHUNK = 1 << 14
 SCATTER_CHUNK = 1 << 12
+# Ordered observation pairs made at a time by `_lower_pairs`.
+PAIR_CHUNK = 1 << 20
 # Entries of S (n x n) up to which the sparse pattern is ranked through a mark per entry
 # (a byte and an int32 each: 80 MB at most) rather than a sort, ~15x faster.
 RANK_MAX_ENTRIES = 1 << 24
@@ -88,17 +90,7 @@ class ModelPairs:
                                 np.where(inside, second, len(camera_side.data))], axis=1)
         self._extended = np.zeros(len(camera_side.data) + 1)
 
-        order = np.argsort(point_index, kind="stable")
-        counts = np.bincount(point_index, minlength=num_points).astype(np.int64)
-        point_start = np.cumsum(counts) - counts
-        sq = counts * counts
-        total = int(sq.sum())
-        point = np.repeat(np.arange(num_points), sq)
-        q = np.arange(total) - np.repeat(np.cumsum(sq) - sq, sq)
-        a = order[point_start[point] + q // counts[point]]
-        b = order[point_start[point] + q % counts[point]]
-        lower = image[a] >= image[b]
-        a, b = a[lower], b[lower]
+        a, b = _lower_pairs(point_index, num_points, image)
         keys = image[a] * num_images + image[b]
         by_target = np.argsort(keys, kind="stable")
         self.left, self.right, keys = a[by_target], b[by_target], keys[by_target]
@@ -186,6 +178,37 @@ class ModelPairs:
             values = np.bincount(self.dest, blocks.ravel() * self.weight, minlength=self.size)
         values[self.diagonal] += diagonal
         return values.reshape(self.nc, self.nc) if self.dense else values
+
+
+def _lower_pairs(point_index: np.ndarray, num_points: int, image: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Every ordered pair (a, b) of observations of one point with image[a] >= image[b],
+    point by point, made `PAIR_CHUNK` pairs at a time (a point's c observations give c^2
+    ordered pairs, so the temporaries stay bounded whatever the tracks' lengths)."""
+    order = np.argsort(point_index, kind="stable")
+    counts = np.bincount(point_index, minlength=num_points).astype(np.int64)
+    point_start = np.cumsum(counts) - counts
+    sq = counts * counts
+    ends = np.cumsum(sq)
+    lefts, rights = [], []
+    p0 = 0
+    while p0 < num_points:
+        done = int(ends[p0 - 1]) if p0 else 0
+        p1 = min(num_points, max(p0 + 1, int(np.searchsorted(ends, done + PAIR_CHUNK,
+                                                                  side="right"))))
+        total = int(ends[p1 - 1]) - done
+        point = np.repeat(np.arange(p0, p1), sq[p0:p1])
+        q = np.arange(total) - np.repeat(ends[p0:p1] - sq[p0:p1] - done, sq[p0:p1])
+        per = counts[point]
+        a = order[point_start[point] + q // per]
+        b = order[point_start[point] + q % per]
+        lower = image[a] >= image[b]
+        lefts.append(a[lower])
+        rights.append(b[lower])
+        p0 = p1
+    if not lefts:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    return np.concatenate(lefts), np.concatenate(rights)
 
 
 def _lower_pattern(key: np.ndarray, valid: np.ndarray, nc: int
