@@ -38,7 +38,9 @@ def reduced_values(own, own_ptr, jc, rows, left, right, target_ptr, dest, weight
     acc = np.empty((w, w))
     core_b = np.empty((2, w))
     for t in range(first, last):
-        acc[:, :] = 0.0
+        for r in range(w):
+            for c in range(w):
+                acc[r, c] = 0.0
         for p in range(own_ptr[t], own_ptr[t + 1]):
             k = own[p]
             for i in range(2):
