@@ -11,9 +11,10 @@ and the real S over [poses | shared intrinsics] is P^T S_v P, P the map from vir
 real columns: an image's intrinsics columns are its camera's, so blocks of images sharing
 a camera add up. `ModelPairs` finds, once per solve and from the Jacobian's fixed
 pattern, the observation pairs sorted by block and where each entry of a block goes in the
-lower triangle of S (dense, or CHOLMOD's compressed columns). Per step the pair sums are
-one compiled kernel (`solver.backends.numba_model`) or the numpy reference below, and the
-scatter into S one `np.bincount`.
+lower triangle of S (dense, or CHOLMOD's compressed columns). Per step one compiled kernel
+(`solver.backends.numba_model.reduced_values`) sums the blocks and adds them into S, or
+the numpy reference below forms them with batched products and scatters them with one
+`np.bincount`.
 """
 
 from __future__ import annotations
@@ -37,8 +38,8 @@ RANK_MAX_ENTRIES = 1 << 24
 
 def pair_sums_reference(left: np.ndarray, right: np.ndarray, target_ptr: np.ndarray,
                         x: np.ndarray, out: np.ndarray, sign: float) -> None:
-    """out[t] += sign * sum over the pairs p of target t of x[left[p]]^T x[right[p]] (the
-    numpy form of `numba_model.pair_sums`, all targets)."""
+    """out[t] += sign * sum over the pairs p of target t of x[left[p]]^T x[right[p]], for
+    every target: the block sums of the numpy reference."""
     num_targets, w = out.shape[0], out.shape[1]
     target = np.repeat(np.arange(num_targets), np.diff(target_ptr))
     for s in range(0, len(left), REFERENCE_CHUNK):
@@ -63,7 +64,9 @@ class ModelPairs:
         indptr = camera_side.indptr.astype(np.int64)
         nobs = len(point_index)
         starts, widths = indptr[0:-1:2], indptr[1::2] - indptr[0:-1:2]
-        if nobs == 0 or not np.array_equal(indptr[2::2] - indptr[1::2], widths):
+        if nobs == 0:
+            raise SolverError("the problem has no observations: there is nothing to solve")
+        if not np.array_equal(indptr[2::2] - indptr[1::2], widths):
             raise SolverError("internal: the two camera-side rows of an observation differ")
         self.width = w = int(widths.max())
         self.nc, self.nobs = nc, nobs
