@@ -118,3 +118,25 @@ def test_pairs_made_in_small_chunks_are_the_same(monkeypatch):
     for left, right in (whole, chunked):
         assert len(left) == len(expected)
         assert set(zip(left.tolist(), right.tolist(), strict=True)) == expected
+
+
+@pytest.mark.parametrize("cpu_kernels", ["numpy", "compiled"])
+def test_a_point_seen_twice_by_one_image_steps_as_the_normal_equations(cpu_kernels):
+    """Two observations of one point in one image (a COLMAP track may hold two keypoints
+    of an image): their pair falls in that image's diagonal block, in both orders."""
+    _, start = synthetic_model(images=9, points=150)
+    twice = np.flatnonzero(start.point_index < 20)[::6]
+    problem = ModelProblem(
+        start.cameras, start.poses, start.image_camera, start.points,
+        np.r_[start.image_index, start.image_index[twice]],
+        np.r_[start.point_index, start.point_index[twice]],
+        np.r_[start.observations, start.observations[twice] + 0.7])
+    options = solver.SolverOptions(linear_solver="dense_schur", cpu_kernels=cpu_kernels)
+    evaluator = ModelEvaluator(problem, options)
+    x = evaluator.x0()
+    _, r, jac = evaluator.linearize(x)
+    d = np.full(jac.shape[1], 0.3)
+    step_solver = ModelSchurSolver(problem.num_camera_parameters, problem.point_index,
+                                   problem.num_points, options)
+    got = step_solver.solve(jac, r, PerSolveOptions(D=d)).step
+    np.testing.assert_allclose(got, dense_step(evaluator, x, d), rtol=1e-9, atol=1e-11)
