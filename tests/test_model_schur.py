@@ -140,3 +140,24 @@ def test_a_point_seen_twice_by_one_image_steps_as_the_normal_equations(cpu_kerne
                                    problem.num_points, options)
     got = step_solver.solve(jac, r, PerSolveOptions(D=d)).step
     np.testing.assert_allclose(got, dense_step(evaluator, x, d), rtol=1e-9, atol=1e-11)
+
+
+@pytest.mark.parametrize("min_fill, expected", [(0.5, "dense_schur"), (1.01, "cholmod")])
+def test_auto_picks_dense_for_a_full_reduced_system(min_fill, expected, monkeypatch):
+    """Past the dense limit, auto decides at the first step from S's fill (every pair of
+    these 9 images shares points, so S is full)."""
+    from solver.linear import model_schur
+
+    monkeypatch.setattr(model_schur, "AUTO_DENSE_MAX_PARAMETERS", 10)
+    monkeypatch.setattr(model_schur, "AUTO_DENSE_MIN_FILL", min_fill)
+    problem = synthetic_model(images=9, points=150)[1]
+    evaluator = ModelEvaluator(problem)
+    x = evaluator.x0()
+    _, r, jac = evaluator.linearize(x)
+    step_solver = ModelSchurSolver(problem.num_camera_parameters, problem.point_index,
+                                   problem.num_points)
+    assert step_solver.name == "cholmod"
+    d = np.full(jac.shape[1], 0.5)
+    got = step_solver.solve(jac, r, PerSolveOptions(D=d)).step
+    assert step_solver.name == expected
+    np.testing.assert_allclose(got, dense_step(evaluator, x, d), rtol=1e-9, atol=1e-11)

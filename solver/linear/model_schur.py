@@ -34,7 +34,7 @@ from .model_pairs import ModelPairs
 # linear_solver="auto": dense Cholesky of S up to this many camera-side parameters, and up
 # to the second number (S then takes 128 MB) where at least AUTO_DENSE_MIN_FILL of S's
 # image-pair blocks are there (most images see common points): CHOLMOD on a full S costs
-# ~4x LAPACK's dense factorization.
+# 2-3x LAPACK's dense factorization (300 images: 0.18 s against 0.07 s a step).
 AUTO_DENSE_MAX_PARAMETERS = 1500
 AUTO_FILLED_DENSE_MAX_PARAMETERS = 4000
 AUTO_DENSE_MIN_FILL = 0.5
