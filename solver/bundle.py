@@ -160,23 +160,22 @@ def with_covariance(summary: SolveSummary, problem: BALProblem, options: SolverO
         fixed = fixed_parameters(problem, options)
     deadline = time.monotonic() + max(options.max_wall_time_s - summary.wall_time_s, 0.0)
 
-    def should_stop() -> CovarianceStopped | None:
+    def check() -> None:
         if keep_going is not None and not keep_going():
-            return CovarianceStopped("the covariance computation was cancelled",
-                                     cancelled=True)
+            raise CovarianceStopped("the covariance computation was cancelled",
+                                    cancelled=True)
         if time.monotonic() >= deadline:
-            return CovarianceStopped(
+            raise CovarianceStopped(
                 f"the covariance computation did not finish within max_wall_time_s "
                 f"({options.max_wall_time_s:g} s), which it shares with the solve",
                 cancelled=False)
-        return None
 
     cpu = options.model_copy(update={"precision": "float64", "device": "cpu"})
     evaluator = BundleAdjustmentEvaluator(problem, cpu)
     x = np.concatenate([summary.cameras.ravel(), summary.points.ravel()])
     covariance = compute_covariance(evaluator, x, fixed, options.covariance_gauge,
                                     summary.chi2, resolve_threads(options.num_threads),
-                                    should_stop)
+                                    check)
     return summary.model_copy(update={
         "covariance": covariance, "variance_factor": covariance.variance_factor,
         "covariance_info": covariance.record(),

@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from .errors import CovarianceStopped, SolverError
+from .errors import SolverError
 from .fixed import FixedParameters
 from .jacobian import CAMERA_SIZE, POINT_SIZE, BAJacobian
 from .linear.blas import factorization_blas
@@ -115,23 +115,21 @@ class Covariance:
         return buffer.getvalue()
 
 
-# Called between the parts of a computation: None to go on, or a CovarianceStopped to raise.
-StopCheck = Callable[[], CovarianceStopped | None]
-
-
 def compute_covariance(evaluator: Any, x: np.ndarray, fixed: FixedParameters | None = None,
                        gauge: str = "refuse", chi2: float | None = None,
-                       threads: int = 1, should_stop: StopCheck | None = None) -> Covariance:
+                       threads: int = 1, check: Callable[[], None] | None = None
+                       ) -> Covariance:
     """The covariance of the solution x of `evaluator`'s problem (a float64 CPU
     `BundleAdjustmentEvaluator`), `fixed` in that problem's numbering.
 
     Raises SolverError when J^T J is singular and `gauge` is "refuse", or when the
-    pseudo-inverse is asked of too many parameters; CovarianceStopped when `should_stop`
-    returns one (it is asked between the parts of the work, each CHOLMOD solve batch and
-    point chunk among them, so a stop waits at most for one part).
+    pseudo-inverse is asked of too many parameters; whatever `check` raises (it is called
+    between the parts of the work, each CHOLMOD solve batch and point chunk among them, so
+    a stop waits at most for one part: `solver.bundle.with_covariance` raises
+    CovarianceStopped there).
     """
     t0 = time.perf_counter()
-    check = _checker(should_stop)
+    check = check or _go_on
     x = np.asarray(x, dtype=np.float64)
     n, m = evaluator.num_cameras, evaluator.num_points
     _, _, jacobian = evaluator.linearize(x)
@@ -155,13 +153,8 @@ def compute_covariance(evaluator: Any, x: np.ndarray, fixed: FixedParameters | N
                       time.perf_counter() - t0)
 
 
-def _checker(should_stop: StopCheck | None) -> Callable[[], None]:
-    """A function that raises what `should_stop` returns (does nothing without one)."""
-    def check() -> None:
-        stop = should_stop() if should_stop is not None else None
-        if stop is not None:
-            raise stop
-    return check
+def _go_on() -> None:
+    """The `check` of a computation nobody stops."""
 
 
 def _describe(index: int, n: int) -> str:

@@ -88,10 +88,12 @@ class ModelPairs:
         if not np.array_equal(colmap[image], cols):
             raise SolverError("internal: observations of one image touch different columns")
         # The Jacobian's values of observation k, rows 0 and 1, padded with a zero slot.
+        # (Only where camera models differ in width; otherwise the values are a reshape.)
         self.uniform = bool(np.all(widths == w))
-        self.gather = np.stack([np.where(inside, position, len(camera_side.data)),
-                                np.where(inside, second, len(camera_side.data))], axis=1)
-        self._extended = np.zeros(len(camera_side.data) + 1)
+        if not self.uniform:
+            self.gather = np.stack([np.where(inside, position, len(camera_side.data)),
+                                    np.where(inside, second, len(camera_side.data))], axis=1)
+            self._extended = np.zeros(len(camera_side.data) + 1)
 
         a, b = _lower_pairs(point_index, num_points, image)
         keys = image[a] * num_images + image[b]
