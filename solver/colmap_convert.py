@@ -35,6 +35,7 @@ from .colmap_format import (
     ColmapModel,
     ColmapPoint,
 )
+from .colmap_tracks import model_tracks
 
 __all__ = [
     "SUPPORTED_MODELS",
@@ -139,7 +140,6 @@ def colmap_to_bal(model: ColmapModel) -> tuple[BALProblem, ColmapMapping]:
     and observations in points3D order, each track in its order) and the mapping back."""
     intrinsics = {cid: _intrinsics(model, cam) for cid, cam in model.cameras.items()}
     images = list(model.images.values())
-    image_index = {im.image_id: i for i, im in enumerate(images)}
     n = len(images)
     cameras = np.zeros((n, 9))
     principal = np.zeros((n, 2))
@@ -151,16 +151,8 @@ def colmap_to_bal(model: ColmapModel) -> tuple[BALProblem, ColmapMapping]:
         cameras[:, 6:9] = f_k[:, :3]
         principal = f_k[:, 3:5]
     points = list(model.points.values())
-    lengths = np.array([len(p.image_ids) for p in points], dtype=np.int64)
-    point_index = np.repeat(np.arange(len(points), dtype=np.int64), lengths)
-    track_images = np.concatenate([p.image_ids for p in points]) if points else np.zeros(
-        0, dtype=np.int64)
-    track_idxs = np.concatenate([p.point2D_idxs for p in points]) if points else np.zeros(
-        0, dtype=np.int64)
-    camera_index = np.array([image_index[i] for i in track_images.tolist()], dtype=np.int64)
-    uv = np.array([images[c].xys[k] for c, k in zip(camera_index.tolist(),
-                                                    track_idxs.tolist(), strict=True)])
-    uv = uv.reshape(-1, 2)
+    tracks = model_tracks(model)
+    camera_index, point_index, uv = tracks.image_index, tracks.point_index, tracks.xys
     pp = principal[camera_index]
     observations = np.column_stack([uv[:, 0] - pp[:, 0], -(uv[:, 1] - pp[:, 1])])
     xyz = np.array([p.xyz for p in points]).reshape(-1, 3)
@@ -168,7 +160,7 @@ def colmap_to_bal(model: ColmapModel) -> tuple[BALProblem, ColmapMapping]:
     mapping = ColmapMapping(
         model, np.array([im.image_id for im in images], dtype=np.int64),
         np.array([p.point3D_id for p in points], dtype=np.uint64), principal,
-        np.column_stack([track_images, track_idxs]).astype(np.int64),
+        np.column_stack([tracks.image_ids, tracks.point2D_idxs]),
         cameras.copy(), camera_index, point_index, observations)
     return problem, mapping
 

@@ -41,6 +41,7 @@ __all__ = [
     "ColmapModel",
     "ColmapPoint",
     "ModelFormat",
+    "check_model",
     "model_files",
     "parse_model",
     "read_model",
@@ -186,7 +187,7 @@ def parse_model(data: dict[str, bytes], fmt: ModelFormat) -> ColmapModel:
     else:
         model = ColmapModel(_cameras_binary(data["cameras"]), _images_binary(data["images"]),
                             _points_binary(data["points3D"]), "binary")
-    _check_model(model)
+    check_model(model)
     return model
 
 
@@ -217,7 +218,7 @@ def model_bytes(model: ColmapModel, fmt: ModelFormat | None = None) -> dict[str,
     """The bytes of the three files of `model` in `fmt`, keyed 'cameras', 'images',
     'points3D'."""
     fmt = fmt or model.format
-    _check_model(model)
+    check_model(model)
     if fmt == "text":
         return {"cameras": _cameras_text_bytes(model), "images": _images_text_bytes(model),
                 "points3D": _points_text_bytes(model)}
@@ -605,7 +606,7 @@ def _where(model: ColmapModel, kind: str, line: int) -> tuple[str, int]:
     return model.file_name(kind), line
 
 
-def _check_model(model: ColmapModel) -> None:
+def check_model(model: ColmapModel) -> None:
     """The cross-file checks of parse_model (also run before writing), on arrays: every
     track element is a keypoint (in range) that names the point back, no keypoint is in
     two tracks, and every keypoint that names a point is in that point's track."""

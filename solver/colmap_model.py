@@ -22,6 +22,7 @@ from .colmap_format import (
     ColmapModel,
     ColmapPoint,
 )
+from .colmap_tracks import model_tracks
 from .model_problem import ModelEvaluator, ModelProblem
 
 __all__ = ["ModelMapping", "colmap_to_model", "model_to_colmap", "problem_to_colmap"]
@@ -55,30 +56,22 @@ def colmap_to_model(model: ColmapModel) -> tuple[ModelProblem, ModelMapping]:
                 f"{', '.join(CAMERA_MODELS)}")
     camera_index = {cam.camera_id: c for c, cam in enumerate(cams)}
     images = list(model.images.values())
-    image_index = {im.image_id: i for i, im in enumerate(images)}
     poses = np.zeros((len(images), 6))
     if images:
         poses[:, :3] = quaternion_to_angle_axis(np.array([im.qvec for im in images]))
         poses[:, 3:] = np.array([im.tvec for im in images])
     points = list(model.points.values())
-    lengths = np.array([len(p.image_ids) for p in points], dtype=np.int64)
-    point_index = np.repeat(np.arange(len(points), dtype=np.int64), lengths)
-    track_images = (np.concatenate([p.image_ids for p in points]) if points
-                    else np.zeros(0, dtype=np.int64))
-    track_idxs = (np.concatenate([p.point2D_idxs for p in points]) if points
-                  else np.zeros(0, dtype=np.int64))
-    obs_image = np.array([image_index[i] for i in track_images.tolist()], dtype=np.int64)
-    uv = np.array([images[i].xys[k] for i, k in zip(obs_image.tolist(), track_idxs.tolist(),
-                                                    strict=True)]).reshape(-1, 2)
+    tracks = model_tracks(model)
     problem = ModelProblem(
         [(cam.model, cam.params) for cam in cams], poses,
         [camera_index[im.camera_id] for im in images],
-        np.array([p.xyz for p in points]).reshape(-1, 3), obs_image, point_index, uv)
+        np.array([p.xyz for p in points]).reshape(-1, 3), tracks.image_index,
+        tracks.point_index, tracks.xys)
     mapping = ModelMapping(model, np.array([c.camera_id for c in cams], dtype=np.int64),
                            np.array([im.image_id for im in images], dtype=np.int64),
                            np.array([p.point3D_id for p in points], dtype=np.uint64),
                            problem,
-                           np.column_stack([track_images, track_idxs]).astype(np.int64))
+                           np.column_stack([tracks.image_ids, tracks.point2D_idxs]))
     return problem, mapping
 
 

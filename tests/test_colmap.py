@@ -40,6 +40,7 @@ from solver.colmap_format import (
     read_model,
     write_model,
 )
+from solver.colmap_tracks import model_tracks
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "tests" / "data"
@@ -428,6 +429,36 @@ def test_shared_camera_stays_shared_or_splits_explicitly(tmp_path):
             "they are now cameras 7, 8") in text
     again, _ = read_problem(tmp_path)
     assert np.array_equal(again.cameras[:, 6:], cameras[:, 6:])
+
+
+def test_model_tracks_gather_each_observation_in_track_order():
+    model = small_model()
+    model.points[37].image_ids = model.points[37].image_ids[::-1].copy()  # not image order
+    model.points[37].point2D_idxs = model.points[37].point2D_idxs[::-1].copy()
+    tracks = model_tracks(model)
+    images, points = list(model.images.values()), list(model.points.values())
+    expected = [(j, list(model.images).index(i), i, k, images[list(model.images).index(i)].xys[k])
+                for j, p in enumerate(points)
+                for i, k in zip(p.image_ids.tolist(), p.point2D_idxs.tolist(), strict=True)]
+    assert tracks.point_index.tolist() == [e[0] for e in expected]
+    assert tracks.image_index.tolist() == [e[1] for e in expected]
+    assert tracks.image_ids.tolist() == [e[2] for e in expected]
+    assert tracks.point2D_idxs.tolist() == [e[3] for e in expected]
+    assert np.array_equal(tracks.xys, np.array([e[4] for e in expected]))
+
+
+@pytest.mark.parametrize("image_id, idx, message", [
+    (11, 10, "the track of point 37 names keypoint 10 of image 11, which has 10 keypoints"),
+    (11, -1, "the track of point 37 names keypoint -1 of image 11, which has 10 keypoints"),
+    (6, 0, "the track of point 37 names image 6, which images.txt does not hold"),
+])
+def test_model_tracks_refuse_a_track_the_model_lacks(image_id, idx, message):
+    model = small_model()
+    model.points[37].image_ids[0], model.points[37].point2D_idxs[0] = image_id, idx
+    with pytest.raises(ColmapFormatError, match=message):
+        model_tracks(model)
+    with pytest.raises(ColmapFormatError, match=message):
+        colmap_to_bal(model)
 
 
 def test_write_back_keeps_what_the_solve_did_not_change():
