@@ -4,7 +4,9 @@
 
 Solves `solver.synthetic.make_synthetic(cameras, points)` with cameras 0 and 1 fixed,
 then computes the covariance (`solver.bundle.with_covariance`) and prints its wall time,
-the process's peak RSS before and after it, and the method used.
+the process's peak RSS before and after it, and the method used. `--covariance-kernels
+numpy` computes the covariance on the numpy reference (S^-1 by CHOLMOD solves for its
+block columns instead of the compiled selected inversion), for the side-by-side.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ def main() -> None:
     parser.add_argument("--points", type=int, default=200000)
     parser.add_argument("--observations-per-point", type=int, default=5)
     parser.add_argument("--max-iterations", type=int, default=10)
+    parser.add_argument("--covariance-kernels", choices=("auto", "numpy"), default="auto")
     args = parser.parse_args()
     problem = make_synthetic(args.cameras, args.points,
                              observations_per_point=args.observations_per_point,
@@ -40,11 +43,13 @@ def main() -> None:
     solve_s = time.perf_counter() - t0
     before = peak_rss_mib()
     t1 = time.perf_counter()
-    summary = with_covariance(summary, problem, options.model_copy(update={"covariance": True}))
+    summary = with_covariance(summary, problem, options.model_copy(
+        update={"covariance": True, "cpu_kernels": args.covariance_kernels}))
     covariance_s = time.perf_counter() - t1
     print(json.dumps({
         "cameras": problem.num_cameras, "points": problem.num_points,
         "observations": problem.num_observations, "solve_status": summary.status,
+        "covariance_kernels": args.covariance_kernels,
         "solve_s": round(solve_s, 2), "covariance_s": round(covariance_s, 2),
         "peak_rss_before_mib": round(before), "peak_rss_after_mib": round(peak_rss_mib()),
         **summary.covariance_info}))

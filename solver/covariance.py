@@ -17,8 +17,10 @@ system: with H = [[U, W], [W^T, V]] and S = U - W V^-1 W^T,
 - point blocks are V_p^-1 + V_p^-1 W_p^T S^-1 W_p V_p^-1, which needs S^-1 on the blocks
   of camera pairs that share a point (the pattern of S itself);
 - S^-1 comes from a dense eigendecomposition of S up to `MAX_DENSE_CAMERAS` cameras, and
-  above from a CHOLMOD factorization of S and solves for batches of its block columns, of
-  which only the blocks on S's pattern are kept.
+  above from a CHOLMOD factorization of S: by selected inversion of the factor
+  (`backends.numba_inverse`, S^-1 on the factor's pattern, which holds S's) where the
+  compiled kernels run, else by solves for batches of its block columns, of which only the
+  blocks on S's pattern are kept (the reference).
 
 A free gauge (a BAL problem has 7 degrees of freedom: rotation, translation and scale of
 the whole scene) makes J^T J singular. It is detected as a reciprocal condition number
@@ -143,7 +145,8 @@ def compute_covariance(evaluator: Any, x: np.ndarray, fixed: FixedParameters | N
         cameras, points, rank, rcond = _pseudo_inverse(jacobian, free, n, m)
         method = "pseudo-inverse"
     else:
-        cameras, points, rcond, method = _schur_inverse(jacobian, free, n, m, threads, check)
+        cameras, points, rcond, method = _schur_inverse(
+            jacobian, free, n, m, threads, check, bool(getattr(evaluator, "compiled", False)))
         rank = int(free.sum())
     if chi2 is None:
         chi2 = float(evaluator.statistics(x)["chi2"])
@@ -173,7 +176,8 @@ def _refuse(what: str, rcond: float) -> SolverError:
 
 
 def _schur_inverse(jacobian: BAJacobian, free: np.ndarray, n: int, m: int, threads: int,
-                   check: Callable[[], None]) -> tuple[np.ndarray, np.ndarray, float, str]:
+                   check: Callable[[], None], compiled: bool = False
+                   ) -> tuple[np.ndarray, np.ndarray, float, str]:
     """Camera and point blocks of H^-1 through the Schur complement (see the module)."""
     col_sq = jacobian.column_norms_sq().astype(np.float64)
     unseen = np.flatnonzero(free & (col_sq == 0))
@@ -201,7 +205,8 @@ def _schur_inverse(jacobian: BAJacobian, free: np.ndarray, n: int, m: int, threa
             inverse, s_rcond = _dense_inverse_blocks(structure, blocks, free_c)
             method = "schur-dense"
         else:
-            inverse, s_rcond = _cholmod_inverse_blocks(structure, blocks, free_c, check)
+            inverse, s_rcond = _cholmod_inverse_blocks(structure, blocks, free_c, check,
+                                                        compiled)
             method = "schur-cholmod"
     if s_rcond < MIN_RECIPROCAL_CONDITION_NUMBER:
         raise _refuse("the reduced camera system S", s_rcond)
@@ -258,9 +263,12 @@ def _dense_inverse_blocks(structure: SchurStructure, blocks: np.ndarray, free_c:
 
 
 def _cholmod_inverse_blocks(structure: SchurStructure, blocks: np.ndarray, free_c: np.ndarray,
-                            check: Callable[[], None]) -> tuple[np.ndarray, float]:
-    """S^-1 on S's stored blocks from a CHOLMOD factor of S and solves for batches of
-    block columns, and the pivot ratio min/max of the factor's D (LDL^T) over free rows."""
+                            check: Callable[[], None], compiled: bool = False
+                            ) -> tuple[np.ndarray, float]:
+    """S^-1 on S's stored blocks from a CHOLMOD factor of S, and the pivot ratio min/max
+    of the factor's D (LDL^T) over free rows. `compiled`: by selected inversion of the
+    factor; else (and where that declines) by solves for batches of block columns, the
+    reference."""
     from sksparse.cholmod import CholmodError, CholmodNotPositiveDefiniteError, cholesky
 
     from .linear.cholmod import block_pattern
@@ -283,6 +291,10 @@ def _cholmod_inverse_blocks(structure: SchurStructure, blocks: np.ndarray, free_
             return blocks, rcond
     else:
         rcond = 1.0
+    if compiled:
+        selected = _selected_inverse_blocks(structure, factor)
+        if selected is not None:
+            return selected, rcond
     inverse = np.zeros((structure.num_blocks, CAMERA_SIZE, CAMERA_SIZE))
     batch = max(1, min(n, SOLVE_BATCH_ENTRIES // (CAMERA_SIZE * n9)))
     by_column = np.argsort(structure.block_cols, kind="stable")
@@ -299,6 +311,34 @@ def _cholmod_inverse_blocks(structure: SchurStructure, blocks: np.ndarray, free_
         cols = CAMERA_SIZE * (structure.block_cols[chosen][:, None, None] - j0) + r9
         inverse[chosen] = solved[rows, cols]
     return inverse.reshape(-1, BLOCK), rcond
+
+
+def _selected_inverse_blocks(structure: SchurStructure, factor: Any) -> np.ndarray | None:
+    """S^-1 on S's stored blocks (num_blocks x 81) by selected inversion of S's CHOLMOD
+    factor (`backends.numba_inverse`): S^-1 on the pattern of the factor, which holds S's
+    own pattern; None where that pattern is not closed (the solves then run)."""
+    from .backends.numba_camera import kernel_array
+    from .backends.numba_inverse import selected_inverse
+
+    ld = factor.LD().tocsc()
+    ld.sort_indices()
+    indptr, indices = kernel_array(ld.indptr, np.int64), kernel_array(ld.indices, np.int64)
+    z = np.empty(ld.nnz)
+    if selected_inverse(indptr, indices, kernel_array(ld.data, np.float64), z,
+                        np.empty(ld.nnz)) >= 0:
+        return None
+    n9 = len(indptr) - 1
+    position = np.empty(n9, dtype=np.int64)
+    position[factor.P()] = np.arange(n9)
+    r9 = np.arange(CAMERA_SIZE)
+    rows = position[CAMERA_SIZE * structure.block_rows[:, None, None] + r9[:, None]]
+    cols = position[CAMERA_SIZE * structure.block_cols[:, None, None] + r9]
+    query = (np.minimum(rows, cols) * n9 + np.maximum(rows, cols)).ravel()
+    keys = np.repeat(np.arange(n9, dtype=np.int64) * n9, np.diff(indptr)) + indices
+    at = np.minimum(np.searchsorted(keys, query), max(len(keys) - 1, 0))
+    if len(query) and not np.array_equal(keys[at], query):
+        return None
+    return z[at].reshape(-1, BLOCK)
 
 
 def _point_blocks(structure: SchurStructure, step: SchurStep, inverse: np.ndarray,

@@ -160,14 +160,16 @@ def test_cli_aliases_and_bad_index(tmp_path: Path, capsys: pytest.CaptureFixture
 # -- covariance -------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("dense_cameras", [200, 0], ids=["dense-S", "cholmod-S"])
+@pytest.mark.parametrize("dense_cameras, kernels", [(200, "auto"), (0, "auto"), (0, "numpy")],
+                         ids=["dense-S", "cholmod-S-selected-inverse", "cholmod-S-solves"])
 def test_covariance_matches_finite_differences(subset: BALProblem, dense_cameras: int,
+                                               kernels: str,
                                                monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(covariance_module, "MAX_DENSE_CAMERAS", dense_cameras)
     # Small batches of block columns: several CHOLMOD solves, each keeping its blocks.
     monkeypatch.setattr(covariance_module, "SOLVE_BATCH_ENTRIES", 54 * 9 * 2)
     summary = solver.solve(subset, solver.SolverOptions(
-        fixed_cameras="0,1", covariance=True, max_iterations=30))
+        fixed_cameras="0,1", covariance=True, max_iterations=30, cpu_kernels=kernels))
     cov = summary.covariance
     assert cov.method == ("schur-dense" if dense_cameras else "schur-cholmod")
     free = np.ones(subset.cameras.size + subset.points.size, dtype=bool)
@@ -259,14 +261,19 @@ def test_pseudo_inverse_size_limit(monkeypatch: pytest.MonkeyPatch) -> None:
             covariance=True, covariance_gauge="pseudo-inverse", max_iterations=2))
 
 
-@pytest.mark.parametrize("dense_cameras", [200, 0], ids=["dense-S", "cholmod-S"])
+@pytest.mark.parametrize("dense_cameras, kernels, min_parts", [
+    (200, "auto", 3), (0, "auto", 3), (0, "numpy", 6)],
+    ids=["dense-S", "cholmod-S-selected-inverse", "cholmod-S-solves"])
 def test_the_covariance_stops_when_asked_between_its_parts(
-        subset: BALProblem, dense_cameras: int, monkeypatch: pytest.MonkeyPatch) -> None:
-    """`keep_going` is asked between the parts (every CHOLMOD batch among them); the first
-    False raises CovarianceStopped naming the cancel, and the summary is left as it was."""
+        subset: BALProblem, dense_cameras: int, kernels: str, min_parts: int,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """`keep_going` is asked between the parts (every CHOLMOD solve batch among them where
+    solves form S^-1); the first False raises CovarianceStopped naming the cancel, and the
+    summary is left as it was."""
     monkeypatch.setattr(covariance_module, "MAX_DENSE_CAMERAS", dense_cameras)
     monkeypatch.setattr(covariance_module, "SOLVE_BATCH_ENTRIES", 54 * 9 * 2)
-    options = solver.SolverOptions(fixed_cameras="0,1", max_iterations=10)
+    options = solver.SolverOptions(fixed_cameras="0,1", max_iterations=10,
+                                   cpu_kernels=kernels)
     summary = solver.solve(subset, options)
     asked = []
 
@@ -276,7 +283,7 @@ def test_the_covariance_stops_when_asked_between_its_parts(
 
     with_covariance(summary, subset, options, keep_going=count(10 ** 6))
     parts = len(asked)
-    assert parts >= (6 if dense_cameras == 0 else 3)
+    assert parts >= min_parts
     for limit in (0, parts - 1):
         with pytest.raises(CovarianceStopped,
                            match=r"^the covariance computation was cancelled$") as stopped:

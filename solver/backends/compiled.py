@@ -39,7 +39,8 @@ from ..errors import SolverError
 # in the numpy reference, and no exception-raising code is compiled into the loops).
 JIT_OPTIONS = {"cache": True, "nogil": True, "fastmath": False, "error_model": "numpy"}
 # The modules holding kernels, the ahead-of-time module and its manifest.
-KERNEL_MODULES = ("numba_camera", "numba_jacobian", "numba_model", "numba_schur", "numba_text")
+KERNEL_MODULES = ("numba_camera", "numba_inverse", "numba_jacobian", "numba_model",
+                  "numba_schur", "numba_text")
 AOT_MODULE = "_aot_kernels"
 PACKAGE_DIR = Path(__file__).resolve().parent
 MANIFEST = PACKAGE_DIR / f"{AOT_MODULE}.json"

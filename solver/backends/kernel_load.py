@@ -71,10 +71,12 @@ def _warm_evaluator(dtypes: tuple[type, ...]) -> None:
 
 def warm_all() -> None:
     """Run every kernel in every dtype and step solver under the JIT (the ahead-of-time
-    build's list of signatures), and the BAL reader's decimal conversion."""
-    from . import numba_model, numba_schur, numba_text
+    build's list of signatures), the BAL reader's decimal conversion and the covariance's
+    selected inversion."""
+    from . import numba_inverse, numba_model, numba_schur, numba_text
 
     numba_schur.warm_up(ALL_DTYPES)
+    numba_inverse.warm_up()
     numba_model.warm_up()
     numba_text.warm_up()
     _warm_evaluator(ALL_DTYPES)
