@@ -59,8 +59,9 @@ MAX_DENSE_CAMERAS = 50
 MAX_PSEUDO_INVERSE_PARAMETERS = 5000
 # Float64 entries of one batch of S^-1 block columns (9n x 9 per camera): 128 MiB.
 SOLVE_BATCH_ENTRIES = 1 << 24
-# Observation pairs of one point-covariance chunk.
+# Observation pairs of one point-covariance chunk (numpy; compiled, between two checks).
 PAIR_CHUNK = 1 << 15
+COMPILED_PAIR_CHUNK = 1 << 19
 
 GAUGE_ADVICE = (
     "the gauge is free. Fix cameras, e.g. fixed_cameras=0,1 (a BAL problem's gauge has 7 "
@@ -211,7 +212,7 @@ def _schur_inverse(jacobian: BAJacobian, free: np.ndarray, n: int, m: int, threa
     if s_rcond < MIN_RECIPROCAL_CONDITION_NUMBER:
         raise _refuse("the reduced camera system S", s_rcond)
     cameras = inverse[structure.diagonal_block].reshape(n, CAMERA_SIZE, CAMERA_SIZE)
-    points = _point_blocks(structure, step, inverse, check)
+    points = _point_blocks(structure, step, inverse, check, compiled, threads)
     sc = scale[:CAMERA_SIZE * n].reshape(n, CAMERA_SIZE) * free_c.reshape(n, CAMERA_SIZE)
     sp_ = scale[CAMERA_SIZE * n:].reshape(m, POINT_SIZE) * free[CAMERA_SIZE * n:].reshape(
         m, POINT_SIZE)
@@ -342,27 +343,77 @@ def _selected_inverse_blocks(structure: SchurStructure, factor: Any) -> np.ndarr
 
 
 def _point_blocks(structure: SchurStructure, step: SchurStep, inverse: np.ndarray,
-                  check: Callable[[], None]) -> np.ndarray:
+                  check: Callable[[], None], compiled: bool = False,
+                  threads: int = 1) -> np.ndarray:
     """V_p^-1 + V_p^-1 W_p^T S^-1 W_p V_p^-1 for every point, scaled space.
 
     With Zt_k = L_p^-1 W_k^T (`SchurStep.zt`, point-major) this is
     L_p^-T (I + sum over observation pairs (a, b) of p of Zt_a X[c_a, c_b] Zt_b^T) L_p^-1,
-    X = S^-1 read from its stored lower blocks (transposed for c_a < c_b).
+    X = S^-1 read from its stored lower blocks (transposed for c_a < c_b). `compiled`: the
+    sums by `backends.numba_inverse.point_inner_blocks` on `threads` threads, else numpy
+    (the reference).
     """
-    m, n = structure.num_points, structure.num_cameras
     keys, key_block = _lower_block_keys(structure)
     stored = inverse.reshape(-1, CAMERA_SIZE, CAMERA_SIZE)
     counts = np.diff(structure.point_indptr).astype(np.int64)
-    pairs_per_point = counts * counts
-    ends = np.cumsum(pairs_per_point)
-    inner = np.zeros((m, POINT_SIZE, POINT_SIZE))
-    camera, zt = structure.sorted_camera, step.zt
-    p0 = 0
+    ends = np.cumsum(counts * counts)
+    inner = None
+    if compiled:
+        inner = _point_inner_compiled(structure, step.zt, keys, key_block, stored, ends,
+                                      check, threads)
+    if inner is None:
+        inner = _point_inner_numpy(structure, step.zt, keys, key_block, stored, ends, check)
+    inner += np.eye(POINT_SIZE)
+    linv = step.point_inverse.astype(np.float64)
+    return np.einsum("pki,pkl,plj->pij", linv, inner, linv)
+
+
+def _chunks(ends: np.ndarray, pairs: int) -> list[tuple[int, int]]:
+    """Ranges of points of about `pairs` observation pairs each (`ends`: cumulative pairs)."""
+    out, p0, m = [], 0, len(ends)
     while p0 < m:
-        check()
         done = ends[p0 - 1] if p0 else 0
-        p1 = max(p0 + 1, int(np.searchsorted(ends, done + PAIR_CHUNK, side="right")))
-        p1 = min(p1, m)
+        p1 = min(m, max(p0 + 1, int(np.searchsorted(ends, done + pairs, side="right"))))
+        out.append((p0, p1))
+        p0 = p1
+    return out
+
+
+def _point_inner_compiled(structure: SchurStructure, zt: np.ndarray, keys: np.ndarray,
+                          key_block: np.ndarray, stored: np.ndarray, ends: np.ndarray,
+                          check: Callable[[], None], threads: int) -> np.ndarray | None:
+    """The pair sums of `_point_blocks` by the compiled kernel; None where it declines."""
+    from .backends.numba_camera import kernel_array
+    from .backends.numba_inverse import point_inner_blocks
+    from .parallel import balanced_ranges, run_parts
+
+    m = structure.num_points
+    inner = np.zeros((m, POINT_SIZE, POINT_SIZE))
+    args = (kernel_array(zt, np.float64), kernel_array(structure.sorted_camera, np.int64),
+            kernel_array(structure.point_indptr, np.int64), kernel_array(keys, np.int64),
+            kernel_array(key_block, np.int64), kernel_array(stored, np.float64),
+            int(structure.num_cameras))
+    weights = np.r_[0, ends]
+    for p0, p1 in _chunks(ends, COMPILED_PAIR_CHUNK):
+        check()
+        parts = [(p0 + a, p0 + b) for a, b in balanced_ranges(weights[p0:p1 + 1], threads)]
+        declined = run_parts(lambda _, r: point_inner_blocks(*args, inner[r[0]:r[1]], *r),
+                             parts, threads)
+        if max(declined) >= 0:
+            return None
+    return inner
+
+
+def _point_inner_numpy(structure: SchurStructure, zt: np.ndarray, keys: np.ndarray,
+                       key_block: np.ndarray, stored: np.ndarray, ends: np.ndarray,
+                       check: Callable[[], None]) -> np.ndarray:
+    """The pair sums of `_point_blocks` in numpy, PAIR_CHUNK pairs at a time."""
+    m, n = structure.num_points, structure.num_cameras
+    counts = np.diff(structure.point_indptr).astype(np.int64)
+    inner = np.zeros((m, POINT_SIZE, POINT_SIZE))
+    camera = structure.sorted_camera
+    for p0, p1 in _chunks(ends, PAIR_CHUNK):
+        check()
         c = counts[p0:p1]
         total = int((c * c).sum())
         if total:
@@ -381,10 +432,7 @@ def _point_blocks(structure: SchurStructure, step: SchurStep, inverse: np.ndarra
             summed = sp.csr_matrix((np.ones(total), (point, np.arange(total))),
                                    shape=(p1 - p0, total)) @ terms.reshape(total, -1)
             inner[p0:p1] = summed.reshape(-1, POINT_SIZE, POINT_SIZE)
-        p0 = p1
-    inner += np.eye(POINT_SIZE)
-    linv = step.point_inverse.astype(np.float64)
-    return np.einsum("pki,pkl,plj->pij", linv, inner, linv)
+    return inner
 
 
 def _pseudo_inverse(jacobian: BAJacobian, free: np.ndarray, n: int, m: int

@@ -11,6 +11,7 @@ from sksparse.cholmod import cholesky
 import solver
 import solver.covariance as covariance_module
 from solver.backends.numba_inverse import selected_inverse
+from solver.bal import BALProblem
 from solver.bundle import with_covariance
 from solver.synthetic import make_synthetic
 
@@ -78,3 +79,30 @@ def test_covariance_by_selected_inversion_equals_the_solves(
         a, b = getattr(fast, name), getattr(reference, name)
         assert np.abs(a - b).max() <= 1e-9 * np.abs(b).max()
     assert not fast.cameras[:2].any()
+
+
+def test_compiled_point_sums_equal_numpys(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The point blocks' pair sums: the compiled kernel against the numpy reference on the
+    same inputs (a 60-camera covariance), 1e-12; a point seen twice by one camera among
+    them."""
+    problem = make_synthetic(60, 3000, observations_per_point=4, seed=5).problem
+    twice = BALProblem(problem.cameras, problem.points,
+                       np.r_[problem.camera_index, problem.camera_index[0]],
+                       np.r_[problem.point_index, problem.point_index[0]],
+                       np.r_[problem.observations, problem.observations[:1] + 0.5])
+    seen = []
+    original = covariance_module._point_inner_compiled
+
+    def both(structure, zt, keys, key_block, stored, ends, check, threads):
+        fast = original(structure, zt, keys, key_block, stored, ends, check, threads)
+        seen.append((fast.copy(), covariance_module._point_inner_numpy(
+            structure, zt, keys, key_block, stored, ends, check)))
+        return fast
+
+    monkeypatch.setattr(covariance_module, "_point_inner_compiled", both)
+    options = solver.SolverOptions(fixed_cameras="0,1", max_iterations=3, num_threads=2,
+                                   cpu_kernels="compiled")
+    with_covariance(solver.solve(twice, options), twice, options)
+    (fast, reference), = seen
+    assert fast is not None and fast.shape == (3000, 3, 3)
+    assert np.abs(fast - reference).max() <= 1e-12 * np.abs(reference).max()

@@ -1,5 +1,6 @@
-"""Compiled selected inversion: the entries of A^-1 on the pattern of A's sparse Cholesky
-factor, from the factor alone (Takahashi, Fagan & Chen, 1973; Erisman & Tinney, 1975).
+"""The covariance's compiled parts: selected inversion, the entries of A^-1 on the pattern
+of A's sparse Cholesky factor from the factor alone (Takahashi, Fagan & Chen, 1973;
+Erisman & Tinney, 1975), and the point blocks of H^-1 from S^-1's blocks.
 
 With P A P^T = L D L^T (L unit lower triangular, CSC, each column's row indices sorted and
 its diagonal first) and Z = (P A P^T)^-1, for each column j from the last to the first
@@ -14,6 +15,10 @@ pattern: about sum over j of |pattern(j)| x |pattern of the columns it names| op
 where forming the columns of A^-1 by solves costs a factor solve per column.
 `solver.covariance` uses it for the blocks of S^-1 that the covariance reads; the
 solve-based computation there is the reference the tests compare it with.
+
+`point_inner_blocks` sums, for each point, Zt_a X Zt_b^T over the pairs of its
+observations (X the block of S^-1 of their cameras), as `solver.covariance._point_blocks`
+does with numpy (the reference): each unordered pair once, its transpose added for a != b.
 """
 
 from __future__ import annotations
@@ -57,9 +62,60 @@ def selected_inverse(indptr, indices, ld, z, acc):
     return -1
 
 
+@kernel
+def point_inner_blocks(zt, camera, point_ptr, keys, key_block, stored, num_cameras, inner,
+                       first, last):
+    """inner[p - first] = sum over observation pairs (a, b) of point p of
+    Zt_a X[c_a, c_b] Zt_b^T (3x3), for p in first..last-1: zt nobs x 3 x 9 point-major,
+    camera[k] the camera of observation k, X[i, j] (i >= j) = stored[key_block[t]] where
+    keys[t] = i * num_cameras + j (sorted), X[j, i] = X[i, j]^T. Returns -1, or the first
+    point one of whose camera pairs `keys` lacks."""
+    t = np.empty((3, 9))
+    for p in range(first, last):
+        out = inner[p - first]
+        for r in range(3):
+            for c in range(3):
+                out[r, c] = 0.0
+        for a in range(point_ptr[p], point_ptr[p + 1]):
+            za = zt[a]
+            for b in range(a, point_ptr[p + 1]):
+                ca, cb = camera[a], camera[b]
+                hi, lo = (ca, cb) if ca >= cb else (cb, ca)
+                key = hi * num_cameras + lo
+                at = np.searchsorted(keys, key)
+                if at == len(keys) or keys[at] != key:
+                    return p
+                x = stored[key_block[at]]
+                # t = Zt_a X[c_a, c_b] (3 x 9); X[c_a, c_b] = x, or x^T where c_a < c_b.
+                for r in range(3):
+                    for c in range(9):
+                        acc = 0.0
+                        if ca >= cb:
+                            for k in range(9):
+                                acc += za[r, k] * x[k, c]
+                        else:
+                            for k in range(9):
+                                acc += za[r, k] * x[c, k]
+                        t[r, c] = acc
+                zb = zt[b]
+                for r in range(3):
+                    for c in range(3):
+                        acc = 0.0
+                        for k in range(9):
+                            acc += t[r, k] * zb[c, k]
+                        out[r, c] += acc
+                        if b != a:
+                            out[c, r] += acc
+    return -1
+
+
 def warm_up() -> None:
-    """The kernel once, in the types the covariance calls it with."""
+    """The kernels once, in the types the covariance calls them with."""
     indptr = np.array([0, 2, 3], dtype=np.int64)
     indices = np.array([0, 1, 1], dtype=np.int64)
     ld = np.array([4.0, 0.5, 2.0])
     selected_inverse(indptr, indices, ld, np.empty(3), np.empty(3))
+    point_inner_blocks(np.zeros((2, 3, 9)), np.array([0, 1], dtype=np.int64),
+                       np.array([0, 2], dtype=np.int64), np.array([0, 2, 3], dtype=np.int64),
+                       np.array([0, 1, 2], dtype=np.int64), np.zeros((3, 9, 9)), 2,
+                       np.empty((1, 3, 3)), 0, 1)
