@@ -788,11 +788,8 @@ class BALReader:
                            f"than {MAX_TOKEN_BYTES} characters")
 
     def _numbers(self, block: _Block) -> np.ndarray:
-        parse = _compiled_parser()
-        values = parse(block.text, block.end, block.starts) if parse is not None else None
+        values = decimal_numbers(block.text, block.starts, block.end)
         if values is None:
-            values = _fromstring(block.text[int(block.starts[0]) : block.end])
-        if values is None or len(values) != len(block.starts):
             t = self._first_unparsable(block)
             self._fail(block, t, f"{self._describe(self._count + t)} is not a number")
         finite = np.isfinite(values)
@@ -910,6 +907,19 @@ class BALReader:
 
     def _fail(self, block: _Block, t: int, reason: str) -> NoReturn:
         raise BALFormatError(block.token_line(t), f"{reason}: {_show(block.token(t))}")
+
+
+def decimal_numbers(text: bytes, starts: np.ndarray, end: int | None = None
+                    ) -> np.ndarray | None:
+    """The float64 values of the whitespace-separated tokens of text[:end], which start at
+    `starts` (every token there), by the compiled conversion where its build is current,
+    else numpy's; None where one of them is not a number. Correctly rounded either way."""
+    end = len(text) if end is None else end
+    parse = _compiled_parser()
+    values = parse(text, end, starts) if parse is not None else None
+    if values is None:
+        values = _fromstring(text[int(starts[0]) : end]) if len(starts) else np.empty(0)
+    return values if values is not None and len(values) == len(starts) else None
 
 
 def _fromstring(text: bytes) -> np.ndarray | None:

@@ -31,6 +31,7 @@ from typing import Literal
 
 import numpy as np
 
+from .bal import decimal_numbers
 from .errors import SolverError
 
 __all__ = [
@@ -317,6 +318,20 @@ def _cameras_text(data: bytes) -> dict[int, ColmapCamera]:
     return cameras
 
 
+def _keypoints(line: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """(xys, point3D_ids) of a keypoint line from one conversion of its numbers, or None
+    where the line-by-line checks must say what is wrong with it (or it has none)."""
+    tokens = _decimal_tokens(line)
+    if tokens is None or not len(tokens[0]) or len(tokens[0]) % 3:
+        return None
+    values, _, not_integer = tokens
+    table = values.reshape(-1, 3)
+    ids = table[:, 2]
+    if not_integer[2::3].any() or np.any((ids < -1) | (ids >= 2.0**53)):
+        return None
+    return table[:, :2].copy(), ids.astype(np.int64)
+
+
 def _images_text(data: bytes) -> dict[int, ColmapImage]:
     file = "images.txt"
     lines = _text_lines(data, file)
@@ -338,8 +353,15 @@ def _images_text(data: bytes) -> dict[int, ColmapImage]:
         camera_id = _integer(fields[8], "CAMERA_ID", file, number, *_INT32)
         name = " ".join(fields[9:])
         # The keypoint line follows the image line directly, and may be empty.
-        keypoints = lines[i].split() if i < len(lines) else []
+        keypoint_line = lines[i] if i < len(lines) else ""
         i += 1
+        fast = _keypoints(keypoint_line)
+        if fast is not None:
+            _unique(images, image_id, "IMAGE_ID", file, number)
+            images[image_id] = ColmapImage(image_id, pose[:4], pose[4:], camera_id, name,
+                                           *fast, number)
+            continue
+        keypoints = keypoint_line.split()
         if len(keypoints) % 3:
             raise ColmapFormatError(
                 file, number + 1, "the keypoint line of an image must be 'X Y POINT3D_ID' "
@@ -357,9 +379,94 @@ def _images_text(data: bytes) -> dict[int, ColmapImage]:
 
 
 def _points_text(data: bytes) -> dict[int, ColmapPoint]:
+    """points3D.txt's points: converted all at once where every field is well formed
+    (`_points_columns`), else read line by line, whose error names the first bad line."""
+    lines = _text_lines(data, "points3D.txt")
+    points = _points_columns(lines)
+    return _points_text_lines(lines) if points is None else points
+
+
+_POINT_FIELDS = 8  # POINT3D_ID X Y Z R G B ERROR, then the track's pairs
+_DIGITS = np.zeros(256, dtype=bool)
+_DIGITS[list(b"0123456789+-")] = True
+_NUMBER_BYTES = _DIGITS.copy()
+_NUMBER_BYTES[list(b".eEnaifNAIFty \t\n")] = True
+
+
+def _decimal_tokens(text: str) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Every whitespace-separated token of `text` (lines of numbers, no comments) as
+    float64 (`bal.decimal_numbers`), with the line of each token and whether it is more
+    than an optional sign and digits (not an integer); None where a byte is outside decimal
+    numbers or a token is not a number."""
+    try:
+        raw = text.encode("ascii")
+    except UnicodeEncodeError:
+        return None
+    byte = np.frombuffer(raw, dtype=np.uint8)
+    if not _NUMBER_BYTES[byte].all():
+        return None
+    space = byte <= 32  # space, tab or newline: the only such bytes _NUMBER_BYTES lets by
+    starts = np.flatnonzero(~space[1:] & space[:-1]) + 1
+    if len(byte) and not space[0]:
+        starts = np.r_[0, starts]
+    values = decimal_numbers(raw, starts)
+    if values is None:
+        return None
+    token_line = np.searchsorted(np.flatnonzero(byte == 10), starts)
+    not_integer = np.zeros(len(values), dtype=bool)
+    not_integer[np.searchsorted(starts, np.flatnonzero(~_DIGITS[byte] & ~space),
+                                side="right") - 1] = True
+    return values, token_line, not_integer
+
+
+def _points_columns(lines: list[str]) -> dict[int, ColmapPoint] | None:
+    """The points of points3D.txt's `lines` from one numpy conversion of all their numbers
+    (100 000 points: ~0.4 s, line by line ~2.3 s), or None where any line breaks a rule
+    `_points_text_lines` checks, which then reads the file and says which: a field count,
+    a byte outside decimal numbers, an integer field with more than digits and a sign, a
+    value out of its range, an id given twice or past 2^53."""
+    numbers = [n for n, line in enumerate(lines, start=1)
+               if (text := line.lstrip()) and not text.startswith("#")]
+    numbers_of = _decimal_tokens("\n".join(lines[n - 1] for n in numbers))
+    if numbers_of is None:
+        return None
+    values, token_line, not_integer = numbers_of
+    counts = np.bincount(token_line, minlength=len(numbers))
+    if len(counts) != len(numbers) or np.any(counts < _POINT_FIELDS) or np.any(counts % 2):
+        return None
+    field = np.arange(len(values)) - (np.cumsum(counts) - counts)[token_line]
+    integer = (field == 0) | ((field >= 4) & (field <= 6)) | (field >= _POINT_FIELDS)
+    if (integer & not_integer).any():
+        return None
+    table = values[field < _POINT_FIELDS].reshape(-1, _POINT_FIELDS)
+    track = values[field >= _POINT_FIELDS].reshape(-1, 2)
+    ids, rgb = table[:, 0], table[:, 4:7]
+    low, high = _INT32
+    if (np.any((ids < 0) | (ids >= 2.0**53)) or np.any((rgb < 0) | (rgb > 255))
+            or np.any((track < low) | (track > high))):
+        return None
+    id_list = ids.astype(np.int64).tolist()
+    if len(set(id_list)) != len(id_list):
+        return None
+    xyz, colours, error = table[:, 1:4].copy(), rgb.astype(np.uint8), table[:, 7].tolist()
+    image_ids = track[:, 0].astype(np.int64)
+    point2d = track[:, 1].astype(np.int64)
+    ends = np.cumsum((counts - _POINT_FIELDS) // 2).tolist()
+    points: dict[int, ColmapPoint] = {}
+    first = 0
+    for k, (number, end) in enumerate(zip(numbers, ends, strict=True)):
+        points[id_list[k]] = ColmapPoint(id_list[k], xyz[k], colours[k], error[k],
+                                         image_ids[first:end], point2d[first:end], number)
+        first = end
+    return points
+
+
+def _points_text_lines(lines: list[str]) -> dict[int, ColmapPoint]:
+    """points3D.txt read one line at a time, each field checked (the first bad one is the
+    error)."""
     file = "points3D.txt"
     points: dict[int, ColmapPoint] = {}
-    for number, text in enumerate(_text_lines(data, file), start=1):
+    for number, text in enumerate(lines, start=1):
         if not _content(text):
             continue
         fields = text.split()

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 import solver
+from solver import colmap_format
 from solver.camera import project
 from solver.colmap import (
     read_model_zip,
@@ -268,6 +269,90 @@ def test_text_errors_name_the_file_and_line(tmp_path, file, edit, message):
     with pytest.raises(ColmapFormatError, match=message) as err:
         read_model(tmp_path)
     assert str(tmp_path / file) in str(err.value)
+
+
+POINTS_TEXT = """# 3D point list
+#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[]
+
+7 1.5 -2.25e-3 +3 255 0 +12 0.5 11 0 5 3
+# a comment between points
+\t8\t.5 1e2 -0 1 2 3 1.25 42 7
+2305843009213693952 1 2 3 4 5 6 0.1 11 2 42 1
+"""
+
+
+def _same_points(a: dict, b: dict) -> None:
+    assert list(a) == list(b)
+    for k in a:
+        p, q = a[k], b[k]
+        assert (p.point3D_id, p.line, p.error) == (q.point3D_id, q.line, q.error)
+        assert type(p.point3D_id) is int and type(p.error) is float
+        for f in ("xyz", "rgb", "image_ids", "point2D_idxs"):
+            x, y = getattr(p, f), getattr(q, f)
+            assert x.dtype == y.dtype and np.array_equal(x, y), f
+
+
+def test_points_text_all_at_once_equals_line_by_line():
+    """points3D.txt converted in one pass gives exactly the line-by-line reading: comments
+    and blank lines between points, tabs, signs, exponents; a POINT3D_ID past 2^53 (not
+    exact in a double) sends the whole file to the line-by-line reading, which keeps it."""
+    lines = POINTS_TEXT.splitlines()
+    assert colmap_format._points_columns(lines) is None  # the id 2^61
+    small = lines[:-1]
+    fast = colmap_format._points_columns(small)
+    assert fast is not None and [p.line for p in fast.values()] == [4, 6]
+    _same_points(fast, colmap_format._points_text_lines(small))
+    assert fast[8].xyz.tolist() == [0.5, 100.0, 0.0] and fast[7].rgb.tolist() == [255, 0, 12]
+    whole = colmap_format._points_text(POINTS_TEXT.encode())
+    assert list(whole) == [7, 8, 2**61]
+    model = small_model()
+    data = model_bytes(model, "text")["points3D"]
+    _same_points(colmap_format._points_columns(data.decode().splitlines()),
+                 colmap_format._points_text_lines(data.decode().splitlines()))
+
+
+@pytest.mark.parametrize(("line", "message"), [
+    ("7 1 2 3 255 0 12 0.5 11 0.0", r"line 1: a track entry is not an integer: '0\.0'"),
+    ("7.0 1 2 3 255 0 12 0.5 11 0", r"line 1: POINT3D_ID is not an integer: '7\.0'"),
+    ("7 0x1 2 3 255 0 12 0.5 11 0", r"line 1: a coordinate is not a number: '0x1'"),
+    ("7 1 2 3 256 0 12 0.5 11 0", r"line 1: a colour 256 is out of range \[0, 255\]"),
+    ("7 1 2 3 255 0 12 0.5 11", r"line 1: a point line must be .* found 9 field\(s\)"),
+    ("7 1 2 3 255 0 12 nan 11 2147483648", r"line 1: a track entry 2147483648 is out of range"),
+    ("7 1 2 3 255 0 12 0.5 11 0\n7 1 2 3 4 5 6 0.5 5 0", r"line 2: POINT3D_ID 7 appears twice"),
+])
+def test_points_text_errors_are_the_line_by_line_ones(line, message):
+    lines = line.split("\n")
+    assert colmap_format._points_columns(lines) is None
+    with pytest.raises(ColmapFormatError, match=message):
+        colmap_format._points_text(line.encode())
+
+
+def test_keypoint_lines_all_at_once_equal_line_by_line(monkeypatch):
+    data = model_bytes(small_model(), "text")["images"]
+    fast = colmap_format._images_text(data)
+    monkeypatch.setattr(colmap_format, "_keypoints", lambda line: None)
+    slow = colmap_format._images_text(data)
+    assert list(fast) == list(slow) == [11, 5, 42]
+    for k in fast:
+        a, b = fast[k], slow[k]
+        assert (a.name, a.line, a.camera_id) == (b.name, b.line, b.camera_id)
+        for f in ("qvec", "tvec", "xys", "point3D_ids"):
+            assert getattr(a, f).dtype == getattr(b, f).dtype
+            assert np.array_equal(getattr(a, f), getattr(b, f)), f
+
+
+@pytest.mark.parametrize(("keypoints", "message"), [
+    ("1.5 2.5 0.5", r"line 2: POINT3D_ID is not an integer: '0\.5'"),
+    ("1.5 2.5 -2", r"line 2: POINT3D_ID -2 is out of range"),
+    ("1.5 2.5 -1 3", r"line 2: the keypoint line of an image must be 'X Y POINT3D_ID' "
+     r"repeated, found 4 fields"),
+    ("1.5 x -1", r"line 2: a keypoint coordinate is not a number: 'x'"),
+])
+def test_keypoint_line_errors_are_the_line_by_line_ones(keypoints, message):
+    assert colmap_format._keypoints(keypoints) is None
+    data = f"11 1 0 0 0 0 0 0 7 a.jpg\n{keypoints}\n".encode()
+    with pytest.raises(ColmapFormatError, match=message):
+        colmap_format._images_text(data)
 
 
 def test_binary_errors(tmp_path):
