@@ -187,32 +187,41 @@ def _schur_inverse(jacobian: BAJacobian, free: np.ndarray, n: int, m: int, threa
     scale = np.where(free, 1.0 / np.sqrt(np.where(free, col_sq, 1.0)), 1.0)
     jacobian.scale_columns(scale)
     structure = SchurStructure(jacobian.camera_index, jacobian.point_index, n, m,
-                               pairs=True, threads=threads)
+                               pairs=not compiled, threads=threads)
     # Fixed parameters get an identity row and column: decoupled, then zeroed.
-    step = SchurStep(structure, jacobian, np.zeros(jacobian.shape[0]),
-                     (~free).astype(np.float64))
+    diagonal, residual = (~free).astype(np.float64), np.zeros(jacobian.shape[0])
+    if compiled:
+        from .linear.compiled_schur import CompiledSchurLayout, CompiledSchurStep
+
+        layout = CompiledSchurLayout(structure, pattern=True)
+        step = CompiledSchurStep(layout, jacobian, residual, diagonal)
+        pattern = layout.pattern()
+        diagonal_block = np.flatnonzero(pattern.block_rows == pattern.block_cols)
+    else:
+        step = SchurStep(structure, jacobian, residual, diagonal)
+        pattern, diagonal_block = structure, structure.diagonal_block
     v_rcond = _point_conditions(step.point_inverse) if m else np.ones(0)
     worst = int(np.argmin(v_rcond)) if m else 0
     if m and (not step.points_ok or v_rcond[worst] < MIN_RECIPROCAL_CONDITION_NUMBER):
         bad = np.flatnonzero(~np.isfinite(v_rcond) | (v_rcond < MIN_RECIPROCAL_CONDITION_NUMBER))
         raise _refuse(f"point {int(bad[0])}'s block (too few observations to fix it)",
                       float(np.nan_to_num(v_rcond[bad[0]])))
-    blocks = step.schur_blocks()
+    blocks = _compiled_blocks(step, pattern) if compiled else step.schur_blocks()
     check()
     free_c = free[:CAMERA_SIZE * n]
     # BLAS threads as the step solvers' factorizations use them (one for small S).
     with factorization_blas(n)():
         if n <= MAX_DENSE_CAMERAS:
-            inverse, s_rcond = _dense_inverse_blocks(structure, blocks, free_c)
+            inverse, s_rcond = _dense_inverse_blocks(pattern, blocks, free_c)
             method = "schur-dense"
         else:
-            inverse, s_rcond = _cholmod_inverse_blocks(structure, blocks, free_c, check,
+            inverse, s_rcond = _cholmod_inverse_blocks(pattern, blocks, free_c, check,
                                                         compiled)
             method = "schur-cholmod"
     if s_rcond < MIN_RECIPROCAL_CONDITION_NUMBER:
         raise _refuse("the reduced camera system S", s_rcond)
-    cameras = inverse[structure.diagonal_block].reshape(n, CAMERA_SIZE, CAMERA_SIZE)
-    points = _point_blocks(structure, step, inverse, check, compiled, threads)
+    cameras = inverse[diagonal_block].reshape(n, CAMERA_SIZE, CAMERA_SIZE)
+    points = _point_blocks(structure, pattern, step, inverse, check, compiled, threads)
     sc = scale[:CAMERA_SIZE * n].reshape(n, CAMERA_SIZE) * free_c.reshape(n, CAMERA_SIZE)
     sp_ = scale[CAMERA_SIZE * n:].reshape(m, POINT_SIZE) * free[CAMERA_SIZE * n:].reshape(
         m, POINT_SIZE)
@@ -220,6 +229,17 @@ def _schur_inverse(jacobian: BAJacobian, free: np.ndarray, n: int, m: int, threa
     points = points * sp_[:, :, None] * sp_[:, None, :]
     rcond = float(min(s_rcond, v_rcond.min(initial=1.0)))
     return cameras, points, rcond, method
+
+
+def _compiled_blocks(step: Any, pattern: Any) -> np.ndarray:
+    """S's stored blocks (num_blocks x 81, in `pattern`'s order) from the compiled step."""
+    from .linear.cholmod import block_pattern
+
+    matrix, gather = block_pattern(pattern)
+    step.write_values(matrix.data)
+    blocks = np.empty(pattern.num_blocks * BLOCK)
+    blocks[gather] = matrix.data
+    return blocks.reshape(-1, BLOCK)
 
 
 def _point_conditions(point_inverse: np.ndarray) -> np.ndarray:
@@ -342,25 +362,26 @@ def _selected_inverse_blocks(structure: SchurStructure, factor: Any) -> np.ndarr
     return z[at].reshape(-1, BLOCK)
 
 
-def _point_blocks(structure: SchurStructure, step: SchurStep, inverse: np.ndarray,
+def _point_blocks(structure: SchurStructure, pattern: Any, step: Any, inverse: np.ndarray,
                   check: Callable[[], None], compiled: bool = False,
                   threads: int = 1) -> np.ndarray:
     """V_p^-1 + V_p^-1 W_p^T S^-1 W_p V_p^-1 for every point, scaled space.
 
     With Zt_k = L_p^-1 W_k^T (`SchurStep.zt`, point-major) this is
     L_p^-T (I + sum over observation pairs (a, b) of p of Zt_a X[c_a, c_b] Zt_b^T) L_p^-1,
-    X = S^-1 read from its stored lower blocks (transposed for c_a < c_b). `compiled`: the
-    sums by `backends.numba_inverse.point_inner_blocks` on `threads` threads, else numpy
-    (the reference).
+    X = S^-1 read from its stored lower blocks (`pattern`'s, transposed for c_a < c_b).
+    `compiled`: `step` is a `CompiledSchurStep` and the sums are
+    `backends.numba_inverse.point_inner_blocks` on `threads` threads (Zt from its factors),
+    else `step` is a `SchurStep` and the sums numpy's (the reference).
     """
-    keys, key_block = _lower_block_keys(structure)
+    keys, key_block = _lower_block_keys(pattern)
     stored = inverse.reshape(-1, CAMERA_SIZE, CAMERA_SIZE)
     counts = np.diff(structure.point_indptr).astype(np.int64)
     ends = np.cumsum(counts * counts)
     inner = None
     if compiled:
-        inner = _point_inner_compiled(structure, step.zt, keys, key_block, stored, ends,
-                                      check, threads)
+        inner = _point_inner_compiled(structure, step, keys, key_block, stored, ends, check,
+                                      threads)
     if inner is None:
         inner = _point_inner_numpy(structure, step.zt, keys, key_block, stored, ends, check)
     inner += np.eye(POINT_SIZE)
@@ -379,26 +400,32 @@ def _chunks(ends: np.ndarray, pairs: int) -> list[tuple[int, int]]:
     return out
 
 
-def _point_inner_compiled(structure: SchurStructure, zt: np.ndarray, keys: np.ndarray,
+def _point_inner_compiled(structure: SchurStructure, step: Any, keys: np.ndarray,
                           key_block: np.ndarray, stored: np.ndarray, ends: np.ndarray,
                           check: Callable[[], None], threads: int) -> np.ndarray | None:
-    """The pair sums of `_point_blocks` by the compiled kernel; None where it declines."""
+    """The pair sums of `_point_blocks` by the compiled kernel on the factors of the
+    compiled Schur step `step`; None where it declines."""
     from .backends.numba_camera import kernel_array
     from .backends.numba_inverse import point_inner_blocks
     from .parallel import balanced_ranges, run_parts
 
     m = structure.num_points
     inner = np.zeros((m, POINT_SIZE, POINT_SIZE))
-    args = (kernel_array(zt, np.float64), kernel_array(structure.sorted_camera, np.int64),
-            kernel_array(structure.point_indptr, np.int64), kernel_array(keys, np.int64),
-            kernel_array(key_block, np.int64), kernel_array(stored, np.float64),
-            int(structure.num_cameras))
+    za, jc, order = step.factors
+    point_ptr = kernel_array(structure.point_indptr, np.int64)
+    args = (kernel_array(za, np.float64), kernel_array(jc, np.float64),
+            kernel_array(order, np.int64), kernel_array(structure.sorted_camera, np.int64),
+            point_ptr, kernel_array(keys, np.int64), kernel_array(key_block, np.int64),
+            kernel_array(stored, np.float64), int(structure.num_cameras))
+    longest = int(np.diff(point_ptr).max(initial=0))
+    work = [np.empty((max(longest, 1), POINT_SIZE, CAMERA_SIZE)) for _ in range(threads)]
     weights = np.r_[0, ends]
     for p0, p1 in _chunks(ends, COMPILED_PAIR_CHUNK):
         check()
         parts = [(p0 + a, p0 + b) for a, b in balanced_ranges(weights[p0:p1 + 1], threads)]
-        declined = run_parts(lambda _, r: point_inner_blocks(*args, inner[r[0]:r[1]], *r),
-                             parts, threads)
+        declined = run_parts(
+            lambda i, r: point_inner_blocks(*args, work[i], inner[r[0]:r[1]], *r),
+            parts, threads)
         if max(declined) >= 0:
             return None
     return inner

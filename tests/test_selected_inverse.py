@@ -82,9 +82,9 @@ def test_covariance_by_selected_inversion_equals_the_solves(
 
 
 def test_compiled_point_sums_equal_numpys(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The point blocks' pair sums: the compiled kernel against the numpy reference on the
-    same inputs (a 60-camera covariance), 1e-12; a point seen twice by one camera among
-    them."""
+    """The point blocks' pair sums: the compiled kernel (Zt from the compiled step's
+    factors) against the numpy reference on that step's Zt (a 60-camera covariance),
+    1e-12; a point seen twice by one camera among them."""
     problem = make_synthetic(60, 3000, observations_per_point=4, seed=5).problem
     twice = BALProblem(problem.cameras, problem.points,
                        np.r_[problem.camera_index, problem.camera_index[0]],
@@ -93,10 +93,10 @@ def test_compiled_point_sums_equal_numpys(monkeypatch: pytest.MonkeyPatch) -> No
     seen = []
     original = covariance_module._point_inner_compiled
 
-    def both(structure, zt, keys, key_block, stored, ends, check, threads):
-        fast = original(structure, zt, keys, key_block, stored, ends, check, threads)
+    def both(structure, step, keys, key_block, stored, ends, check, threads):
+        fast = original(structure, step, keys, key_block, stored, ends, check, threads)
         seen.append((fast.copy(), covariance_module._point_inner_numpy(
-            structure, zt, keys, key_block, stored, ends, check)))
+            structure, step.zt, keys, key_block, stored, ends, check)))
         return fast
 
     monkeypatch.setattr(covariance_module, "_point_inner_compiled", both)

@@ -17,8 +17,9 @@ where forming the columns of A^-1 by solves costs a factor solve per column.
 solve-based computation there is the reference the tests compare it with.
 
 `point_inner_blocks` sums, for each point, Zt_a X Zt_b^T over the pairs of its
-observations (X the block of S^-1 of their cameras), as `solver.covariance._point_blocks`
-does with numpy (the reference): each unordered pair once, its transpose added for a != b.
+observations (X the block of S^-1 of their cameras, Zt_k = A_k Jc_k from the compiled Schur
+step's factors), as `solver.covariance._point_blocks` does with numpy (the reference):
+each unordered pair once, its transpose added for a != b.
 """
 
 from __future__ import annotations
@@ -63,22 +64,30 @@ def selected_inverse(indptr, indices, ld, z, acc):
 
 
 @kernel
-def point_inner_blocks(zt, camera, point_ptr, keys, key_block, stored, num_cameras, inner,
-                       first, last):
+def point_inner_blocks(za, jc, order, camera, point_ptr, keys, key_block, stored, num_cameras,
+                       work, inner, first, last):
     """inner[p - first] = sum over observation pairs (a, b) of point p of
-    Zt_a X[c_a, c_b] Zt_b^T (3x3), for p in first..last-1: zt nobs x 3 x 9 point-major,
-    camera[k] the camera of observation k, X[i, j] (i >= j) = stored[key_block[t]] where
-    keys[t] = i * num_cameras + j (sorted), X[j, i] = X[i, j]^T. Returns -1, or the first
-    point one of whose camera pairs `keys` lacks."""
+    Zt_a X[c_a, c_b] Zt_b^T (3x3), for p in first..last-1, with Zt_k = A_k Jc_k formed in
+    `work` (at least the longest track x 3 x 9): za nobs x 3 x 2 point-major, jc the
+    Jacobian's camera blocks (row order[k] for observation k), camera[k] its camera,
+    X[i, j] (i >= j) = stored[key_block[t]] where keys[t] = i * num_cameras + j (sorted),
+    X[j, i] = X[i, j]^T. Returns -1, or the first point one of whose camera pairs `keys`
+    lacks."""
     t = np.empty((3, 9))
     for p in range(first, last):
+        s, e = point_ptr[p], point_ptr[p + 1]
+        for a in range(s, e):
+            aa, ja, z = za[a], jc[order[a]], work[a - s]
+            for r in range(3):
+                for c in range(9):
+                    z[r, c] = aa[r, 0] * ja[0, c] + aa[r, 1] * ja[1, c]
         out = inner[p - first]
         for r in range(3):
             for c in range(3):
                 out[r, c] = 0.0
-        for a in range(point_ptr[p], point_ptr[p + 1]):
-            za = zt[a]
-            for b in range(a, point_ptr[p + 1]):
+        for a in range(s, e):
+            zta = work[a - s]
+            for b in range(a, e):
                 ca, cb = camera[a], camera[b]
                 hi, lo = (ca, cb) if ca >= cb else (cb, ca)
                 key = hi * num_cameras + lo
@@ -92,17 +101,17 @@ def point_inner_blocks(zt, camera, point_ptr, keys, key_block, stored, num_camer
                         acc = 0.0
                         if ca >= cb:
                             for k in range(9):
-                                acc += za[r, k] * x[k, c]
+                                acc += zta[r, k] * x[k, c]
                         else:
                             for k in range(9):
-                                acc += za[r, k] * x[c, k]
+                                acc += zta[r, k] * x[c, k]
                         t[r, c] = acc
-                zb = zt[b]
+                ztb = work[b - s]
                 for r in range(3):
                     for c in range(3):
                         acc = 0.0
                         for k in range(9):
-                            acc += t[r, k] * zb[c, k]
+                            acc += t[r, k] * ztb[c, k]
                         out[r, c] += acc
                         if b != a:
                             out[c, r] += acc
@@ -115,7 +124,8 @@ def warm_up() -> None:
     indices = np.array([0, 1, 1], dtype=np.int64)
     ld = np.array([4.0, 0.5, 2.0])
     selected_inverse(indptr, indices, ld, np.empty(3), np.empty(3))
-    point_inner_blocks(np.zeros((2, 3, 9)), np.array([0, 1], dtype=np.int64),
+    two = np.array([0, 1], dtype=np.int64)
+    point_inner_blocks(np.zeros((2, 3, 2)), np.zeros((2, 2, 9)), two, two,
                        np.array([0, 2], dtype=np.int64), np.array([0, 2, 3], dtype=np.int64),
                        np.array([0, 1, 2], dtype=np.int64), np.zeros((3, 9, 9)), 2,
-                       np.empty((1, 3, 3)), 0, 1)
+                       np.empty((2, 3, 9)), np.empty((1, 3, 3)), 0, 1)
