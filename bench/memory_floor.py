@@ -12,6 +12,10 @@ what is left is the solve's own.
         /work/shared/bal/trafalgar-problem-21-11315-pre.txt.bz2 --synthetic 25,50,100,200 \
         --doc docs/benchmarks.md
 
+Each side's own floor is its run on a 3-camera, 7-point problem (the test fixture
+`tests/data/fixture-gtsam-dubrovnik-3-7-pre.txt.bz2`): the last columns compare what each
+takes above it, the memory a problem itself costs.
+
 `--synthetic C,...` adds `solver.synthetic` problems of C cameras (200 points per camera,
 as `bench.vs_ceres`' series), written as plain BAL text: where, between the real files and
 that series, the whole process crosses Ceres' memory.
@@ -35,6 +39,8 @@ ROOT = Path(__file__).resolve().parent.parent
 BLOCK = "memory-floor"
 ITERATIONS = 20
 POINTS_PER_CAMERA = 200
+# A problem too small to matter: a run on it is each program's own floor.
+TINY = ROOT / "tests" / "data" / "fixture-gtsam-dubrovnik-3-7-pre.txt.bz2"
 ONE_MODEL = ("import numpy\nfrom pydantic import BaseModel\n"
              "class M(BaseModel):\n    x: int = 0\nM(x=1)")
 # The stages of the floor: (label, python -c code), each importing what the one before did.
@@ -72,9 +78,10 @@ def measure(files: list[Path], builds: list[bundle_adjuster.Build], rounds: int,
     """Median peak RSS (MiB) of each import stage, and per file of our solve and of each
     bundle_adjuster build."""
     plains = [bundle_adjuster.plain_text(f, work) for f in files]
+    tiny = bundle_adjuster.plain_text(TINY, work)
     commands: dict[str, list[str]] = {label: [sys.executable, "-c", code]
                                       for label, code in IMPORTS}
-    for plain in plains:
+    for plain in [tiny, *plains]:
         commands[f"solve:{plain.name}"] = [sys.executable, "-m", "solver", "solve", str(plain),
                                            "--max-iterations", str(ITERATIONS)]
         for build in builds:
@@ -87,7 +94,7 @@ def measure(files: list[Path], builds: list[bundle_adjuster.Build], rounds: int,
     medians = {key: statistics.median(v) for key, v in samples.items()}
     observations = {p.name: _observations(p) for p in plains}
     return {"medians": medians, "files": [p.name for p in plains], "observations": observations,
-            "builds": [b.name for b in builds], "rounds": rounds}
+            "builds": [b.name for b in builds], "rounds": rounds, "tiny": tiny.name}
 
 
 def _observations(plain: Path) -> int:
@@ -96,21 +103,32 @@ def _observations(plain: Path) -> int:
 
 
 def table(result: dict[str, Any]) -> str:
-    """The floor (import stages) and, per file, ours against the smallest bundle_adjuster."""
+    """The floor (import stages, each side's run on the tiny problem) and, per file, ours
+    against the smallest bundle_adjuster, whole and above each side's floor."""
     med = result["medians"]
+    tiny = result["tiny"]
     lines = ["| what runs | peak RSS MiB |", "| --- | ---: |"]
     lines += [f"| {label} | {med[label]:.1f} |" for label, _ in IMPORTS]
+    lines.append(f"| a whole solve of {tiny} | {med[f'solve:{tiny}']:.1f} |")
+    lines += [f"| bundle_adjuster {b} on {tiny} | {med[f'ba:{b}:{tiny}']:.1f} |"
+              for b in result["builds"]]
     out = ["\n".join(lines), ""]
     rows = ["| problem | observations | bundle_adjuster MiB (build) | faisceau solve MiB | × Ceres "
-            "| floor (one pydantic model) × Ceres | solve above the CLI's imports MiB |",
-            "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+            "| floor (one pydantic model) × Ceres | solve above the CLI's imports MiB "
+            "| above each one's tiny run: faisceau / Ceres MiB | × Ceres |",
+            "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     floor, imports = med[IMPORTS[2][0]], med[IMPORTS[3][0]]
+    ours_tiny = med[f"solve:{tiny}"]
     for name in result["files"]:
         ours = med[f"solve:{name}"]
         ba = min((med[f"ba:{b}:{name}"], b) for b in result["builds"])
+        ours_above = ours - ours_tiny
+        ba_above = ba[0] - med[f"ba:{ba[1]}:{tiny}"]
         rows.append(f"| {name} | {result['observations'][name]} | {ba[0]:.1f} ({ba[1]}) "
                     f"| {ours:.1f} | {ours / ba[0]:.2f} "
-                    f"| {floor / ba[0]:.2f} | {ours - imports:.1f} |")
+                    f"| {floor / ba[0]:.2f} | {ours - imports:.1f} "
+                    f"| {ours_above:.1f} / {ba_above:.1f} "
+                    f"| {f'{ours_above / ba_above:.2f}' if ba_above > 0 else '–'} |")
     out.append("\n".join(rows))
     return "\n".join(out)
 

@@ -29,3 +29,18 @@ def test_floor_stages_grow_and_the_table_compares_with_the_build(tmp_path: Path)
     ratio = float(cells[5])
     true_rss = med["ba:true:fixture-gtsam-dubrovnik-3-7-pre.txt"]
     assert abs(ratio - solve / true_rss) < 0.01
+    # Each side's floor is its run on the same fixture, so nothing is left above it.
+    assert "| a whole solve of fixture-gtsam-dubrovnik-3-7-pre.txt |" in table
+    assert cells[8].strip() == "0.0 / 0.0" and cells[9].strip() == "–"
+
+
+def test_above_the_floor_columns_subtract_each_sides_tiny_run() -> None:
+    tiny, name = "tiny.txt", "big.txt"
+    med = {label: 10.0 + i for i, (label, _) in enumerate(memory_floor.IMPORTS)}
+    med |= {f"solve:{tiny}": 50.0, f"solve:{name}": 80.0, f"ba:a:{tiny}": 10.0,
+            f"ba:a:{name}": 50.0, f"ba:b:{tiny}": 5.0, f"ba:b:{name}": 60.0}
+    table = memory_floor.table({"medians": med, "files": [name], "observations": {name: 7},
+                                "builds": ["a", "b"], "rounds": 1, "tiny": tiny})
+    cells = [c.strip() for c in table.splitlines()[-1].split("|")]
+    # The smaller build (a) is the reference: 30 MiB above our floor, 40 above its own.
+    assert cells[3] == "50.0 (a)" and cells[8] == "30.0 / 40.0" and cells[9] == "0.75"
