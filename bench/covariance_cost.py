@@ -6,7 +6,9 @@ Solves `solver.synthetic.make_synthetic(cameras, points)` with cameras 0 and 1 f
 then computes the covariance (`solver.bundle.with_covariance`) and prints its wall time,
 the process's peak RSS before and after it, and the method used. `--covariance-kernels
 numpy` computes the covariance on the numpy reference (S^-1 by CHOLMOD solves for its
-block columns instead of the compiled selected inversion), for the side-by-side.
+block columns instead of the compiled selected inversion), for the side-by-side;
+`--supernode-width 1` runs the selected inversion column by column instead of by runs of
+up to `solver.covariance.SUPERNODE_WIDTH` columns sharing one pattern.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import resource
 import time
 
 import solver
+from solver import covariance
 from solver.bundle import with_covariance
 from solver.synthetic import make_synthetic
 
@@ -33,7 +36,9 @@ def main() -> None:
     parser.add_argument("--observations-per-point", type=int, default=5)
     parser.add_argument("--max-iterations", type=int, default=10)
     parser.add_argument("--covariance-kernels", choices=("auto", "numpy"), default="auto")
+    parser.add_argument("--supernode-width", type=int, default=covariance.SUPERNODE_WIDTH)
     args = parser.parse_args()
+    covariance.SUPERNODE_WIDTH = args.supernode_width
     problem = make_synthetic(args.cameras, args.points,
                              observations_per_point=args.observations_per_point,
                              seed=1).problem
@@ -49,7 +54,7 @@ def main() -> None:
     print(json.dumps({
         "cameras": problem.num_cameras, "points": problem.num_points,
         "observations": problem.num_observations, "solve_status": summary.status,
-        "covariance_kernels": args.covariance_kernels,
+        "covariance_kernels": args.covariance_kernels, "supernode_width": args.supernode_width,
         "solve_s": round(solve_s, 2), "covariance_s": round(covariance_s, 2),
         "peak_rss_before_mib": round(before), "peak_rss_after_mib": round(peak_rss_mib()),
         **summary.covariance_info}))

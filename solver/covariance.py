@@ -54,6 +54,8 @@ MIN_RECIPROCAL_CONDITION_NUMBER = 1e-14
 # S (9n x 9n) is inverted densely up to this many cameras; above, CHOLMOD is faster (200
 # cameras: 3.2 s against 10.8 s for the dense eigh on the 2-core VM).
 MAX_DENSE_CAMERAS = 50
+# The selected inversion's widest run of columns sharing one pattern (a camera block is 9).
+SUPERNODE_WIDTH = 32
 # The pseudo-inverse forms and decomposes the dense J^T J of the free parameters
 # (5000^2 doubles: 200 MB).
 MAX_PSEUDO_INVERSE_PARAMETERS = 5000
@@ -346,7 +348,7 @@ def _selected_inverse_blocks(structure: SchurStructure, factor: Any) -> np.ndarr
     indptr, indices = kernel_array(ld.indptr, np.int64), kernel_array(ld.indices, np.int64)
     z = np.empty(ld.nnz)
     if selected_inverse(indptr, indices, kernel_array(ld.data, np.float64), z,
-                        np.empty(ld.nnz)) >= 0:
+                        SUPERNODE_WIDTH) >= 0:
         return None
     n9 = len(indptr) - 1
     position = np.empty(n9, dtype=np.int64)

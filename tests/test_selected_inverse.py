@@ -10,7 +10,7 @@ from sksparse.cholmod import cholesky
 
 import solver
 import solver.covariance as covariance_module
-from solver.backends.numba_inverse import selected_inverse
+from solver.backends.numba_inverse import selected_inverse, supernodes
 from solver.bal import BALProblem
 from solver.bundle import with_covariance
 from solver.synthetic import make_synthetic
@@ -28,13 +28,15 @@ def _factor_arrays(matrix: sp.csc_matrix, mode: str):
     return factor, ld.indptr.astype(np.int64), ld.indices.astype(np.int64), ld.data.copy()
 
 
+@pytest.mark.parametrize("width", [1, 4, 32])
 @pytest.mark.parametrize("mode", ["supernodal", "simplicial"])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_entries_on_the_factors_pattern_equal_the_dense_inverse(mode: str, seed: int) -> None:
+def test_entries_on_the_factors_pattern_equal_the_dense_inverse(mode: str, seed: int,
+                                                               width: int) -> None:
     matrix = _spd(200, 0.02, seed)
     factor, indptr, indices, ld = _factor_arrays(matrix, mode)
     z = np.empty(len(ld))
-    assert selected_inverse(indptr, indices, ld, z, np.empty(len(ld))) == -1
+    assert selected_inverse(indptr, indices, ld, z, width) == -1
     p = factor.P()
     dense = np.linalg.inv(matrix.toarray())[np.ix_(p, p)]
     columns = np.repeat(np.arange(200), np.diff(indptr))
@@ -44,6 +46,29 @@ def test_entries_on_the_factors_pattern_equal_the_dense_inverse(mode: str, seed:
     assert len(z) > matrix.nnz // 2
 
 
+def test_camera_blocks_run_as_supernodes_and_equal_the_dense_inverse() -> None:
+    """A matrix of 9x9 blocks (an S's shape): its factor's columns come in runs sharing one
+    pattern, which the kernel takes together (up to the width asked), with the same entries
+    as column by column and as the dense inverse."""
+    rng = np.random.default_rng(4)
+    blocks = sp.random(40, 40, density=0.06, random_state=5)
+    pattern = sp.kron(blocks + blocks.T + sp.eye(40), np.ones((9, 9))).tocsc()
+    values = pattern.copy()
+    values.data = rng.standard_normal(values.nnz)
+    matrix = (values @ values.T + 30 * sp.eye(360)).tocsc()
+    factor, indptr, indices, ld = _factor_arrays(matrix, "supernodal")
+    widths = np.diff(supernodes(indptr, indices, 32))
+    assert widths.max() > 9 and widths.sum() == 360
+    assert np.diff(supernodes(indptr, indices, 1)).max() == 1
+    p = factor.P()
+    dense = np.linalg.inv(matrix.toarray())[np.ix_(p, p)]
+    expected = dense[indices, np.repeat(np.arange(360), np.diff(indptr))]
+    for width in (1, 9, 32):
+        z = np.empty(len(ld))
+        assert selected_inverse(indptr, indices, ld, z, width) == -1
+        assert np.abs(z - expected).max() <= 1e-12 * np.abs(dense).max()
+
+
 def test_a_pattern_that_is_not_closed_is_declined() -> None:
     """A column whose rows name an entry missing from the pattern: the kernel returns that
     column (the covariance then forms S^-1 by solves)."""
@@ -51,7 +76,7 @@ def test_a_pattern_that_is_not_closed_is_declined() -> None:
     indptr = np.array([0, 3, 4, 5], dtype=np.int64)
     indices = np.array([0, 1, 2, 1, 2], dtype=np.int64)
     ld = np.array([2.0, 0.1, 0.2, 3.0, 4.0])
-    assert selected_inverse(indptr, indices, ld, np.empty(5), np.empty(5)) == 0
+    assert selected_inverse(indptr, indices, ld, np.empty(5), 32) == 0
 
 
 def test_covariance_by_selected_inversion_equals_the_solves(

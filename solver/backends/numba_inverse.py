@@ -12,7 +12,11 @@ and every i > j in the pattern of L's column j:
 Every Z_ik needed lies on the pattern of L again (the rows of a column of a Cholesky
 factor form a clique in the filled graph), so the whole computation stays on that
 pattern: about sum over j of |pattern(j)| x |pattern of the columns it names| operations,
-where forming the columns of A^-1 by solves costs a factor solve per column.
+where forming the columns of A^-1 by solves costs a factor solve per column. A run J of
+consecutive columns whose patterns below the diagonal are one set P (a supernode: the 9
+columns of a camera block at least) goes at once: Y = -Z_PP L_PJ, Z_PJ from
+Z_PJ L_JJ = Y, then Z_JJ by the recurrence inside J, so each entry of Z_PP is looked up
+once for the run instead of once per column.
 `solver.covariance` uses it for the blocks of S^-1 that the covariance reads; the
 solve-based computation there is the reference the tests compare it with.
 
@@ -26,41 +30,120 @@ from __future__ import annotations
 
 import numpy as np
 
-from .compiled import kernel
+from .compiled import helper, kernel
 
 
 @kernel
-def selected_inverse(indptr, indices, ld, z, acc):
+def selected_inverse(indptr, indices, ld, z, max_width):
     """z[p] = Z[indices[p], j] for every stored entry p of column j of `ld` (CHOLMOD's LD
-    form: D on the diagonal, L below it), `acc` a work array as long as `ld`. Returns -1,
-    or the first column whose pattern is not closed (an entry Z_ik missing: the caller
-    falls back to solves)."""
-    n = len(indptr) - 1
-    for j in range(n - 1, -1, -1):
-        d = indptr[j]
-        s, e = d + 1, indptr[j + 1]
-        for a in range(s, e):
-            acc[a] = 0.0
-        for b in range(s, e):
-            rb = indices[b]
-            lb = ld[b]
-            acc[b] += lb * z[indptr[rb]]
-            q, qe = indptr[rb] + 1, indptr[rb + 1]
-            for a in range(b + 1, e):
-                ra = indices[a]
-                while q < qe and indices[q] < ra:
-                    q += 1
-                if q == qe or indices[q] != ra:
-                    return j
-                zab = z[q]
-                acc[a] += lb * zab
-                acc[b] += ld[a] * zab
-        diagonal = 1.0 / ld[d]
-        for a in range(s, e):
-            z[a] = -acc[a]
-            diagonal -= ld[a] * z[a]
-        z[d] = diagonal
+    form: D on the diagonal, L below it), by supernodes of at most `max_width` columns (1:
+    column by column). Returns -1, or a column whose pattern is not closed (an entry Z_ik
+    missing: the caller falls back to solves)."""
+    starts = supernodes(indptr, indices, max_width)
+    ns = len(starts) - 1
+    size, width = 1, 1
+    for s in range(ns):
+        w = starts[s + 1] - starts[s]
+        m = indptr[starts[s + 1]] - indptr[starts[s + 1] - 1] - 1
+        size, width = max(size, m * w), max(width, w)
+    lp, y, x = np.empty(size), np.empty(size), np.empty(size)
+    t, zj = np.empty(width * width), np.empty(width * width)
+    for s in range(ns - 1, -1, -1):
+        j0, j1 = starts[s], starts[s + 1]
+        w = j1 - j0
+        pb = indptr[j1 - 1] + 1
+        m = indptr[j1] - pb
+        # L_PJ, row-major m x w: column c's rows below the supernode start at j1 - c.
+        for ci in range(w):
+            off = indptr[j0 + ci] + (j1 - j0 - ci)
+            for a in range(m):
+                lp[a * w + ci] = ld[off + a]
+        # Y = -Z_PP L_PJ, from the lower half of Z_PP (already on the columns of P).
+        for a in range(m * w):
+            y[a] = 0.0
+        for q in range(m):
+            r = indices[pb + q]
+            pos, pe = indptr[r], indptr[r + 1]
+            zd = z[pos]
+            for ci in range(w):
+                y[q * w + ci] -= zd * lp[q * w + ci]
+            pos += 1
+            for a in range(q + 1, m):
+                ra = indices[pb + a]
+                while pos < pe and indices[pos] < ra:
+                    pos += 1
+                if pos == pe or indices[pos] != ra:
+                    return j1 - 1
+                zz = z[pos]
+                for ci in range(w):
+                    y[a * w + ci] -= zz * lp[q * w + ci]
+                    y[q * w + ci] -= zz * lp[a * w + ci]
+        # Z_PJ = X with X L_JJ = Y (L_JJ unit lower triangular).
+        for ci in range(w - 1, -1, -1):
+            base = indptr[j0 + ci] - ci
+            for a in range(m):
+                acc = y[a * w + ci]
+                for k in range(ci + 1, w):
+                    acc -= x[a * w + k] * ld[base + k]
+                x[a * w + ci] = acc
+        # T = Z_PJ^T L_PJ, then Z_JJ column by column from the last.
+        for a in range(w * w):
+            t[a] = 0.0
+        for a in range(m):
+            for i in range(w):
+                xi = x[a * w + i]
+                for c in range(w):
+                    t[i * w + c] += xi * lp[a * w + c]
+        for ci in range(w - 1, -1, -1):
+            base = indptr[j0 + ci] - ci
+            for i in range(ci + 1, w):
+                acc = -t[i * w + ci]
+                for k in range(ci + 1, w):
+                    acc -= ld[base + k] * zj[i * w + k]
+                zj[i * w + ci] = acc
+                zj[ci * w + i] = acc
+            diagonal = 1.0 / ld[base + ci] - t[ci * w + ci]
+            for k in range(ci + 1, w):
+                diagonal -= ld[base + k] * zj[k * w + ci]
+            zj[ci * w + ci] = diagonal
+        for ci in range(w):
+            base = indptr[j0 + ci] - ci
+            for k in range(ci, w):
+                z[base + k] = zj[k * w + ci]
+            off = base + (j1 - j0)
+            for a in range(m):
+                z[off + a] = x[a * w + ci]
     return -1
+
+
+@helper
+def supernodes(indptr, indices, max_width):
+    """Starts of runs of at most `max_width` consecutive columns whose patterns below the
+    diagonal are the next column's with the diagonal (one pattern P below each run), and n
+    at the end."""
+    n = len(indptr) - 1
+    starts = np.empty(n + 1, dtype=np.int64)
+    count, j = 0, 0
+    while j < n:
+        starts[count] = j
+        count += 1
+        e = j + 1
+        while e < n and e - j < max_width:
+            c = e - 1
+            size = indptr[c + 1] - indptr[c]
+            if size < 2 or indices[indptr[c] + 1] != e or indptr[e + 1] - indptr[e] != size - 1:
+                break
+            same = True
+            for k in range(size - 2):
+                if indices[indptr[c] + 2 + k] != indices[indptr[e] + 1 + k]:
+                    same = False
+                    break
+            if not same:
+                break
+            e += 1
+        j = e
+    starts[count] = n
+    return starts[:count + 1]
 
 
 @kernel
@@ -123,7 +206,7 @@ def warm_up() -> None:
     indptr = np.array([0, 2, 3], dtype=np.int64)
     indices = np.array([0, 1, 1], dtype=np.int64)
     ld = np.array([4.0, 0.5, 2.0])
-    selected_inverse(indptr, indices, ld, np.empty(3), np.empty(3))
+    selected_inverse(indptr, indices, ld, np.empty(3), 2)
     two = np.array([0, 1], dtype=np.int64)
     point_inner_blocks(np.zeros((2, 3, 2)), np.zeros((2, 2, 9)), two, two,
                        np.array([0, 2], dtype=np.int64), np.array([0, 2, 3], dtype=np.int64),
