@@ -135,22 +135,32 @@ def eliminate_points(jc, jp, r, point_d2, order, point_ptr, cam, parts, za, linv
     return nbad
 
 
+# Observations a camera's Gram sum gathers at a time (`camera_hessian`).
+HESSIAN_OBSERVATIONS = 64
+
+
 @kernel
 def camera_hessian(jc, camera_obs, camera_ptr, camera_d2, parts, u, first, last):
     """u[c] = sum over camera c's observations of Jc^T Jc, plus D_c^2 on its diagonal
-    (float64); camera_obs lists Jacobian rows camera by camera."""
+    (float64); camera_obs lists Jacobian rows camera by camera. Up to
+    HESSIAN_OBSERVATIONS rows at a time are gathered as the columns of a 9 x 2n buffer
+    and summed by `_gram_add` (its lower 3x3 groups, then mirrored): 3-4x faster than
+    the scalar sum per row, whose gathers from the Jacobian waited on each other."""
+    left = np.empty((9, 2 * HESSIAN_OBSERVATIONS))
     for q in range(first, last):
         for c in range(parts[q], parts[q + 1]):
             uc = u[c]
             uc[:, :] = 0.0
-            for t in range(camera_ptr[c], camera_ptr[c + 1]):
-                o = camera_obs[t]
-                for i in range(9):
-                    a0 = np.float64(jc[o, 0, i])
-                    a1 = np.float64(jc[o, 1, i])
-                    row = uc[i]
-                    for j in range(i + 1):
-                        row[j] += a0 * jc[o, 0, j] + a1 * jc[o, 1, j]
+            s, e = camera_ptr[c], camera_ptr[c + 1]
+            for f in range(s, e, HESSIAN_OBSERVATIONS):
+                n = 0
+                for t in range(f, min(e, f + HESSIAN_OBSERVATIONS)):
+                    o = camera_obs[t]
+                    for i in range(9):
+                        left[i, n] = jc[o, 0, i]
+                        left[i, n + 1] = jc[o, 1, i]
+                    n += 2
+                _gram_add(left, left, n, uc, True)
             for i in range(9):
                 uc[i, i] += camera_d2[c, i]
                 for j in range(i):
@@ -158,15 +168,48 @@ def camera_hessian(jc, camera_obs, camera_ptr, camera_d2, parts, u, first, last)
 
 
 @helper(fastmath={"reassoc", "contract"})
+def _gram_add(left, right, n, tile, lower):
+    """tile[r, c] += left[r, :n] . right[c, :n] (9 x 9) in 3x3 groups of dot products;
+    `lower`: only the groups on and below the diagonal (a Gram matrix's, whose caller
+    mirrors them)."""
+    for r0 in range(0, 9, 3):
+        a0, a1, a2 = left[r0], left[r0 + 1], left[r0 + 2]
+        for c0 in range(0, r0 + 3 if lower else 9, 3):
+            b0, b1, b2 = right[c0], right[c0 + 1], right[c0 + 2]
+            s00 = s01 = s02 = s10 = s11 = s12 = s20 = s21 = s22 = 0.0
+            for q in range(n):
+                x0, x1, x2 = a0[q], a1[q], a2[q]
+                y0, y1, y2 = b0[q], b1[q], b2[q]
+                s00 += x0 * y0
+                s01 += x0 * y1
+                s02 += x0 * y2
+                s10 += x1 * y0
+                s11 += x1 * y1
+                s12 += x1 * y2
+                s20 += x2 * y0
+                s21 += x2 * y1
+                s22 += x2 * y2
+            tile[r0 + 0, c0 + 0] += s00
+            tile[r0 + 0, c0 + 1] += s01
+            tile[r0 + 0, c0 + 2] += s02
+            tile[r0 + 1, c0 + 0] += s10
+            tile[r0 + 1, c0 + 1] += s11
+            tile[r0 + 1, c0 + 2] += s12
+            tile[r0 + 2, c0 + 0] += s20
+            tile[r0 + 2, c0 + 1] += s21
+            tile[r0 + 2, c0 + 2] += s22
+
+
+@helper(fastmath={"reassoc", "contract"})
 def _pair_sum(za, jc, order, pair_a, pair_b, start, end, left, right, tile):
     """tile = sum over pairs e in start..end-1 of Zt_a^T Zt_b = Jc_a^T (A_a^T A_b) Jc_b
     (a, b = pair_a[e], pair_b[e]; 9x9, float64): up to left.shape[1] / 2 pairs at a time,
     Jc_a^T (A_a^T A_b) and Jc_b^T gathered as columns of left and right (9 x 2 per pair),
-    then tile[r, c] += left[r, :n] . right[c, :n] in 3x3 groups of dot products. The
+    then tile[r, c] += left[r, :n] . right[c, :n] (`_gram_add`). The
     buffers' width bounds their memory and keeps them in cache whatever the number of
     points two cameras share.
 
-    The one kernel compiled with reassociation (and fused multiply-adds): numba leaves
+    Compiled with reassociation (and fused multiply-adds), as `_gram_add` is: numba leaves
     LLVM's SLP vectorizer off, so 9x9 block products compile to scalar code, and strict
     floating point keeps the loop vectorizer from sums. Vectorized dot products over the
     gathered pairs ran 2x faster than one BLAS product per block and ~4x faster than the
@@ -198,32 +241,7 @@ def _pair_sum(za, jc, order, pair_a, pair_b, start, end, left, right, tile):
                 right[c, n] = jb[0, c]
                 right[c, n + 1] = jb[1, c]
             n += 2
-        for r0 in range(0, 9, 3):
-            a0, a1, a2 = left[r0], left[r0 + 1], left[r0 + 2]
-            for c0 in range(0, 9, 3):
-                b0, b1, b2 = right[c0], right[c0 + 1], right[c0 + 2]
-                s00 = s01 = s02 = s10 = s11 = s12 = s20 = s21 = s22 = 0.0
-                for q in range(n):
-                    x0, x1, x2 = a0[q], a1[q], a2[q]
-                    y0, y1, y2 = b0[q], b1[q], b2[q]
-                    s00 += x0 * y0
-                    s01 += x0 * y1
-                    s02 += x0 * y2
-                    s10 += x1 * y0
-                    s11 += x1 * y1
-                    s12 += x1 * y2
-                    s20 += x2 * y0
-                    s21 += x2 * y1
-                    s22 += x2 * y2
-                tile[r0 + 0, c0 + 0] += s00
-                tile[r0 + 0, c0 + 1] += s01
-                tile[r0 + 0, c0 + 2] += s02
-                tile[r0 + 1, c0 + 0] += s10
-                tile[r0 + 1, c0 + 1] += s11
-                tile[r0 + 1, c0 + 2] += s12
-                tile[r0 + 2, c0 + 0] += s20
-                tile[r0 + 2, c0 + 1] += s21
-                tile[r0 + 2, c0 + 2] += s22
+        _gram_add(left, right, n, tile, False)
 
 
 @kernel
