@@ -60,6 +60,23 @@ def test_compiled_reduced_system_matches_the_reference(dense, rank_max, monkeypa
                                    atol=1e-12 * np.abs(expected).max())
 
 
+@pytest.mark.parametrize("dense", [True, False], ids=["dense", "cholmod"])
+def test_compiled_scatter_matches_the_reference(dense):
+    """Where each block entry goes in S and its weight: the kernel against numpy, entry
+    for entry (two camera widths, images sharing a camera in off-diagonal blocks)."""
+    _, problem = synthetic_model(images=10, points=200)
+    _, _, jac = ModelEvaluator(problem).linearize(ModelEvaluator(problem).x0())
+    built = [model_pairs.ModelPairs(jac.camera_side, problem.point_index, problem.num_points,
+                                    dense, compiled, threads=1) for compiled in (False, True)]
+    reference, compiled = built
+    assert np.array_equal(compiled.weight, reference.weight)
+    assert np.array_equal(compiled.dest, reference.dest)
+    assert set(np.unique(reference.weight)) == {0, 1, 2}
+    if not dense:
+        assert np.array_equal(compiled.indptr, reference.indptr)
+        assert np.array_equal(compiled.indices, reference.indices)
+
+
 def one_model_problem(images: int = 9, points: int = 150) -> ModelProblem:
     """Every image on one SIMPLE_RADIAL camera: camera blocks all of one width."""
     _, start = synthetic_model(images=images, points=points)

@@ -5,7 +5,9 @@
   `solver.camera_models`);
 - `reduced_values`: the reduced camera system S of the step (`solver.linear.model_pairs`,
   whose `ModelPairs.reduced` with compiled=False is the numpy reference), from sums over
-  observation pairs, one w x w block per pair of images.
+  observation pairs, one w x w block per pair of images;
+- `scatter_keys`: once per solve, where each entry of those blocks goes in S's lower
+  triangle and with what weight (`ModelPairs`' numpy `_scatter` is the reference).
 
 An image's camera side is its pose and its camera's intrinsics, padded to a common width
 w (at most 6 + 8); a pair of observations of one point takes Zt_a^T Zt_b from the block of
@@ -70,6 +72,32 @@ def reduced_values(own, own_ptr, jc, rows, left, right, target_ptr, dest, weight
                 k = weight[base + r * w + c]
                 if k != 0:
                     values[dest[base + r * w + c]] += k * acc[r, c]
+
+
+@kernel
+def scatter_keys(rows_image, cols_image, colmap, nc, dense, key, weight):
+    """For entry (a, b) of the block of targets t (images rows_image[t] >= cols_image[t]),
+    at t w^2 + a w + b: key = its place in S (row-major lower triangle where `dense`, else
+    column-major) and weight 1, 2 for the diagonal of an intrinsics block that an
+    off-diagonal block's two images share (it comes with its transpose), 0 (key 0) for
+    padding and entries above the diagonal. colmap[i, a]: image i's S column of its slot a
+    (-1: padding)."""
+    w = colmap.shape[1]
+    for t in range(len(rows_image)):
+        ri, ci = rows_image[t], cols_image[t]
+        off = ri != ci
+        for a in range(w):
+            r = colmap[ri, a]
+            base = (t * w + a) * w
+            for b in range(w):
+                c = colmap[ci, b]
+                if r >= 0 and c >= 0 and (off or r >= c):
+                    hi, lo = max(r, c), min(r, c)
+                    key[base + b] = hi * nc + lo if dense else lo * nc + hi
+                    weight[base + b] = 2 if off and r == c else 1
+                else:
+                    key[base + b] = 0
+                    weight[base + b] = 0
 
 
 @kernel
@@ -174,6 +202,11 @@ def warm_up() -> None:
         reduced_values(index, ptr, np.ones((1, 2, 2)), np.ones((1, 2, 3)), index, index, ptr,
                        np.zeros(4, dtype=dest_type), np.ones(4, dtype=np.int8), np.zeros(1),
                        0, 1)
+    colmap = np.array([[0, 1], [2, -1]], dtype=np.int64)
+    for dense in (True, False):
+        for key_type in (np.int32, np.int64):
+            scatter_keys(ptr[:1] + 1, ptr[:1], colmap, 3, dense, np.empty(4, dtype=key_type),
+                         np.empty(4, dtype=np.int8))
     x = np.r_[np.zeros(6), 500.0, 500.0, 320.0, 240.0, np.zeros(4), 0.0, 0.0, 2.0]
     rot = np.eye(3)[None].repeat(1, axis=0)
     one = np.zeros(1, dtype=np.int64)

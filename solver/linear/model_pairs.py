@@ -124,6 +124,25 @@ class ModelPairs:
         with its transpose), 1 otherwise."""
         nc = self.nc
         self.dense = dense
+        if self.compiled:
+            from ..backends.numba_camera import kernel_array
+            from ..backends.numba_model import scatter_keys
+
+            size = self.num_targets * colmap.shape[1] ** 2
+            # Keys below nc^2 in S's index type: the dense case's keys are its dest.
+            key = np.empty(size, dtype=np.int32 if nc * nc < 2 ** 31 - 1 else np.int64)
+            self.weight = np.empty(size, dtype=np.int8)
+            scatter_keys(kernel_array(rows_image, np.int64), kernel_array(cols_image, np.int64),
+                         kernel_array(colmap, np.int64), int(nc), bool(dense), key, self.weight)
+        else:
+            key, self.weight = self._scatter_reference(rows_image, cols_image, colmap, dense)
+        self._place(key, dense)
+
+    def _scatter_reference(self, rows_image: np.ndarray, cols_image: np.ndarray,
+                           colmap: np.ndarray, dense: bool) -> tuple[np.ndarray, np.ndarray]:
+        """`_scatter`'s keys and weights by numpy, `SCATTER_CHUNK` blocks at a time (the
+        reference of `numba_model.scatter_keys`)."""
+        nc = self.nc
         keys, weights = [], []
         for t0 in range(0, self.num_targets, SCATTER_CHUNK):
             ri, ci = rows_image[t0:t0 + SCATTER_CHUNK], cols_image[t0:t0 + SCATTER_CHUNK]
@@ -135,8 +154,11 @@ class ModelPairs:
             key = hi * nc + lo if dense else lo * nc + hi
             keys.append(np.where(valid, key, 0).ravel())
             weights.append((valid * (1 + (off & (r == c)))).astype(np.int8).ravel())
-        key = np.concatenate(keys)
-        self.weight = np.concatenate(weights)
+        return np.concatenate(keys), np.concatenate(weights)
+
+    def _place(self, key: np.ndarray, dense: bool) -> None:
+        """Each entry's destination in S's values (`dest`) and S's pattern, from its key."""
+        nc = self.nc
         if dense:
             self.size = nc * nc
             self.diagonal = np.arange(nc) * (nc + 1)
@@ -147,7 +169,7 @@ class ModelPairs:
             self.indices = (pattern % nc).astype(np.int32)
             self.indptr = np.zeros(nc + 1, dtype=np.int32)
             np.cumsum(np.bincount(pattern // nc, minlength=nc), out=self.indptr[1:])
-        self.dest = dest.astype(np.int32 if self.size < 2 ** 31 - 1 else np.int64)
+        self.dest = dest.astype(np.int32 if self.size < 2 ** 31 - 1 else np.int64, copy=False)
 
     def camera_blocks(self, data: np.ndarray) -> np.ndarray:
         """The camera-side values per observation, nobs x 2 x w (zero padding)."""
