@@ -25,6 +25,10 @@ from __future__ import annotations
 import numpy as np
 
 from .compiled import kernel
+from .numba_schur import gram_add
+
+# Observations (own terms) or pairs gathered at a time by `reduced_values`.
+GATHER = 64
 
 
 @kernel
@@ -35,37 +39,43 @@ def reduced_values(own, own_ptr, jc, rows, left, right, target_ptr, dest, weight
     pairs; Zt_a^T Zt_b with Zt = B~^T Jc, through a 2 x 2 core) added into `values` at
     `dest`, `weight` times (0: an entry S's lower triangle does not hold). jc: nobs x 2 x w,
     rows (B~): nobs x 2 x 3. A part writes a `values` of its own: targets of different
-    parts share S's entries."""
+    parts share S's entries. Up to GATHER observations or pairs at a time are gathered as
+    the columns of two buffers (Jc_a's rows; Jc_k's, or the core times Jc_b's) and summed
+    by `numba_schur.gram_add`'s dot products, the block padded to a multiple of 3."""
     w = jc.shape[2]
-    acc = np.empty((w, w))
-    core_b = np.empty((2, w))
+    size = (w + 2) // 3 * 3
+    acc = np.empty((size, size))
+    lbuf = np.zeros((size, 2 * GATHER))
+    rbuf = np.zeros((size, 2 * GATHER))
     for t in range(first, last):
-        for r in range(w):
-            for c in range(w):
+        for r in range(size):
+            for c in range(size):
                 acc[r, c] = 0.0
-        for p in range(own_ptr[t], own_ptr[t + 1]):
-            k = own[p]
-            for i in range(2):
+        s, e = own_ptr[t], own_ptr[t + 1]
+        for f in range(s, e, GATHER):
+            n = 0
+            for p in range(f, min(e, f + GATHER)):
+                k = own[p]
                 for r in range(w):
-                    x = jc[k, i, r]
-                    if x != 0.0:
-                        for c in range(w):
-                            acc[r, c] += x * jc[k, i, c]
-        for p in range(target_ptr[t], target_ptr[t + 1]):
-            a, b = left[p], right[p]
-            for i in range(2):
-                m0 = -(rows[a, i, 0] * rows[b, 0, 0] + rows[a, i, 1] * rows[b, 0, 1]
-                       + rows[a, i, 2] * rows[b, 0, 2])
-                m1 = -(rows[a, i, 0] * rows[b, 1, 0] + rows[a, i, 1] * rows[b, 1, 1]
-                       + rows[a, i, 2] * rows[b, 1, 2])
-                for c in range(w):
-                    core_b[i, c] = m0 * jc[b, 0, c] + m1 * jc[b, 1, c]
-            for i in range(2):
-                for r in range(w):
-                    x = jc[a, i, r]
-                    if x != 0.0:
-                        for c in range(w):
-                            acc[r, c] += x * core_b[i, c]
+                    lbuf[r, n] = jc[k, 0, r]
+                    lbuf[r, n + 1] = jc[k, 1, r]
+                n += 2
+            gram_add(lbuf, lbuf, n, acc, size, False)
+        s, e = target_ptr[t], target_ptr[t + 1]
+        for f in range(s, e, GATHER):
+            n = 0
+            for p in range(f, min(e, f + GATHER)):
+                a, b = left[p], right[p]
+                for i in range(2):
+                    m0 = -(rows[a, i, 0] * rows[b, 0, 0] + rows[a, i, 1] * rows[b, 0, 1]
+                           + rows[a, i, 2] * rows[b, 0, 2])
+                    m1 = -(rows[a, i, 0] * rows[b, 1, 0] + rows[a, i, 1] * rows[b, 1, 1]
+                           + rows[a, i, 2] * rows[b, 1, 2])
+                    for c in range(w):
+                        lbuf[c, n + i] = jc[a, i, c]
+                        rbuf[c, n + i] = m0 * jc[b, 0, c] + m1 * jc[b, 1, c]
+                n += 2
+            gram_add(lbuf, rbuf, n, acc, size, False)
         base = t * w * w
         for r in range(w):
             for c in range(w):

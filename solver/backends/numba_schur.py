@@ -144,7 +144,7 @@ def camera_hessian(jc, camera_obs, camera_ptr, camera_d2, parts, u, first, last)
     """u[c] = sum over camera c's observations of Jc^T Jc, plus D_c^2 on its diagonal
     (float64); camera_obs lists Jacobian rows camera by camera. Up to
     HESSIAN_OBSERVATIONS rows at a time are gathered as the columns of a 9 x 2n buffer
-    and summed by `_gram_add` (its lower 3x3 groups, then mirrored): 3-4x faster than
+    and summed by `gram_add` (its lower 3x3 groups, then mirrored): 3-4x faster than
     the scalar sum per row, whose gathers from the Jacobian waited on each other."""
     left = np.empty((9, 2 * HESSIAN_OBSERVATIONS))
     for q in range(first, last):
@@ -160,7 +160,7 @@ def camera_hessian(jc, camera_obs, camera_ptr, camera_d2, parts, u, first, last)
                         left[i, n] = jc[o, 0, i]
                         left[i, n + 1] = jc[o, 1, i]
                     n += 2
-                _gram_add(left, left, n, uc, True)
+                gram_add(left, left, n, uc, 9, True)
             for i in range(9):
                 uc[i, i] += camera_d2[c, i]
                 for j in range(i):
@@ -168,13 +168,13 @@ def camera_hessian(jc, camera_obs, camera_ptr, camera_d2, parts, u, first, last)
 
 
 @helper(fastmath={"reassoc", "contract"})
-def _gram_add(left, right, n, tile, lower):
-    """tile[r, c] += left[r, :n] . right[c, :n] (9 x 9) in 3x3 groups of dot products;
-    `lower`: only the groups on and below the diagonal (a Gram matrix's, whose caller
-    mirrors them)."""
-    for r0 in range(0, 9, 3):
+def gram_add(left, right, n, tile, size, lower):
+    """tile[r, c] += left[r, :n] . right[c, :n] (size x size, size a multiple of 3) in 3x3
+    groups of dot products; `lower`: only the groups on and below the diagonal (a Gram
+    matrix's, whose caller mirrors them)."""
+    for r0 in range(0, size, 3):
         a0, a1, a2 = left[r0], left[r0 + 1], left[r0 + 2]
-        for c0 in range(0, r0 + 3 if lower else 9, 3):
+        for c0 in range(0, r0 + 3 if lower else size, 3):
             b0, b1, b2 = right[c0], right[c0 + 1], right[c0 + 2]
             s00 = s01 = s02 = s10 = s11 = s12 = s20 = s21 = s22 = 0.0
             for q in range(n):
@@ -205,11 +205,11 @@ def _pair_sum(za, jc, order, pair_a, pair_b, start, end, left, right, tile):
     """tile = sum over pairs e in start..end-1 of Zt_a^T Zt_b = Jc_a^T (A_a^T A_b) Jc_b
     (a, b = pair_a[e], pair_b[e]; 9x9, float64): up to left.shape[1] / 2 pairs at a time,
     Jc_a^T (A_a^T A_b) and Jc_b^T gathered as columns of left and right (9 x 2 per pair),
-    then tile[r, c] += left[r, :n] . right[c, :n] (`_gram_add`). The
+    then tile[r, c] += left[r, :n] . right[c, :n] (`gram_add`). The
     buffers' width bounds their memory and keeps them in cache whatever the number of
     points two cameras share.
 
-    Compiled with reassociation (and fused multiply-adds), as `_gram_add` is: numba leaves
+    Compiled with reassociation (and fused multiply-adds), as `gram_add` is: numba leaves
     LLVM's SLP vectorizer off, so 9x9 block products compile to scalar code, and strict
     floating point keeps the loop vectorizer from sums. Vectorized dot products over the
     gathered pairs ran 2x faster than one BLAS product per block and ~4x faster than the
@@ -241,7 +241,7 @@ def _pair_sum(za, jc, order, pair_a, pair_b, start, end, left, right, tile):
                 right[c, n] = jb[0, c]
                 right[c, n + 1] = jb[1, c]
             n += 2
-        _gram_add(left, right, n, tile, False)
+        gram_add(left, right, n, tile, 9, False)
 
 
 @kernel
