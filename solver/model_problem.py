@@ -269,9 +269,12 @@ class ModelJacobian:
     and intrinsics) and `points` (2 nobs x 3 m), rows observation-major (u0, v0, u1, ...).
     `point_blocks` (nobs x 2 x 3) views the point matrix's values."""
 
-    def __init__(self, camera_side: sp.csr_matrix, points: sp.csr_matrix) -> None:
+    def __init__(self, camera_side: sp.csr_matrix, points: sp.csr_matrix,
+                 compiled: bool = False) -> None:
         self.camera_side = camera_side
         self.points = points
+        # Column norms and scaling by `numba_model`'s kernels; else numpy (the reference).
+        self.compiled = compiled
         self.nc = camera_side.shape[1]
         self.shape = (camera_side.shape[0], self.nc + points.shape[1])
         self.dtype = camera_side.dtype
@@ -288,10 +291,25 @@ class ModelJacobian:
 
     def column_norms_sq(self) -> np.ndarray:
         a, b = self.camera_side, self.points
+        if self.compiled:
+            from .backends.numba_model import column_sums_sq
+
+            out = np.empty(self.shape[1])
+            column_sums_sq(a.indices, a.data, out[:self.nc])
+            column_sums_sq(b.indices, b.data, out[self.nc:])
+            return out
         return np.concatenate([np.bincount(a.indices, a.data * a.data, minlength=a.shape[1]),
                                np.bincount(b.indices, b.data * b.data, minlength=b.shape[1])])
 
     def scale_columns(self, s: np.ndarray) -> None:
+        if self.compiled:
+            from .backends.numba_camera import kernel_array
+            from .backends.numba_model import scale_by_column
+
+            s = kernel_array(s, np.float64)
+            scale_by_column(self.camera_side.indices, self.camera_side.data, s[:self.nc])
+            scale_by_column(self.points.indices, self.points.data, s[self.nc:])
+            return
         self.camera_side.data *= s[:self.nc][self.camera_side.indices]
         self.points.data *= s[self.nc:][self.points.indices]
 
@@ -506,7 +524,7 @@ class ModelEvaluator:
                           shape=(2 * nobs, self.num_camera_parameters))
         b = sp.csr_matrix((j_point.ravel(), self._b_indices, self._b_indptr),
                           shape=(2 * nobs, 3 * p.num_points))
-        jacobian = ModelJacobian(a, b)
+        jacobian = ModelJacobian(a, b, self.compiled)
         if self.fixed is not None:
             a.data[self._fixed_a] = 0
             b.data[self._fixed_b] = 0

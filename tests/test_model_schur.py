@@ -12,7 +12,7 @@ from solver.linear import model_pairs
 from solver.linear.base import PerSolveOptions
 from solver.linear.model_pairs import pair_sums_reference
 from solver.linear.model_schur import ModelSchurSolver
-from solver.model_problem import ModelEvaluator, ModelProblem
+from solver.model_problem import ModelEvaluator, ModelJacobian, ModelProblem
 from solver.synthetic import synthetic_model
 
 
@@ -75,6 +75,33 @@ def test_compiled_scatter_matches_the_reference(dense):
     if not dense:
         assert np.array_equal(compiled.indptr, reference.indptr)
         assert np.array_equal(compiled.indices, reference.indices)
+
+
+def test_compiled_jacobian_products_match_numpy():
+    """The shared path's column norms, column scaling and padded camera blocks: kernels
+    against numpy on camera blocks of two widths."""
+    _, problem = synthetic_model(images=10, points=200)
+    evaluator = ModelEvaluator(problem, solver.SolverOptions(cpu_kernels="numpy"))
+    one = evaluator.linearize(evaluator.x0())[2]
+    jacobians = [ModelJacobian(one.camera_side.copy(), one.points.copy(), compiled)
+                 for compiled in (False, True)]
+    reference, fast = jacobians
+    assert fast.compiled and not reference.compiled
+    norms = reference.column_norms_sq()
+    np.testing.assert_allclose(fast.column_norms_sq(), norms, rtol=1e-12)
+    a = reference.camera_side.toarray()
+    assert np.allclose(norms[:reference.nc], (a * a).sum(axis=0), rtol=1e-12)
+    scale = np.random.default_rng(3).uniform(0.5, 2.0, len(norms))
+    for jac in jacobians:
+        jac.scale_columns(scale)
+    np.testing.assert_allclose(fast.toarray(), reference.toarray(), rtol=1e-12, atol=0)
+    blocks = []
+    for compiled, jac in zip((False, True), jacobians, strict=True):
+        pairs = model_pairs.ModelPairs(jac.camera_side, problem.point_index,
+                                       problem.num_points, True, compiled, threads=1)
+        assert not pairs.uniform
+        blocks.append(pairs.camera_blocks(jac.camera_side.data))
+    np.testing.assert_allclose(blocks[1], blocks[0], rtol=1e-12, atol=0)
 
 
 def one_model_problem(images: int = 9, points: int = 150) -> ModelProblem:

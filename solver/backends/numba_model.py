@@ -6,6 +6,10 @@
 - `reduced_values`: the reduced camera system S of the step (`solver.linear.model_pairs`,
   whose `ModelPairs.reduced` with compiled=False is the numpy reference), from sums over
   observation pairs, one w x w block per pair of images;
+- `padded_blocks`, `column_sums_sq`, `scale_by_column`: the camera side's CSR values as
+  padded per-observation blocks, the Jacobian's squared column norms and its column
+  scaling (`ModelJacobian`'s and `ModelPairs.camera_blocks`' numpy forms are the
+  references);
 - `scatter_keys`: once per solve, where each entry of those blocks goes in S's lower
   triangle and with what weight (`ModelPairs`' numpy `_scatter` is the reference).
 
@@ -111,6 +115,33 @@ def scatter_keys(rows_image, cols_image, colmap, nc, dense, key, weight):
 
 
 @kernel
+def padded_blocks(indptr, data, out):
+    """out[k, i, :] = the values of CSR row 2k + i, zero-padded to out.shape[2]."""
+    w = out.shape[2]
+    for k in range(out.shape[0]):
+        for i in range(2):
+            s, e = indptr[2 * k + i], indptr[2 * k + i + 1]
+            for c in range(w):
+                out[k, i, c] = data[s + c] if s + c < e else 0.0
+
+
+@kernel
+def column_sums_sq(indices, data, out):
+    """out[j] = sum of data[k]^2 over the entries k of column j (out cleared first)."""
+    for j in range(len(out)):
+        out[j] = 0.0
+    for k in range(len(data)):
+        out[indices[k]] += data[k] * data[k]
+
+
+@kernel
+def scale_by_column(indices, data, scale):
+    """data[k] *= scale[indices[k]]: a CSR matrix's columns times `scale`."""
+    for k in range(len(data)):
+        data[k] *= scale[indices[k]]
+
+
+@kernel
 def project_models(x, rot, jl, image, point, model, offset, observed, weight, point_base,
                    r, camera, jpoint, jacobian, first, last):
     """Whitened residuals (and with `jacobian`, their Jacobian) of observations
@@ -212,6 +243,12 @@ def warm_up() -> None:
         reduced_values(index, ptr, np.ones((1, 2, 2)), np.ones((1, 2, 3)), index, index, ptr,
                        np.zeros(4, dtype=dest_type), np.ones(4, dtype=np.int8), np.zeros(1),
                        0, 1)
+    for index_type in (np.int32, np.int64):
+        indptr = np.array([0, 2, 4], dtype=index_type)
+        indices = np.array([0, 1, 0, 1], dtype=index_type)
+        padded_blocks(indptr, np.ones(4), np.empty((1, 2, 3)))
+        column_sums_sq(indices, np.ones(4), np.empty(2))
+        scale_by_column(indices, np.ones(4), np.ones(2))
     colmap = np.array([[0, 1], [2, -1]], dtype=np.int64)
     for dense in (True, False):
         for key_type in (np.int32, np.int64):

@@ -90,7 +90,9 @@ class ModelPairs:
         # The Jacobian's values of observation k, rows 0 and 1, padded with a zero slot.
         # (Only where camera models differ in width; otherwise the values are a reshape.)
         self.uniform = bool(np.all(widths == w))
-        if not self.uniform:
+        self.compiled = compiled
+        self._indptr = camera_side.indptr
+        if not self.uniform and not compiled:
             self.gather = np.stack([np.where(inside, position, len(camera_side.data)),
                                     np.where(inside, second, len(camera_side.data))], axis=1)
             self._extended = np.zeros(len(camera_side.data) + 1)
@@ -110,7 +112,6 @@ class ModelPairs:
         np.cumsum(np.bincount(diagonal, minlength=self.num_targets), out=self.own_ptr[1:])
         self.parts = balanced_ranges(self.target_ptr, max(1, threads) * 2)
         self.threads = threads
-        self.compiled = compiled
         if dense is None:
             blocks = num_images * (num_images + 1) // 2
             dense = self.num_targets >= dense_min_fill * blocks
@@ -175,6 +176,12 @@ class ModelPairs:
         """The camera-side values per observation, nobs x 2 x w (zero padding)."""
         if self.uniform:
             return data.reshape(self.nobs, 2, self.width)
+        if self.compiled:
+            from ..backends.numba_model import padded_blocks
+
+            out = np.empty((self.nobs, 2, self.width))
+            padded_blocks(self._indptr, data, out)
+            return out
         self._extended[:-1] = data
         return self._extended[self.gather]
 
