@@ -414,6 +414,13 @@ class ModelEvaluator:
             (3 * p.point_index[:, None, None] + np.arange(3)), (nobs, 2, 3)).ravel().copy()
         self._b_indptr = np.arange(0, 6 * nobs + 1, 3, dtype=np.int64)
         self._all_valid = bool(self._valid.all())
+        # In the index type scipy keeps for these shapes, so that building the two CSR
+        # matrices at each linearization copies no index array.
+        index = np.int32 if max(len(self._a_indices), len(self._b_indices),
+                                self.num_camera_parameters, 3 * p.num_points) < 2 ** 31 - 1 \
+            else np.int64
+        for name in ("_a_indptr", "_a_indices", "_b_indices", "_b_indptr"):
+            setattr(self, name, getattr(self, name).astype(index))
         if self.fixed is not None:
             nc = self.num_camera_parameters
             self._fixed_a = np.flatnonzero(self.fixed[:nc][self._a_indices])
@@ -519,7 +526,15 @@ class ModelEvaluator:
         if not self.loss.is_trivial:
             _, rho1, rho2 = self.loss.evaluate(s)
             correct(r, (camera, j_point), s, rho1, rho2)
-        data = camera.ravel() if self._all_valid else camera.ravel()[self._valid]
+        if self._all_valid:
+            data = camera.ravel()
+        elif self.compiled:
+            from .backends.numba_model import compressed_blocks
+
+            data = np.empty(len(self._a_indices))
+            compressed_blocks(self._a_indptr, camera, data)
+        else:
+            data = camera.ravel()[self._valid]
         a = sp.csr_matrix((data, self._a_indices, self._a_indptr),
                           shape=(2 * nobs, self.num_camera_parameters))
         b = sp.csr_matrix((j_point.ravel(), self._b_indices, self._b_indptr),

@@ -6,10 +6,10 @@
 - `reduced_values`: the reduced camera system S of the step (`solver.linear.model_pairs`,
   whose `ModelPairs.reduced` with compiled=False is the numpy reference), from sums over
   observation pairs, one w x w block per pair of images;
-- `padded_blocks`, `column_sums_sq`, `scale_by_column`: the camera side's CSR values as
-  padded per-observation blocks, the Jacobian's squared column norms and its column
-  scaling (`ModelJacobian`'s and `ModelPairs.camera_blocks`' numpy forms are the
-  references);
+- `padded_blocks`, `compressed_blocks`, `column_sums_sq`, `scale_by_column`: the camera
+  side's CSR values as padded per-observation blocks and back, the Jacobian's squared
+  column norms and its column scaling (`ModelJacobian`'s, `ModelPairs.camera_blocks`'
+  and `ModelEvaluator.linearize`'s numpy forms are the references);
 - `scatter_keys`: once per solve, where each entry of those blocks goes in S's lower
   triangle and with what weight (`ModelPairs`' numpy `_scatter` is the reference).
 
@@ -123,6 +123,16 @@ def padded_blocks(indptr, data, out):
             s, e = indptr[2 * k + i], indptr[2 * k + i + 1]
             for c in range(w):
                 out[k, i, c] = data[s + c] if s + c < e else 0.0
+
+
+@kernel
+def compressed_blocks(indptr, blocks, data):
+    """The inverse of `padded_blocks`: CSR row 2k + i's values from blocks[k, i, :]."""
+    for k in range(blocks.shape[0]):
+        for i in range(2):
+            s, e = indptr[2 * k + i], indptr[2 * k + i + 1]
+            for c in range(e - s):
+                data[s + c] = blocks[k, i, c]
 
 
 @kernel
@@ -247,6 +257,7 @@ def warm_up() -> None:
         indptr = np.array([0, 2, 4], dtype=index_type)
         indices = np.array([0, 1, 0, 1], dtype=index_type)
         padded_blocks(indptr, np.ones(4), np.empty((1, 2, 3)))
+        compressed_blocks(indptr, np.ones((1, 2, 3)), np.empty(4))
         column_sums_sq(indices, np.ones(4), np.empty(2))
         scale_by_column(indices, np.ones(4), np.ones(2))
     colmap = np.array([[0, 1], [2, -1]], dtype=np.int64)
