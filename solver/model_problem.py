@@ -439,6 +439,7 @@ class ModelEvaluator:
             self.inv_sigma, dtype=np.float64)
         self._threads = resolve_threads(self.options.num_threads)
         self._parts = balanced_ranges(np.arange(nobs + 1), 4 * self._threads)
+        self._blocks: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def _project_compiled(self, x: np.ndarray, weight: np.ndarray, jacobian: bool
                           ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
@@ -457,9 +458,16 @@ class ModelEvaluator:
         jl = np.ascontiguousarray(table[:, 15:24]).reshape(-1, 3, 3) if jacobian else rot
         r = np.empty((nobs, 2))
         width = POSE_SIZE + self.kmax
-        camera = ((np.empty if self._all_valid else np.zeros)((nobs, 2, width)) if jacobian
-                  else np.empty((0, 2, width)))
-        jpoint = np.empty((nobs if jacobian else 0, 2, 3))
+        if jacobian:
+            # Kept for the solve, as the BAL evaluator keeps its blocks: a linearization's
+            # Jacobian replaces the one before, and fresh arrays of this size cost their
+            # pages again each time. The kernel never writes the padding, which stays 0.
+            if self._blocks is None:
+                self._blocks = (np.zeros((nobs, 2, width)), np.empty((nobs, 2, 3)),
+                                np.empty(len(self._a_indices)))
+            camera, jpoint = self._blocks[0], self._blocks[1]
+        else:
+            camera, jpoint = np.empty((0, 2, width)), np.empty((0, 2, 3))
 
         def run(_: int, part: tuple[int, int]) -> None:
             project_models(x, rot, jl, self._image, self._point, self._model, self._offset,
@@ -531,7 +539,7 @@ class ModelEvaluator:
         elif self.compiled:
             from .backends.numba_model import compressed_blocks
 
-            data = np.empty(len(self._a_indices))
+            data = self._blocks[2]
             compressed_blocks(self._a_indptr, camera, data)
         else:
             data = camera.ravel()[self._valid]

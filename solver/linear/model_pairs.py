@@ -92,6 +92,7 @@ class ModelPairs:
         self.uniform = bool(np.all(widths == w))
         self.compiled = compiled
         self._indptr = camera_side.indptr
+        self._padded: np.ndarray | None = None
         if not self.uniform and not compiled:
             self.gather = np.stack([np.where(inside, position, len(camera_side.data)),
                                     np.where(inside, second, len(camera_side.data))], axis=1)
@@ -179,9 +180,10 @@ class ModelPairs:
         if self.compiled:
             from ..backends.numba_model import padded_blocks
 
-            out = np.empty((self.nobs, 2, self.width))
-            padded_blocks(self._indptr, data, out)
-            return out
+            if self._padded is None:            # one buffer for the solve's steps
+                self._padded = np.empty((self.nobs, 2, self.width))
+            padded_blocks(self._indptr, data, self._padded)
+            return self._padded
         self._extended[:-1] = data
         return self._extended[self.gather]
 
