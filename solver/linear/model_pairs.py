@@ -93,6 +93,7 @@ class ModelPairs:
         self.compiled = compiled
         self._indptr = camera_side.indptr
         self._padded: np.ndarray | None = None
+        self._partials: list[np.ndarray] | None = None
         if not self.uniform and not compiled:
             self.gather = np.stack([np.where(inside, position, len(camera_side.data)),
                                     np.where(inside, second, len(camera_side.data))], axis=1)
@@ -191,11 +192,18 @@ class ModelPairs:
                 ) -> np.ndarray:
         """S's lower triangle (dense nc x nc, or CHOLMOD's values in `indices`/`indptr`'s
         pattern) of sum Jc^T Jc - sum Zt_a^T Zt_b + diag(`diagonal`), Zt_k = B~_k^T Jc_k
-        (`rows`: B~, nobs x 2 x 3)."""
+        (`rows`: B~, nobs x 2 x 3). On the compiled path the array is this object's until
+        the next call, which the caller may overwrite (a factorization in place)."""
         if self.compiled:
             from ..backends.numba_model import reduced_values
 
-            partial = [np.zeros(self.size) for _ in self.parts]
+            # One values array per part, kept for the solve (S is dense: nc^2 each).
+            if self._partials is None:
+                self._partials = [np.zeros(self.size) for _ in self.parts]
+            else:
+                for array in self._partials:
+                    array.fill(0.0)
+            partial = self._partials
 
             def run(i: int, part: tuple[int, int]) -> None:
                 reduced_values(self.own, self.own_ptr, jc, rows, self.left, self.right,

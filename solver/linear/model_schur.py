@@ -129,8 +129,11 @@ class ModelSchurSolver:
         """S dc = rhs from S's lower triangle (`ModelPairs.reduced`), or a message saying why
         S could not be factored."""
         if self.dense:
+            # In place: S's C-order lower triangle is the upper one of its Fortran-order
+            # transpose, which LAPACK factors without a copy.
             try:
-                factor = scipy.linalg.cho_factor(s, lower=True, check_finite=False)
+                factor = scipy.linalg.cho_factor(s.T, lower=False, overwrite_a=True,
+                                                 check_finite=False)
             except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
                 return "the reduced camera system is not positive definite"
             return scipy.linalg.cho_solve(factor, rhs, check_finite=False)
