@@ -127,7 +127,8 @@ def test_jobs_survive_restarts_one_service_owns_the_directory_the_server_dies_wi
 
 
 def test_a_job_running_at_the_stop_is_rerun_after_the_restart(service):
-    options = fixed_iterations(30)
+    # Long enough to be still running when the stop comes (~1.5 s here).
+    options = fixed_iterations(300)
     with service.start() as api:
         job_id = accepted_id(submit_raw(api, LADYBUG.read_bytes(), **options))
 
@@ -183,7 +184,7 @@ def test_a_stop_stores_the_running_jobs_checkpoint_and_the_restart_resumes_from_
     accepted iteration, so the restart goes on from where the stop found the job."""
     service = Service(tmp_path / "data", tmp_path)
     service.env["FAISCEAU_CHECKPOINT_S"] = "3600"
-    options = fixed_iterations(40)
+    options = fixed_iterations(300)
     try:
         with service.start() as api:
             job_id = accepted_id(submit_raw(api, LADYBUG.read_bytes(), **options))

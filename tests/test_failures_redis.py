@@ -33,7 +33,8 @@ from solver import SolverOptions, read_bal, solve
 
 pytestmark = pytest.mark.integration
 
-OPTIONS = fixed_iterations(12)
+# Long enough to be running when Redis stops (300 Ladybug iterations: ~1.5 s here).
+OPTIONS = fixed_iterations(300)
 QUEUE = "faisceau-outage"
 
 

@@ -108,7 +108,8 @@ def test_a_run_that_lost_its_job_stops_at_its_next_write(fake_stack):
 
 # -- end to end: SIGSTOP a real worker past its heartbeat, SIGCONT it after the re-queue -----
 
-OPTIONS = fixed_iterations(60)
+# Long enough to be running past its first checkpoint (0.2 s) when the worker stops.
+OPTIONS = fixed_iterations(300)
 
 
 def stream(store, job_id: str) -> list[tuple[bytes, dict]]:

@@ -29,7 +29,9 @@ from worker.store import JobStore
 
 pytestmark = pytest.mark.integration
 
-OPTIONS = fixed_iterations(30)
+# Long enough that a kill just after the first checkpoint (0.2 s) finds it running:
+# 300 Ladybug iterations take ~1.5 s here.
+OPTIONS = fixed_iterations(300)
 
 
 def follow(base_url: str, job_id: str, into: list[dict]) -> None:
